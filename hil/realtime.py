@@ -15,7 +15,8 @@ sensors are fresh (and the valve reports no fault), steps the controller only wh
 and on a fault sends the safe command in the same period, then every period.
 
 Statistics (:class:`TimingStats`): period jitter (actual start - deadline), compute time
-(read + step + write), sensor-to-command latency (command send time - receive timestamp of
+(read + step + write), the recording and telemetry after it, the loop's whole work per
+period (compute, recording, telemetry, housekeeping), sensor-to-command latency (command send time - receive timestamp of
 the freshest encoder frame, both ``time.time()``), overruns (a cycle that ends after the
 next deadline) and skipped periods; the deadline-miss rate counts both.
 
@@ -177,6 +178,10 @@ class TimingStats:
     step_s: list[float] = field(default_factory=list)
     write_s: list[float] = field(default_factory=list)
     housekeeping_s: list[float] = field(default_factory=list)
+    record_s: list[float] = field(default_factory=list)
+    """Recording and telemetry of an ACTIVE period (after the command went out)."""
+    work_s: list[float] = field(default_factory=list)
+    """Everything the loop thread did in a period: compute, record/telemetry, housekeeping."""
     latency_s: list[float] = field(default_factory=list)
     cycles: int = 0
     overruns: int = 0
@@ -201,7 +206,8 @@ class TimingStats:
         }
         for name, values in (("jitter", self.jitter_s), ("compute", self.compute_s),
                              ("read", self.read_s), ("step", self.step_s), ("write", self.write_s),
-                             ("housekeeping", self.housekeeping_s), ("latency", self.latency_s)):
+                             ("housekeeping", self.housekeeping_s), ("record", self.record_s),
+                             ("work", self.work_s), ("latency", self.latency_s)):
             q = _quantiles(values)
             for key, v in q.items():
                 out[f"{name}_{key}_s"] = v
@@ -292,7 +298,7 @@ class RealtimeLoop:
             run (None: until the duration is over).
         manage_gc: pause the garbage collector around the loop.
         telemetry: a :class:`hil.telemetry.Telemetry` that gets every ACTIVE period with its
-            timing (a list append on the loop thread; Rerun runs in its logger thread), the
+            timing (a list append on the loop thread; Rerun runs in a worker process), the
             link's frame counts every ``TELEMETRY_CAN_PERIOD_S``; None builds nothing.
     """
 
@@ -330,6 +336,7 @@ class RealtimeLoop:
         hold_periods = None if self.fault_hold_s is None else max(1, int(round(self.fault_hold_s / period)))
         jitter, compute, latency = stats.jitter_s, stats.compute_s, stats.latency_s
         read_s, step_s, write_s, hk_s = stats.read_s, stats.step_s, stats.write_s, stats.housekeeping_s
+        record_s, work_s = stats.record_s, stats.work_s
         now = clock.now
         safe_commands = safe_failures = 0
         first_safe_t: float | None = None
@@ -461,6 +468,7 @@ class RealtimeLoop:
                                                         "skipped_periods": stats.skipped_periods},
                                                 can=link.stats() if k % can_every == 0 else None,
                                                 tick=k)
+                                        record_s.append(now() - t3)
 
                 # housekeeping, after the command went out
                 t4 = now()
@@ -473,6 +481,7 @@ class RealtimeLoop:
                         pass
                 t5 = now()
                 hk_s.append(t5 - t4)
+                work_s.append(t5 - t0)
                 stats.cycles += 1
                 if t5 > deadline + period:
                     stats.overruns += 1

@@ -1,14 +1,25 @@
-"""``hil bench-hil``: the real-time loop's timing at 1 kHz across two processes, from one run.
+"""``hil bench-hil``: the real-time loop's timing at 1 kHz across two processes, and what
+telemetry costs it.
 
 Starts a python-can-remote hub on 127.0.0.1 (a free port; never another address), the
 plant emulator as a subprocess in real-time mode on it, and runs the controller node's
-real-time loop in this process for ``--duration-s``. Prints, from that one run: the
+real-time loop in this process for ``--duration-s``. Prints, from one run: the
 deadline-miss rate, the period jitter p50/p99/max as a fraction of the period, the
-compute time (read + step + write) per period, and the sensor-frame-to-command latency,
-plus the tracking error. Absolute timings on a shared 2-core machine are noisy: the
-fractions of the period are the figures to compare.
+compute time (read + step + write) per period, the loop's whole work per period (compute,
+then recording and telemetry, then housekeeping), and the sensor-frame-to-command
+latency, plus the tracking error.
 
-The run directory holds the usual files plus ``hub.log`` and ``emulator.log``.
+Telemetry on against off (``--telemetry both``, the default): the bench runs with
+telemetry off (no sink: the loop builds nothing) and on (``telemetry.rrd`` written by the
+worker process, as in every ``hil run``), alternating ``--repeat`` times, and reports the
+on/off ratios of the work and of the compute per period (mean and median). The mean
+carries everything telemetry adds: the pushes, the conversion every 16th period, the
+batch piped every 0.1 s and the worker process competing for the CPU (which shows in
+read and write). Telemetry may add at most 10 % (:data:`TELEMETRY_BUDGET`, on the mean
+work); the command exits 1 beyond it. Absolute timings on a shared 2-core machine are
+noisy: the fractions of the period and the ratios are the figures to compare.
+
+Each run directory holds the usual files plus ``hub.log`` and ``emulator.log``.
 """
 
 from __future__ import annotations
@@ -20,13 +31,19 @@ import subprocess
 import sys
 import tempfile
 import threading
+from dataclasses import replace
 from pathlib import Path
 
 from controller.errors import ConfigError
 from hil.busconfig import open_bus, safe_shutdown
 from hil.canlink import DRAIN_MODES, controller_can_filters
+from hil.commands.benchmark import TELEMETRY_BUDGET
 from hil.commands.run import NodeOptions, run_controller_node, stop_on_signals
 from hil.hub import child_env, remote_hub, set_fifo, stop_process
+
+#: ``--telemetry`` choices: the runs of one repetition, in order.
+TELEMETRY_RUNS = {"both": ("off", "on"), "on": ("on",), "off": ("off",)}
+
 
 def emulator_command(url: str, options: NodeOptions, command_timeout_s: float) -> list[str]:
     """The plant-emulator command line for a real-time run on the hub ``url``."""
@@ -52,6 +69,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--spin-s", type=float, default=200e-6, help="busy-wait before each deadline")
     p.add_argument("--sensor-timeout-s", type=float, default=0.05, help="sensor frame timeout")
     p.add_argument("--command-timeout-s", type=float, default=0.1, help="the emulator's valve watchdog")
+    p.add_argument("--telemetry", choices=tuple(TELEMETRY_RUNS), default="both",
+                   help="run with telemetry off and on and compare (both, the default), or one")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="with --telemetry both: alternate off/on this many times (default 1)")
     p.add_argument("--out", type=Path, default=Path("runs"), help="root of run directories")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     p.set_defaults(func=run)
@@ -101,7 +122,11 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
         "jitter_max_us": t["jitter_max_s"] * 1e6,
         "compute_p50_frac": t["compute_p50_frac"], "compute_p99_frac": t["compute_p99_frac"],
         "compute_p50_us": t["compute_p50_s"] * 1e6, "compute_p99_us": t["compute_p99_s"] * 1e6,
-        "compute_max_us": t["compute_max_s"] * 1e6,
+        "compute_max_us": t["compute_max_s"] * 1e6, "compute_mean_us": t["compute_mean_s"] * 1e6,
+        "work_p50_us": t["work_p50_s"] * 1e6, "work_p99_us": t["work_p99_s"] * 1e6,
+        "work_mean_us": t["work_mean_s"] * 1e6, "work_p50_frac": t["work_p50_frac"],
+        "record_p50_us": t["record_p50_s"] * 1e6, "record_mean_us": t["record_mean_s"] * 1e6,
+        "record_max_us": t["record_max_s"] * 1e6,
         "read_p50_us": t["read_p50_s"] * 1e6, "step_p50_us": t["step_p50_s"] * 1e6,
         "write_p50_us": t["write_p50_s"] * 1e6,
         "latency_p50_us": t["latency_p50_s"] * 1e6, "latency_p99_us": t["latency_p99_s"] * 1e6,
@@ -111,6 +136,7 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
         "rms_deg": m["rms_deg"], "max_abs_deg": m["max_abs_deg"], "outcome": m["outcome"],
         "rt_priority": m.get("rt_priority"), "peer_rt_priority": m["bench"]["peer_rt_priority"],
         "drain": options.drain, "run_directory": str(result.rundir.path),
+        "telemetry": "off" if options.no_rrd else "on",
     }
     result.metrics["bench"].update(figures)
     result.rundir.write_metrics(result.metrics)
@@ -129,6 +155,9 @@ def format_figures(f: dict) -> str:
         f"  compute/period    p50 {f['compute_p50_frac']:7.2%}  p99 {f['compute_p99_frac']:7.2%}   "
         f"(p50 {f['compute_p50_us']:.0f} us = read {f['read_p50_us']:.0f} + step {f['step_p50_us']:.0f} "
         f"+ write {f['write_p50_us']:.0f} us; p99 {f['compute_p99_us']:.0f} us)",
+        f"  work/period       p50 {f['work_p50_frac']:7.2%}  mean {f['work_mean_us']:5.0f} us   "
+        f"(compute, then recording+telemetry p50 {f['record_p50_us']:.1f} us, mean "
+        f"{f['record_mean_us']:.1f} us, then housekeeping; telemetry {f['telemetry']})",
         f"  sensor-to-command p50 {f['latency_p50_us']:7.0f} us  p99 {f['latency_p99_us']:7.0f} us  "
         f"max {f['latency_max_us']:7.0f} us   (p50 {f['latency_p50_frac']:.2f}, p99 "
         f"{f['latency_p99_frac']:.2f} periods)",
@@ -138,18 +167,74 @@ def format_figures(f: dict) -> str:
     ])
 
 
+def compare_telemetry(runs: dict[str, list[dict]]) -> dict:
+    """On/off ratios of the per-period work and compute, from the figures of the runs of each.
+
+    Per kind, the means and medians are averaged over its runs; the ratio is on / off.
+    """
+    def avg(kind: str, key: str) -> float:
+        values = [f[key] for f in runs[kind]]
+        return sum(values) / len(values)
+
+    out: dict = {"runs_each": len(runs["on"]), "budget": TELEMETRY_BUDGET}
+    for key in ("work_mean_us", "work_p50_us", "compute_mean_us", "compute_p50_us",
+                "record_mean_us", "read_p50_us", "write_p50_us", "deadline_miss_rate"):
+        out[f"off_{key}"], out[f"on_{key}"] = avg("off", key), avg("on", key)
+    for key in ("work_mean", "work_p50", "compute_mean", "compute_p50"):
+        out[f"{key}_ratio"] = out[f"on_{key}_us"] / out[f"off_{key}_us"]
+    out["telemetry_block_mean_us"] = out["on_record_mean_us"] - out["off_record_mean_us"]
+    out["within_budget"] = out["work_mean_ratio"] <= TELEMETRY_BUDGET
+    return out
+
+
+def format_comparison(c: dict) -> str:
+    return "\n".join([
+        f"telemetry on/off ({c['runs_each']} run(s) each; budget {c['budget']:.2f} on the mean work):",
+        f"  work/period       mean {c['on_work_mean_us']:5.0f} / {c['off_work_mean_us']:5.0f} us = "
+        f"{c['work_mean_ratio']:.3f}   p50 {c['on_work_p50_us']:5.0f} / {c['off_work_p50_us']:5.0f} us = "
+        f"{c['work_p50_ratio']:.3f}",
+        f"  compute/period    mean {c['on_compute_mean_us']:5.0f} / {c['off_compute_mean_us']:5.0f} us = "
+        f"{c['compute_mean_ratio']:.3f}   p50 {c['on_compute_p50_us']:5.0f} / "
+        f"{c['off_compute_p50_us']:5.0f} us = {c['compute_p50_ratio']:.3f}",
+        f"  telemetry in the loop {c['telemetry_block_mean_us']:.1f} us a period on average; "
+        f"deadline misses {c['on_deadline_miss_rate']:.3%} on, {c['off_deadline_miss_rate']:.3%} off",
+        "  within budget" if c["within_budget"] else
+        f"  telemetry adds more than {c['budget'] - 1:.0%} to the work per period",
+    ])
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.repeat < 1:
+        raise ConfigError(f"--repeat must be >= 1, got {args.repeat}")
     options = NodeOptions(mode="realtime", duration_s=args.duration_s, rate_hz=args.rate_hz,
                           sensor_timeout_s=args.sensor_timeout_s, out=args.out,
                           rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
                           startup_timeout_s=10.0)
     options.check()
+    kinds = TELEMETRY_RUNS[args.telemetry]
+    runs: dict[str, list[dict]] = {kind: [] for kind in kinds}
     stop = threading.Event()
+    status = 0
     with stop_on_signals(stop):
-        figures = bench(options, peer_rt_priority=args.peer_rt_priority or None,
-                        command_timeout_s=args.command_timeout_s, stop_event=stop,
-                        emit=lambda text: None)
-    print(format_figures(figures), flush=True)
+        for _ in range(args.repeat if len(kinds) > 1 else 1):
+            for kind in kinds:
+                if stop.is_set():
+                    break
+                figures = bench(replace(options, no_rrd=kind == "off"),
+                                peer_rt_priority=args.peer_rt_priority or None,
+                                command_timeout_s=args.command_timeout_s, stop_event=stop,
+                                emit=lambda text: None)
+                runs[kind].append(figures)
+                print(format_figures(figures), flush=True)
+                if figures["outcome"] == "fault":
+                    status = 1
+    result: dict = {"runs": [f for kind in kinds for f in runs[kind]]}
+    if len(kinds) > 1 and all(runs[kind] for kind in kinds):
+        comparison = compare_telemetry(runs)
+        result["telemetry"] = comparison
+        print(format_comparison(comparison), flush=True)
+        if not comparison["within_budget"]:
+            status = 1
     if args.json:
-        args.json.write_text(json.dumps(figures, indent=2) + "\n")
-    return 0 if figures["outcome"] != "fault" else 1
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return status
