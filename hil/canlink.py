@@ -522,8 +522,32 @@ class RealtimeCanLink(_CanLinkBase):
         self.encoder_rx_s = math.nan
         self.repeated_samples = 0
         self.samples = 0
+        self.discarded_at_start = 0
         self._last_encoder_rx = math.nan
         self._tick = 0
+
+    def discard_backlog(self, max_frames: int = 1_000_000) -> int:
+        """Take the frames queued before the loop starts without checking them; return how many.
+
+        They are received, counted in ``frames_received`` and :attr:`discarded_at_start`
+        and logged (the CAN log keeps every frame), but not decoded: they are older than the
+        first period, and checking the thousands that queue while a node starts (its
+        telemetry worker takes a second or two) made the first periods 10 ms each. The
+        receiver's alive counters are then reset, so the next frame of each message is
+        accepted to resynchronise rather than rejected as skipped.
+
+        Raises:
+            TransportError: the bus failed.
+        """
+        n = 0
+        while n < max_frames and self._recv(0.0) is not None:
+            n += 1
+            if len(self._pending_log) > self.max_log_queue:
+                self.flush_log()
+        self.flush_log()
+        self.receiver.reset()
+        self.discarded_at_start += n
+        return n
 
     def _on_accepted(self, decoded: Decoded) -> None:
         if decoded.name in SENSOR_MESSAGES:
@@ -612,5 +636,6 @@ class RealtimeCanLink(_CanLinkBase):
 
     def stats(self) -> dict[str, object]:
         d = super().stats()
-        d.update(samples=self.samples, repeated_samples=self.repeated_samples)
+        d.update(samples=self.samples, repeated_samples=self.repeated_samples,
+                 discarded_at_start=self.discarded_at_start)
         return d

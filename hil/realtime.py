@@ -1,6 +1,7 @@
 """The controller node's loops: real time against absolute deadlines, and supervised lockstep.
 
-Real time (:class:`RealtimeLoop`), per period k with deadline ``start + k * period``:
+Real time (:class:`RealtimeLoop`), after taking the frames queued before it started
+(logged, not checked: ``discard_backlog``), per period k with deadline ``start + k * period``:
 
 1. sleep until ~``spin_s`` before the deadline, then spin to it (:class:`LoopClock`);
    a wake-up later than a whole period skips the missed periods (counted, no burst);
@@ -366,6 +367,9 @@ class RealtimeLoop:
                     end_k = min(end_k, k + hold_periods)
             send_safe()                      # the safe command first, in this very period
 
+        discard = getattr(link, "discard_backlog", None)
+        if discard is not None:
+            discard()                        # frames queued while the node started are stale
         with gc_paused(self.manage_gc):
             start = now()
             k = 0

@@ -1,30 +1,32 @@
 """Rerun telemetry of a run: what the controller saw and did, how it kept time, what went wrong.
 
-The control loop never calls Rerun. :meth:`Telemetry.push` appends one tuple of references
-(the sample, the command, the controller's signals: frozen dataclasses, so holding them is
-safe; optional timing and CAN mappings) to a list, about 0.3 us. Every 16th push converts
-the last 16 periods into float rows while their objects are still in the cache (~30 us;
-read later, cold, the same rows cost 3-4 times more), and once per ``flush_interval_s``
-(0.1 s) of plant time a push writes the rows, without blocking, to a pipe to a worker
-process (``python -m hil.telemetry --worker``, niced) that owns the recording stream. The worker sends one ``rr.send_columns`` per entity
+The control loop never calls Rerun. :meth:`Telemetry.push` packs the period (sample,
+command, the controller's signals, its timing) into the next row of a ring of float rows in
+memory shared with a worker process (``python -m hil.telemetry --worker``, niced), about
+2 us, and advances the ring's write index: no conversion, pipe, system call or thread on
+the loop's side. The worker owns the recording stream: every ``flush_interval_s`` (0.1 s)
+of its own clock it takes the rows written, sends one ``rr.send_columns`` per entity
 (:mod:`hil.blueprint` has the layout) on the ``time`` (plant time) and ``tick`` (loop
 sequence) timelines and starts a flush of the sinks. The 3D arm is sent at no more than
-``arm_rate_hz`` (50 Hz); the box of theta and the true theta once a plant second.
+``arm_rate_hz`` (50 Hz); the box of theta and the true theta once a plant second. What is
+rare and irregular (events, CAN counters) goes through a non-blocking pipe.
 
 Why not a logger thread: ``rr.send_columns`` holds the GIL for up to a millisecond at a
 time, and any thread of the loop's process that wakes on its own clock must take the GIL
-from the loop at random moments. Measured on a 2 kHz loop, a logger thread (sending, or
-only shipping tables to the worker) tripled the deadline misses, ``sys.setswitchinterval``
-did not help, and pushes alone left them unchanged.
+from the loop at random moments. Measured on a 2 kHz loop, a logger thread tripled the
+deadline misses, and ``sys.setswitchinterval`` did not help. Why not batches piped from
+the loop (the previous design): converting and pickling them cost 0.4-0.6 ms of the loop's
+time every 0.1 s at 1 kHz, one deadline overrun each time.
 
 With telemetry disabled (``telemetry=None``, see :func:`open_telemetry`) the loops build
 nothing and do not import Rerun.
 
 Sinks (:class:`TelemetryConfig`): an ``.rrd`` file (no footer while it is written, so memory
-stays flat however long the run; flushed every batch, so a SIGKILL loses about the last
-0.1 s, and the worker, seeing the pipe close, sends what it had; compacted with a footer
-by :meth:`Telemetry.close`), a viewer spawned live (its server bound to 127.0.0.1), a
-running viewer or server at a loopback URL, and a gRPC server bound to 127.0.0.1.
+stays flat however long the run; flushed every batch, so a SIGKILL of the worker loses
+about the last 0.1 s; if the loop's process is killed, the worker, seeing the pipe close,
+takes every row in the ring and sends it; compacted with a footer by
+:meth:`Telemetry.close`), a viewer spawned live (its server bound to 127.0.0.1), a running
+viewer or server at a loopback URL, and a gRPC server bound to 127.0.0.1.
 
 Raises :class:`TelemetryError` (sinks, the worker, unreadable files) and
 :class:`~controller.errors.ConfigError` (options).
@@ -35,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import ipaddress
 import math
+import mmap
 import os
 import pickle
 import select
@@ -76,6 +79,8 @@ RRD_NAME, RBL_NAME = "telemetry.rrd", "telemetry.rbl"
 URL_SCHEMES = ("rerun", "rerun+http", "rerun+https")
 #: Files larger than this are left as written (no footer) rather than compacted in memory.
 DEFAULT_OPTIMIZE_MAX_BYTES = 512 * 1024 * 1024
+#: Default size of the ring between loop and worker (rows): 32 s at 1 kHz, 9.4 MB.
+DEFAULT_BUFFER_ROWS = 1 << 15
 #: Worst-case bits of an 8-byte classic CAN frame with an 11-bit id (see hil.busload).
 _CAN_FRAME_BITS = 135
 
@@ -133,7 +138,7 @@ class TelemetryConfig:
         serve_grpc_port: host a gRPC server on 127.0.0.1 at this port (0: a free port)
             that viewers can connect to; it buffers at most ``server_memory_limit``.
         enabled: False turns everything off (:func:`open_telemetry` returns None).
-        flush_interval_s: period of the logger thread (50-100 ms).
+        flush_interval_s: how often the worker takes the rows and sends them (50-100 ms).
         arm_rate_hz: rate of the 3D arm (at most 50 Hz).
         can_bitrate_bps: bus bit rate; with it the CAN bus load is estimated from the frame
             counts (worst-case 8-byte frames) unless the loop reports ``bus_load`` itself.
@@ -142,6 +147,9 @@ class TelemetryConfig:
         server_memory_limit: what the ``serve_grpc_port`` server buffers for late viewers.
         every: log the series of every ``every``-th tick only (long runs: about 1.2 MB per
             second at 2 kHz with 1); saturation is still found on every period.
+        buffer_rows: periods the shared ring between the loop and the worker holds (a power
+            of two, >= 1024): how far a real-time loop may run ahead of a stalled worker
+            before periods are dropped (counted). 32768 rows take 9.4 MB.
     """
 
     rrd_path: Path | None = None
@@ -155,10 +163,14 @@ class TelemetryConfig:
     optimize_max_bytes: int = DEFAULT_OPTIMIZE_MAX_BYTES
     server_memory_limit: str = "512MiB"
     every: int = 1
+    buffer_rows: int = DEFAULT_BUFFER_ROWS
 
     def __post_init__(self) -> None:
         if self.every < 1:
             raise ConfigError(f"every must be >= 1, got {self.every}")
+        rows = self.buffer_rows
+        if not (isinstance(rows, int) and rows >= 1024 and rows & (rows - 1) == 0):
+            raise ConfigError(f"buffer_rows must be a power of two >= 1024, got {rows!r}")
         if self.connect_url is not None:
             check_loopback_url(self.connect_url)
         if not 0.01 <= self.flush_interval_s <= 1.0:
@@ -436,11 +448,19 @@ _RECORDING_COLUMNS = ("t_s", None, "q_rad", "p1_pa", "p2_pa", "u_v", "saturated"
 _MEAS = attrgetter("q_rad", "p1_pa", "p2_pa")
 _ARC = attrgetter("q_d", "u_unsat", "u_a", "u_s", "z_hat1", "z_hat2", "e1", "e2", "e3")
 _NAN13 = (math.nan,) * 13
-#: Every this many pushes, the queued periods are converted to float rows (~30 us).
-_SLICE = 16
-#: Bytes queued for the worker beyond which a real-time loop's telemetry is dropped
-#: (a loop faster than real time waits for the worker instead, see Telemetry.wait_for_logger).
-_MAX_OUT = 64 * 1024 * 1024
+#: Timing values a row of the ring holds (the first key set a loop pushes; others are piped).
+MAX_TIMING_KEYS = 12
+#: A ring row: the table layout ``_R_*``, the timing slots, then the row's sequence number,
+#: written last (the worker takes a row only once its number is there).
+_RING_COLS = _NCOLS + MAX_TIMING_KEYS + 1
+_RING_ROW = struct.Struct(f"{_RING_COLS}d")          # native: one memcpy per value
+_RING_INDEX = struct.Struct("Q")
+#: Ring header: rows written (the loop's), rows taken (the worker's), 8 bytes each.
+_RING_HEADER = 64
+#: Pipe messages (events, CAN samples) queued beyond this many bytes are dropped.
+_MAX_OUT = 16 * 1024 * 1024
+#: The worker sends at most this many rows in one batch.
+_MAX_BATCH_ROWS = 4096
 #: A saturation episode ends after this long without saturation (s).
 SATURATION_GAP_S = 0.02
 class _EntityWriter:
@@ -559,6 +579,9 @@ class _EntityWriter:
         ``tracking=False`` leaves out q, q_d, e (sent by :meth:`send_tracking` at another
         rate); ``saturation=False`` the saturation events (found by :meth:`saturation`).
         """
+        self._send_timing(timing)
+        if can:
+            self._send_can(can)
         if len(table) == 0:
             return
         t, ticks = table[:, _R_T], table[:, _R_TICK].astype(np.int64)
@@ -579,13 +602,6 @@ class _EntityWriter:
         self.scalars(layout.Z_TRUE, t_ns, ticks, table[:, _R_ZT], index)
         for path, col in zip(layout.BACKSTEPPING, (_R_E1, _R_E2, _R_E3)):
             self.scalars(path, t_ns, ticks, table[:, col], index)
-        for t_k, k_k, keys, values in timing or ():
-            idx = [rr.TimeColumn(layout.TIME, duration=t_k), rr.TimeColumn(layout.TICK, sequence=k_k)]
-            for j, key in enumerate(keys):
-                name, scale = (key[:-2], 1e6) if key.endswith("_s") else (key, 1.0)
-                self.scalars(f"{layout.TIMING}/{name}", t_k, k_k, values[:, j] * scale, idx)
-        if can:
-            self._send_can(can)
         if saturation:
             self.saturation(table)
         self._send_arm(t, ticks, t_ns, q)
@@ -596,6 +612,16 @@ class _EntityWriter:
             self._bound_bin = int(bins[-1])
             self.send_bounds(t[keep], ticks[keep])
         self.last_t, self.last_tick = float(t[-1]), int(ticks[-1])
+
+    def _send_timing(self, timing: list[tuple] | None) -> None:
+        """Groups (t_ns, ticks, keys, values) of loop timing: ``*_s`` keys shown in us."""
+        for t_k, k_k, keys, values in timing or ():
+            if len(t_k) == 0:
+                continue
+            idx = [rr.TimeColumn(layout.TIME, duration=t_k), rr.TimeColumn(layout.TICK, sequence=k_k)]
+            for j, key in enumerate(keys):
+                name, scale = (key[:-2], 1e6) if key.endswith("_s") else (key, 1.0)
+                self.scalars(f"{layout.TIMING}/{name}", t_k, k_k, values[:, j] * scale, idx)
 
     def _send_terms(self, table: np.ndarray, t_ns, ticks, index) -> None:
         if self._terms is None:
@@ -709,16 +735,24 @@ class Telemetry:
     """One run's Rerun recording, fed by a control loop through :meth:`push`.
 
     The Rerun work runs in a worker process (``python -m hil.telemetry --worker``, niced)
-    that owns the recording stream and the sinks. In the loop's process no thread of
-    telemetry runs: :meth:`push` appends the period, every 16th push converts the last 16
-    into float rows (~30 us, after the period's command went out) and one push per
-    ``flush_interval_s`` of plant time pipes them to the worker without blocking.
-    Measured on a 2 kHz loop: a logger *thread* in the loop's
-    process, sending itself or only shipping to the worker, tripled the deadline misses,
-    as it had to take the GIL from the loop at random times (``rr.send_columns`` holds it
-    for up to 1 ms; ``sys.setswitchinterval`` did not help); pushes alone did not change
-    them. If this process dies the worker sees the pipe close, sends what it has and
-    closes the file.
+    that owns the recording stream and the sinks. The loop's side is a ring of float rows
+    in memory shared with the worker (a memfd, or an unlinked temporary file, mapped by
+    both): :meth:`push` packs the period into the next row (one ``struct.pack_into``,
+    ~2 us) and advances the ring's write index. Nothing else happens per period: no
+    conversion, no pipe, no system call, no thread; the worker takes the rows every
+    ``flush_interval_s`` of its own clock. What is irregular and rare (events, CAN
+    counters, timing of an unexpected key set) goes through a non-blocking pipe.
+
+    Why not a logger thread in the loop's process: ``rr.send_columns`` holds the GIL for
+    up to a millisecond, and any thread that wakes on its own clock takes the GIL from the
+    loop at random times (measured on a 2 kHz loop: deadline misses tripled). Why not pipe
+    batches: converting and pickling them in the loop cost 0.4-0.6 ms every 0.1 s at 1 kHz
+    (a deadline overrun each time, ``hil bench-hil``).
+
+    A real-time loop never waits: with the ring full (the worker stalled for
+    ``buffer_rows`` periods) a period is dropped and counted (:attr:`dropped_rows`). A
+    loop faster than real time calls :meth:`wait_for_logger`. If this process dies, the
+    worker sees the pipe close, takes every row written, sends it and closes the file.
 
     Args:
         config: the sinks.
@@ -743,22 +777,21 @@ class Telemetry:
         self.blueprint = blueprint if blueprint is not None else layout.run_blueprint()
         self.viewer: ViewerProcess | None = None
         self.serve_url: str | None = None
-        self.rows_pushed = 0
-        self.batches = 0
+        self.dropped_rows = 0
         self.dropped_bytes = 0
         self.errors: list[str] = []
         self.stats: dict[str, Any] = {}
-        self._rows: list[tuple] = []
-        self._append = self._rows.append
-        self._events: list[tuple[float, str, str]] = []
+        self._n = 0                                # rows written
+        self._taken = 0                            # rows the worker took, as last read
+        self._capacity = config.buffer_rows
+        self._mask = config.buffer_rows - 1
         self._tick = -1
-        self._truth_theta: tuple[float, ...] | None = None
-        self._interval = config.flush_interval_s
-        self._next_t = -math.inf                   # the first slice ships at once
-        self._pending = 0                          # rows converted, not yet shipped
-        self._parts: list[np.ndarray] = []
-        self._timing: list[tuple] = []
-        self._can: list[tuple] = []
+        self._truth_theta: Any = None
+        self._timing_keys: tuple[str, ...] | None = None
+        self._timing_len = -1
+        self._timing_get: Any = None
+        self._timing_pad: tuple[float, ...] = (math.nan,) * MAX_TIMING_KEYS
+        self._timing_nan = (math.nan,) * MAX_TIMING_KEYS
         self._out = bytearray()
         self._wlock = threading.Lock()
         self._dead = False
@@ -781,6 +814,7 @@ class Telemetry:
             port = config.serve_grpc_port or free_port()
             self.serve_url = f"rerun+http://127.0.0.1:{port}/proxy"
         geometry = ArmGeometry.from_params(arm) if arm is not None else None
+        ring_fd, self._ring = _open_ring(config.buffer_rows)
         init = {"recording_id": self.recording_id, "name": name, "description": description,
                 "blueprint": self.blueprint,
                 "rrd_path": str(self.rrd_path) if self.rrd_path is not None else None,
@@ -788,11 +822,15 @@ class Telemetry:
                 "geometry": dataclasses.astuple(geometry) if geometry is not None else None,
                 "area_ratio": area_ratio, "theta_bounds": theta_bounds,
                 "arm_rate_hz": config.arm_rate_hz, "can_bitrate_bps": config.can_bitrate_bps,
-                "every": config.every}
-        self._proc = _start_worker()
+                "every": config.every, "flush_interval_s": config.flush_interval_s,
+                "ring_fd": ring_fd, "ring_rows": config.buffer_rows}
+        try:
+            self._proc = _start_worker(ring_fd)
+        finally:
+            os.close(ring_fd)                      # both sides keep their mapping
         self._fd = self._proc.stdin.fileno()
         try:
-            self._write(init, block=True)
+            self._send(init, block=True)
             kind, detail = self._reply(timeout_s=60.0)
         except TelemetryError:
             self._proc.kill()
@@ -812,34 +850,106 @@ class Telemetry:
 
     def push(self, sample: Any, command: Any, signals: Any, timing: Mapping[str, float] | None = None,
              can: Mapping[str, Any] | None = None, tick: int | None = None) -> None:
-        """Queue one period: a :class:`~hil.link.SensorSample`, the ValveCommand, the signals.
+        """Write one period to the ring: a :class:`~hil.link.SensorSample`, the ValveCommand,
+        the controller's signals (ArcSignals, PidSignals or None).
 
         ``timing`` maps names to values of this period (``*_s`` keys in seconds, shown in
-        us; e.g. ``period_s``, ``jitter_s``, ``compute_s``, ``latency_s``, ``overruns``);
-        ``can`` maps counter names (nested mappings allowed, e.g. a CAN link's ``stats()``)
-        to counts, and ``bus_load`` to a fraction (shown in %); pass it every few periods,
-        not every one. ``tick`` is the loop's period index (default: a count of pushes). The
-        mappings must not be changed afterwards. No Rerun call happens here. Call it after
-        the period's command went out: every 16th push converts the last 16 periods (~30 us,
-        while they are still in the cache), and one every ``flush_interval_s`` pipes them.
+        us; e.g. ``period_s``, ``jitter_s``, ``compute_s``, ``latency_s``, ``overruns``):
+        the first key set pushed (at most :data:`MAX_TIMING_KEYS`) goes into the ring, any
+        other through the pipe. ``can`` maps counter names (nested mappings allowed, e.g. a
+        CAN link's ``stats()``) to counts, and ``bus_load`` to a fraction (shown in %);
+        pass it every few periods, not every one: it is pickled and piped. ``tick`` is the
+        loop's period index (default: a count of pushes). No Rerun call happens here, and
+        nothing blocks; call it after the period's command went out.
         """
-        self._append((sample, command, signals, timing, can, tick))
-        if len(self._rows) >= _SLICE:
-            self._pump(sample.t_s)
+        n = self._n
+        if n - self._taken >= self._capacity:
+            if self._closed:
+                return
+            self._taken = _RING_INDEX.unpack_from(self._ring, 8)[0]
+            if n - self._taken >= self._capacity:            # the worker is that far behind
+                self.dropped_rows += 1
+                return
+        if tick is None:
+            tick = self._tick + 1
+        self._tick = tick
+        t = sample.t_s
+        truth = sample.truth
+        if truth is not None:
+            z_true = truth.z_rad
+            if truth.theta is not self._truth_theta:
+                self._truth_theta = truth.theta
+                self._send(("truth", tuple(truth.theta)), block=True)
+        else:
+            z_true = math.nan
+        if not timing:
+            values = self._timing_nan
+        elif len(timing) == self._timing_len:
+            try:
+                values = self._timing_get(timing) + self._timing_pad
+            except KeyError:
+                values = self._timing_other(t, tick, timing)
+        else:
+            values = self._timing_other(t, tick, timing)
+        offset = _RING_HEADER + (n & self._mask) * _RING_ROW.size
+        if type(signals) is ArcSignals:
+            head = (t, tick, *_MEAS(sample.measurement), command.u_v,
+                    1.0 if command.saturated else 0.0, z_true, *_ARC(signals), *signals.theta_hat)
+        else:
+            if type(signals) is PidSignals:
+                q_d, u_un = signals.q_d, signals.u_unsat
+            else:
+                q_d, u_un = math.nan, command.u_v
+            head = (t, tick, *_MEAS(sample.measurement), command.u_v,
+                    1.0 if command.saturated else 0.0, z_true, q_d, u_un, *_NAN13)
+        try:
+            _RING_ROW.pack_into(self._ring, offset, *head, *values, n)
+        except (struct.error, TypeError) as exc:            # a timing value is not a number
+            try:
+                _RING_ROW.pack_into(self._ring, offset, *head, *self._timing_nan, n)
+            except (struct.error, TypeError):                # nor is a sample's or command's
+                if len(self.errors) < 20:
+                    self.errors.append(f"period {tick} not logged: {exc}")
+                return
+            if values is not self._timing_nan:
+                self._send(("timing", t, tick, dict(timing)))
+        _RING_INDEX.pack_into(self._ring, 0, n + 1)
+        self._n = n + 1
+        if can:
+            self._send(("can", t, tick, can))
+
+    def _timing_other(self, t: float, tick: int, timing: Mapping[str, float]) -> tuple:
+        """The ring's timing slots for ``timing``: the first key set defines them (told to the
+        worker before the row that uses them); another one goes through the pipe."""
+        if self._timing_keys is None:
+            keys = tuple(timing)[:MAX_TIMING_KEYS]
+            self._timing_keys, self._timing_len = keys, len(keys)
+            getter = itemgetter(*keys)
+            self._timing_get = getter if len(keys) > 1 else (lambda m, _g=getter: (_g(m),))
+            self._timing_pad = (math.nan,) * (MAX_TIMING_KEYS - len(keys))
+            self._send(("timing_keys", keys), block=True)
+            if len(timing) == len(keys):
+                return self._timing_get(timing) + self._timing_pad
+        self._send(("timing", t, tick, dict(timing)))
+        return self._timing_nan
 
     def event(self, t_s: float, text: str, level: str = "info") -> None:
         """A text event at plant time ``t_s`` (state change, fault, operator message).
 
         Sent at once (a fault may stop the pushes), from any thread.
         """
-        self._events.append((float(t_s), str(text), _LEVELS.get(level.lower(), "INFO")))
         if not self._closed:
-            self._write(("batch", None, None, None, _take(self._events), None, False))
+            self._send(("events", [(float(t_s), str(text), _LEVELS.get(level.lower(), "INFO"))]))
 
     def on_supervisor_event(self, ev: Any) -> None:
         """A :class:`hil.supervisor.SupervisorEvent` as an event (``Supervisor(on_event=...)``)."""
         level = "error" if str(ev.to_state) == "fault" else "info"
         self.event(ev.t_s, f"{ev.from_state} -> {ev.to_state} ({ev.reason}): {ev.message}", level)
+
+    @property
+    def rows_pushed(self) -> int:
+        """Periods written to the ring."""
+        return self._n
 
     @property
     def saturation_onsets(self) -> int:
@@ -848,56 +958,62 @@ class Telemetry:
 
     @property
     def backlog(self) -> int:
-        """Periods pushed and not yet handed to the worker (bytes waiting count as rows)."""
-        return len(self._rows) + self._pending + len(self._out) // (8 * _NCOLS)
+        """Periods written and not yet taken by the worker."""
+        if self._closed:
+            return 0
+        self._taken = _RING_INDEX.unpack_from(self._ring, 8)[0]
+        return self._n - self._taken
 
     def wait_for_logger(self, max_backlog: int, timeout_s: float = 10.0) -> None:
         """Block until the backlog is at most ``max_backlog`` (or ``timeout_s`` passed).
 
         For loops faster than real time (offline, lockstep), whose pace is their own: they
-        would otherwise outrun the worker and grow memory. A real-time loop never calls this.
+        would otherwise fill the ring and drop periods. A real-time loop never calls this.
         """
         deadline = time.monotonic() + timeout_s
         while self.backlog > max_backlog and not self._dead and time.monotonic() < deadline:
             if self._out:
-                select.select([], [self._fd], [], 0.05)
                 with self._wlock:
                     self._drain_out()
-            elif self._rows or self._pending:
-                self._pump(math.inf)                    # convert and ship what is queued
-            else:
+            if self._proc.poll() is not None:
+                self._dead = True
                 break
+            time.sleep(0.0005)
 
     # ------------------------------------------------------------------ life cycle
 
     def close(self) -> None:
-        """Send what is queued, close the sinks and compact the .rrd. Safe to call twice."""
+        """Have the worker send every row, close the sinks and compact the .rrd. Safe to
+        call twice; :meth:`push` after it is ignored."""
         with self._wlock:
             if self._closed:
                 return
             self._closed = True
-        self._append = _discard
-        self._next_t = math.inf
+        self._capacity = -1                        # push() returns at once from now on
         try:
-            rows = _take(self._rows)
-            self._parts.append(self._table_slice(rows))
-            self._pending += len(rows)
-            self._ship(final=True)
             os.set_blocking(self._fd, True)
-            self._write(("close",), block=True)
+            self._send(("close",), block=True, closing=True)
             kind, detail = self._reply(timeout_s=120.0)
             if kind == "closed":
                 self.stats = detail
                 self.errors.extend(detail.get("errors", []))
-        except TelemetryError as exc:
+        except (TelemetryError, OSError) as exc:
             self.errors.append(str(exc))
         try:
             self._proc.stdin.close()
             self._proc.wait(30.0)
         except (OSError, subprocess.TimeoutExpired):
             self._proc.kill()
+        try:
+            self._ring.close()
+        except BufferError:                        # pragma: no cover - no views are kept
+            pass
+        if self.dropped_rows:
+            self.errors.append(f"{self.dropped_rows} periods of telemetry dropped "
+                               f"(the worker was {self.config.buffer_rows} periods behind)")
         if self.dropped_bytes:
-            self.errors.append(f"{self.dropped_bytes} bytes of telemetry dropped (worker too slow)")
+            self.errors.append(f"{self.dropped_bytes} bytes of telemetry messages dropped "
+                               f"(worker too slow)")
         if self.rrd_path is not None and self.config.optimize_max_bytes > 0:
             try:
                 if self.rrd_path.stat().st_size <= self.config.optimize_max_bytes:
@@ -913,44 +1029,20 @@ class Telemetry:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    # ------------------------------------------------------------------ batches
-
-    def _pump(self, t_s: float) -> None:
-        """Convert the queued periods (still in the cache); ship the batch once it is due."""
-        if self._out:
-            with self._wlock:
-                self._drain_out()
-        rows = _take(self._rows)
-        self._parts.append(self._table_slice(rows))
-        self._pending += len(rows)
-        if t_s >= self._next_t:
-            self._next_t = t_s + self._interval
-            self._ship(final=False)
-
-    def _ship(self, final: bool) -> None:
-        """Pipe the converted periods, their timing, CAN samples and events to the worker."""
-        parts = [p for p in self._parts if len(p)]
-        table = np.concatenate(parts) if parts else None
-        timing = [_timing_group(g) for g in self._timing]
-        message = ("batch", table, timing, self._can, _take(self._events),
-                   self._truth_theta, final)
-        self.rows_pushed += self._pending
-        self._parts, self._timing, self._can, self._pending = [], [], [], 0
-        self._write(message, block=final)
-        self.batches += 1
-
     # ------------------------------------------------------------------ the pipe
 
-    def _write(self, message: Any, block: bool = False) -> None:
-        """Queue ``message`` for the worker and write what the pipe takes without waiting
-        (``block``: all of it). Past :data:`_MAX_OUT` queued bytes, data is dropped."""
+    def _send(self, message: Any, block: bool = False, closing: bool = False) -> None:
+        """Queue ``message`` (length-prefixed pickle) for the worker and write what the pipe
+        takes without waiting (``block``: all of it). Past :data:`_MAX_OUT` queued bytes,
+        it is dropped (counted)."""
         data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
         with self._wlock:
-            if self._dead:
+            if self._dead or (self._closed and not closing):
                 return
             if len(self._out) + len(data) > _MAX_OUT and not block:
                 self.dropped_bytes += len(data)
                 return
+            self._out += _FRAME_LEN.pack(len(data))
             self._out += data
             self._drain_out()
             while block and self._out and not self._dead:
@@ -984,76 +1076,31 @@ class Telemetry:
         except (EOFError, pickle.UnpicklingError, OSError) as exc:
             raise TelemetryError(f"the telemetry worker exited (status {self._proc.poll()})") from exc
 
-    def _table_slice(self, rows: list[tuple]) -> np.ndarray:
-        """Rows as floats in the layout ``_R_*``; timing into groups of the same keys
-        (``[keys, getter, times, ticks, values]``), CAN samples as they are."""
-        flat: list[float] = []
-        extend = flat.extend
-        nan = math.nan
-        tick = self._tick
-        truth_theta = None
-        counted = self._can
-        groups = self._timing
-        group = groups[-1] if groups else None
-        for sample, command, signals, tm, cn, k in rows:
-            tick = k if k is not None else tick + 1
-            t = sample.t_s
-            truth = sample.truth
-            if truth is not None:
-                z_true = truth.z_rad
-                truth_theta = truth.theta
-            else:
-                z_true = nan
-            cls = type(signals)
-            if cls is ArcSignals:
-                extend((t, tick, *_MEAS(sample.measurement), command.u_v,
-                        1.0 if command.saturated else 0.0, z_true, *_ARC(signals)))
-                extend(signals.theta_hat)
-            else:
-                if cls is PidSignals:
-                    q_d, u_un = signals.q_d, signals.u_unsat
-                else:
-                    q_d, u_un = nan, command.u_v
-                q, p1, p2 = _MEAS(sample.measurement)
-                extend((t, tick, q, p1, p2, command.u_v, 1.0 if command.saturated else 0.0, z_true,
-                        q_d, u_un))
-                extend(_NAN13)
-            if tm:
-                values = None
-                if group is not None and len(tm) == len(group[0]):
-                    try:
-                        values = group[1](tm)
-                    except KeyError:
-                        pass
-                if values is None:                       # other keys: a new group
-                    keys = tuple(tm)
-                    group = [keys, itemgetter(*keys), [], [], []]
-                    groups.append(group)
-                    values = group[1](tm)
-                group[2].append(t)
-                group[3].append(tick)
-                if len(group[0]) == 1:
-                    group[4].append(values)
-                else:
-                    group[4].extend(values)
-            if cn:
-                counted.append((t, tick, cn))
-        self._tick = tick
-        if truth_theta is not None:
-            self._truth_theta = tuple(truth_theta)
-        return np.array(flat, dtype=float).reshape(len(rows), _NCOLS)
+
+#: Length prefix of a pipe message.
+_FRAME_LEN = struct.Struct("<I")
 
 
-def _timing_group(group: list) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
-    """A timing group of :meth:`Telemetry._table_slice` as :func:`_keyed` returns it."""
-    keys, _getter, times, ticks, values = group
+def _open_ring(rows: int) -> tuple[int, mmap.mmap]:
+    """A shared ring of ``rows`` rows: an fd for the worker (memfd on Linux, else an unlinked
+    temporary file) and this process's mapping of it."""
+    size = _RING_HEADER + rows * _RING_ROW.size
     try:
-        matrix = np.array(values, dtype=float)
-    except (TypeError, ValueError):                  # a non-number among the values
-        matrix = np.array([v if isinstance(v, (int, float)) else math.nan for v in values],
-                          dtype=float)
-    return (_ns(times), np.array(ticks, dtype=np.int64), list(keys),
-            matrix.reshape(len(times), len(keys)))
+        if hasattr(os, "memfd_create"):
+            fd = os.memfd_create("hil-telemetry-ring")
+        else:                                                   # pragma: no cover - macOS
+            fd, name = tempfile.mkstemp(prefix="hil-telemetry-ring-")
+            os.unlink(name)
+        os.ftruncate(fd, size)
+        ring = mmap.mmap(fd, size)
+        # Touch every page now: a first write to a page faults, and in a VM at 1 kHz that
+        # was a fault every 14 periods on the loop's time.
+        zeros = bytes(mmap.PAGESIZE)
+        for offset in range(0, size - mmap.PAGESIZE + 1, mmap.PAGESIZE):
+            ring[offset:offset + mmap.PAGESIZE] = zeros
+        return fd, ring
+    except OSError as exc:
+        raise TelemetryError(f"cannot create the telemetry buffer ({size} bytes): {exc}") from exc
 
 
 def _grow_pipe(fd: int, size: int = 1 << 20) -> None:
@@ -1065,20 +1112,23 @@ def _grow_pipe(fd: int, size: int = 1 << 20) -> None:
         pass
 
 
-def _start_worker() -> subprocess.Popen:
-    """``python -m hil.telemetry --worker`` with this package importable; pipes both ways."""
+def _start_worker(ring_fd: int) -> subprocess.Popen:
+    """``python -m hil.telemetry --worker`` with this package importable; pipes both ways and
+    the ring's fd inherited."""
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parents[1])
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
     try:
         return subprocess.Popen([sys.executable, "-m", "hil.telemetry", "--worker"],
-                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+                                pass_fds=(ring_fd,))
     except OSError as exc:
         raise TelemetryError(f"cannot start the telemetry worker: {exc}") from exc
 
 
 class _Worker:
-    """The worker process's side: the recording stream, its sinks and the entity writer."""
+    """The worker process's side: the recording stream, its sinks, the entity writer, and
+    the reading of the ring and of the pipe."""
 
     def __init__(self, init: dict[str, Any]) -> None:
         self.rec = rr.RecordingStream(layout.APPLICATION_ID, recording_id=init["recording_id"])
@@ -1099,31 +1149,72 @@ class _Worker:
                                     can_bitrate_bps=init["can_bitrate_bps"])
         self.writer.log_static(init["description"])
         self.every = int(init["every"])
+        self.interval_s = float(init["flush_interval_s"])
+        rows = int(init["ring_rows"])
+        fd = int(init["ring_fd"])
+        try:
+            self.ring = RingReader(mmap.mmap(fd, _RING_HEADER + rows * _RING_ROW.size), rows)
+        finally:
+            os.close(fd)
+        self.timing_keys: tuple[str, ...] = ()
+        self.can: list[tuple] = []
+        self.timing: list[tuple] = []
+        self.events: list[tuple[float, str, str]] = []
         self.errors: list[str] = []
         self.finished = False
         self.rec.flush(timeout_sec=10.0)
 
-    def batch(self, table: np.ndarray | None, timing: list | None, can: list | None,
-              events: list, truth_theta: tuple | None, final: bool) -> None:
+    # ------------------------------------------------------------------ inputs
+
+    def message(self, message: tuple) -> bool:
+        """One pipe message; True for "close"."""
+        kind = message[0]
+        if kind == "events":
+            self.events.extend(message[1])
+        elif kind == "can":
+            self.can.append(message[1:])
+        elif kind == "timing":
+            self.timing.append(message[1:])
+        elif kind == "timing_keys":
+            self.timing_keys = tuple(message[1])
+        elif kind == "truth":
+            self.writer.truth_theta = tuple(message[1])
+        elif kind == "close":
+            return True
+        return False
+
+    # ------------------------------------------------------------------ sending
+
+    def batch(self, rows: np.ndarray, final: bool) -> None:
+        """Send ``rows`` of the ring and what the pipe brought since the last batch."""
         w = self.writer
+        can, self.can = self.can, []
+        piped, self.timing = self.timing, []
         try:
-            if truth_theta is not None:
-                w.truth_theta = truth_theta
-            if table is not None and len(table):
+            table = rows[:, :_NCOLS]
+            timing: list[tuple] = []
+            k = len(self.timing_keys)
+            if k and len(rows):
+                ticks = table[:, _R_TICK].astype(np.int64)
+                timing.append((_ns(table[:, _R_T]), ticks, list(self.timing_keys),
+                               rows[:, _NCOLS:_NCOLS + k]))
+            if piped:
+                timing.extend(_keyed_groups(piped))
+            if len(table) or can or timing:
                 if self.every > 1:
                     w.saturation(table)
                     keep = table[:, _R_TICK].astype(np.int64) % self.every == 0
-                    if keep.any():
-                        groups = []
-                        for t_k, k_k, keys, values in timing or ():
-                            on = k_k % self.every == 0
-                            groups.append((t_k[on], k_k[on], keys, values[on]))
-                        w.send_table(table[keep], groups, can, saturation=False)
+                    groups = []
+                    for t_k, k_k, keys, values in timing:
+                        on = k_k % self.every == 0
+                        groups.append((t_k[on], k_k[on], keys, values[on]))
+                    w.send_table(table[keep], groups, can, saturation=False)
                 else:
                     w.send_table(table, timing, can)       # may add saturation events
             if final:
                 self.finish()
-            w.send_events(list(events) + _take(w.events))
+            events, self.events = self.events, []
+            w.send_events(events + _take(w.events))
         except Exception as exc:  # noqa: BLE001  a bad batch must not stop the logging
             if len(self.errors) < 20:
                 self.errors.append(f"batch: {type(exc).__name__}: {exc}")
@@ -1133,12 +1224,26 @@ class _Worker:
             if len(self.errors) < 20:
                 self.errors.append(f"flush: {exc}")
 
+    def drain(self, final: bool = False) -> int:
+        """Send every row written so far, in batches of at most _MAX_BATCH_ROWS; return how many."""
+        total = 0
+        while True:
+            written = self.ring.written
+            rows = self.ring.take(written)
+            last = self.ring.taken >= written or len(rows) == 0
+            if len(rows) or last:
+                self.batch(rows, final=final and last)
+            total += len(rows)
+            if last:
+                return total
+
     def finish(self) -> None:
         if not self.finished:
             self.finished = True
             self.writer.finish()
 
     def close(self) -> dict[str, Any]:
+        self.drain(final=True)
         self.finish()
         self.writer.send_events(_take(self.writer.events))
         try:
@@ -1149,37 +1254,152 @@ class _Worker:
         return {"saturation_onsets": self.writer.saturation_onsets, "errors": self.errors}
 
 
+class RingReader:
+    """The worker's side of the ring :class:`Telemetry` writes: rows in the layout ``_R_*``,
+    the timing slots, the row's sequence number (written last); a header of two counters,
+    rows written (the loop's) and rows taken (this reader's, which frees their slots).
+
+    Args:
+        buffer: the shared mapping (header and ``rows`` rows).
+        rows: the ring's size.
+    """
+
+    def __init__(self, buffer: Any, rows: int) -> None:
+        self.index = np.frombuffer(buffer, dtype=np.uint64, count=2)     # [written, taken]
+        self.rows = np.frombuffer(buffer, dtype=np.float64, count=rows * _RING_COLS,
+                                  offset=_RING_HEADER).reshape(rows, _RING_COLS)
+        self.taken = int(self.index[1])
+
+    @property
+    def written(self) -> int:
+        """Rows the loop has written so far."""
+        return int(self.index[0])
+
+    def take(self, written: int, limit: int = _MAX_BATCH_ROWS) -> np.ndarray:
+        """Copy out up to ``limit`` rows of [taken, written), stopping at a row whose sequence
+        number is not in place yet (written last, so a row seen half-written is left for the
+        next call), and hand their slots back to the loop."""
+        n = min(written - self.taken, limit)
+        if n <= 0:
+            return self.rows[:0].copy()
+        cap = self.rows.shape[0]
+        start = self.taken % cap
+        stop = start + n
+        if stop <= cap:
+            rows = self.rows[start:stop].copy()
+        else:
+            rows = np.concatenate([self.rows[start:], self.rows[:stop - cap]])
+        ok = rows[:, -1] == np.arange(self.taken, self.taken + n, dtype=np.float64)
+        if not ok.all():
+            rows = rows[:int(np.argmin(ok))]
+        self.taken += len(rows)
+        self.index[1] = self.taken
+        return rows
+
+
+def _keyed_groups(samples: list[tuple]) -> list[tuple]:
+    """(t, tick, mapping) samples as :func:`_keyed` groups, one per run of the same keys."""
+    groups: list[tuple] = []
+    run: list[tuple] = []
+    for sample in samples:
+        if run and sample[2].keys() != run[-1][2].keys():
+            groups.append(_keyed(run))
+            run = []
+        run.append(sample)
+    if run:
+        groups.append(_keyed(run))
+    return groups
+
+
+class _FrameReader:
+    """Length-prefixed pickled messages from a file descriptor, read as they arrive."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.buffer = bytearray()
+        self.eof = False
+
+    def read(self) -> list[Any]:
+        """What one ``os.read`` brought, as whole messages (EOF sets :attr:`eof`)."""
+        try:
+            data = os.read(self.fd, 1 << 20)
+        except BlockingIOError:
+            return []
+        except OSError:
+            data = b""
+        if not data:
+            self.eof = True
+        self.buffer += data
+        out = []
+        head = _FRAME_LEN.size
+        while len(self.buffer) >= head:
+            (n,) = _FRAME_LEN.unpack_from(self.buffer)
+            if len(self.buffer) < head + n:
+                break
+            out.append(pickle.loads(bytes(self.buffer[head:head + n])))
+            del self.buffer[:head + n]
+        return out
+
+    def wait(self, timeout_s: float) -> bool:
+        """Whether input is ready within ``timeout_s``."""
+        ready, _, _ = select.select([self.fd], [], [], max(0.0, timeout_s))
+        return bool(ready)
+
+
 def _worker_main() -> int:
-    """Serve one Telemetry: pickled messages on stdin, replies on stdout; EOF closes."""
+    """Serve one Telemetry: framed messages on stdin, the ring every flush interval, replies
+    on stdout; "close" or EOF (the loop's process is gone) sends what is left and closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)    # Ctrl-C is the run's: close on its word
     try:
         os.nice(10)                                 # the control loop first for the CPU
     except (OSError, AttributeError):
         pass
-    inp, out = sys.stdin.buffer, sys.stdout.buffer
+    out = sys.stdout.buffer
     sys.stdout = sys.stderr                         # keep the reply channel clean
+    reader = _FrameReader(sys.stdin.fileno())
 
     def reply(message: Any) -> None:
         out.write(pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))
         out.flush()
 
+    init = None
+    while init is None and not reader.eof:
+        reader.wait(60.0)
+        messages = reader.read()
+        init = messages[0] if messages else None
+    if init is None:
+        return 1
     try:
-        worker = _Worker(pickle.load(inp))
+        worker = _Worker(init)
     except Exception as exc:  # noqa: BLE001  every failure to open is the caller's error
         reply(("error", f"{type(exc).__name__}: {exc}"))
         return 1
     reply(("ready", None))
+    next_batch = time.monotonic() + worker.interval_s
     while True:
-        try:
-            message = pickle.load(inp)
-        except (EOFError, pickle.UnpicklingError, OSError):   # the run's process is gone
-            worker.close()
-            return 0
-        if message[0] == "batch":
-            worker.batch(*message[1:])
-        elif message[0] == "close":
-            reply(("closed", worker.close()))
-            return 0
+        if reader.wait(next_batch - time.monotonic()):
+            # the index first, then the pipe: what a row needs (timing keys, truth) was
+            # piped before the row was written
+            closing = False
+            for message in reader.read():
+                closing = worker.message(message) or closing
+            if closing:
+                reply(("closed", worker.close()))
+                return 0
+            if reader.eof:                          # the run's process is gone
+                worker.close()
+                return 0
+        now = time.monotonic()
+        if now >= next_batch:
+            written = worker.ring.written
+            for message in reader.read() if reader.wait(0.0) else ():
+                if worker.message(message):
+                    reply(("closed", worker.close()))
+                    return 0
+            worker.batch(worker.ring.take(written), final=False)
+            behind = worker.ring.written - worker.ring.taken
+            # a loop faster than real time: take the next batch at once
+            next_batch = now if behind >= _MAX_BATCH_ROWS // 2 else now + worker.interval_s
 
 
 def _take(items: list) -> list:
@@ -1192,10 +1412,6 @@ def _take(items: list) -> list:
     taken = items[:n]
     del items[:n]
     return taken
-
-
-def _discard(_row: tuple) -> None:
-    """push() after close(): dropped."""
 
 
 def open_telemetry(config: TelemetryConfig | None, *, name: str, scenario: Any = None,

@@ -11,7 +11,8 @@ latency, plus the tracking error.
 
 Telemetry on against off (``--telemetry both``, the default): the bench runs with
 telemetry off (no sink: the loop builds nothing) and on (``telemetry.rrd`` written by the
-worker process, as in every ``hil run``), alternating ``--repeat`` times, and reports the
+worker process, as in every ``hil run``), ``--repeat`` pairs in the order off, on, on,
+off, ... (so that a drift in the machine's load weighs on both alike), and reports the
 on/off ratios of the work and of the compute per period (mean and median). The mean
 carries everything telemetry adds: the pushes, the conversion every 16th period, the
 batch piped every 0.1 s and the worker process competing for the CPU (which shows in
@@ -38,7 +39,7 @@ from controller.errors import ConfigError
 from hil.busconfig import open_bus, safe_shutdown
 from hil.canlink import DRAIN_MODES, controller_can_filters
 from hil.commands.benchmark import TELEMETRY_BUDGET
-from hil.commands.run import NodeOptions, run_controller_node, stop_on_signals
+from hil.commands.run import NodeOptions, prepare_controller_node, run_controller_node, stop_on_signals
 from hil.hub import child_env, remote_hub, set_fifo, stop_process
 
 #: ``--telemetry`` choices: the runs of one repetition, in order.
@@ -71,8 +72,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--command-timeout-s", type=float, default=0.1, help="the emulator's valve watchdog")
     p.add_argument("--telemetry", choices=tuple(TELEMETRY_RUNS), default="both",
                    help="run with telemetry off and on and compare (both, the default), or one")
-    p.add_argument("--repeat", type=int, default=1,
-                   help="with --telemetry both: alternate off/on this many times (default 1)")
+    p.add_argument("--repeat", type=int, default=2,
+                   help="with --telemetry both: this many off/on pairs, in the order off, on, "
+                        "on, off, ... (default 2)")
     p.add_argument("--out", type=Path, default=Path("runs"), help="root of run directories")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     p.set_defaults(func=run)
@@ -83,6 +85,9 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
     """Hub + emulator subprocess + controller loop here; returns the benchmark figures."""
     if options.mode != "realtime":
         raise ConfigError("bench-hil measures the real-time loop")
+    # The node first (its telemetry worker takes a second or two to start), the plant after:
+    # runs with telemetry on and off then start controlling after the same wait.
+    prepared = prepare_controller_node(options, emit=emit)
     tmp = Path(tempfile.mkdtemp(prefix="hil-bench-"))
     hub_log, emu_log = tmp / "hub.log", tmp / "emulator.log"
     result = None
@@ -97,7 +102,7 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
                                    can_filters=controller_can_filters())
                     try:
                         result = run_controller_node(
-                            bus, options, stop_event=stop_event, emit=emit,
+                            bus, options, stop_event=stop_event, emit=emit, prepared=prepared,
                             extra_metrics={"bench": {"hub": url, "peer_rt_priority":
                                                      peer_rt_priority if peers_fifo else None}})
                     finally:
@@ -105,6 +110,8 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
                 finally:
                     stop_process(emu)
     finally:
+        if prepared.telemetry is not None:
+            prepared.telemetry.close()               # closed by the run; here if it never ran
         if result is not None:
             for log in (hub_log, emu_log):
                 if log.exists():
@@ -196,7 +203,8 @@ def format_comparison(c: dict) -> str:
         f"  compute/period    mean {c['on_compute_mean_us']:5.0f} / {c['off_compute_mean_us']:5.0f} us = "
         f"{c['compute_mean_ratio']:.3f}   p50 {c['on_compute_p50_us']:5.0f} / "
         f"{c['off_compute_p50_us']:5.0f} us = {c['compute_p50_ratio']:.3f}",
-        f"  telemetry in the loop {c['telemetry_block_mean_us']:.1f} us a period on average; "
+        f"  telemetry in the loop {c['telemetry_block_mean_us']:.1f} us a period on average "
+        f"({c['telemetry_block_mean_us'] / c['off_work_mean_us']:.1%} of the work off); "
         f"deadline misses {c['on_deadline_miss_rate']:.3%} on, {c['off_deadline_miss_rate']:.3%} off",
         "  within budget" if c["within_budget"] else
         f"  telemetry adds more than {c['budget'] - 1:.0%} to the work per period",
@@ -216,8 +224,9 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     status = 0
     with stop_on_signals(stop):
-        for _ in range(args.repeat if len(kinds) > 1 else 1):
-            for kind in kinds:
+        for repetition in range(args.repeat if len(kinds) > 1 else 1):
+            # off, on | on, off | ...: a drift of the machine's load weighs on both alike
+            for kind in kinds if repetition % 2 == 0 else kinds[::-1]:
                 if stop.is_set():
                     break
                 figures = bench(replace(options, no_rrd=kind == "off"),

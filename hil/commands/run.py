@@ -138,17 +138,31 @@ class NodeResult:
         return 1 if self.state is State.FAULT else 0
 
 
-def run_controller_node(bus: can.BusABC, options: NodeOptions, *,
-                        stop_event: threading.Event | None = None,
-                        emit: Callable[[str], None] = print,
-                        extra_metrics: dict[str, Any] | None = None) -> NodeResult:
-    """Run the controller node on ``bus`` (already open, with the controller's filters).
+@dataclass
+class PreparedNode:
+    """A controller node ready to run: what :func:`prepare_controller_node` built."""
 
-    Writes the run directory and returns its metrics and summary.
+    options: NodeOptions
+    scenario: Scenario
+    case: Any
+    controller: Any
+    rundir: RunDirectory
+    recorder: Recorder
+    telemetry: Any
+    supervisor: Supervisor
+
+
+def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | None = None,
+                            emit: Callable[[str], None] = print) -> PreparedNode:
+    """Build a controller node's parts before its bus is opened: the scenario, the controller,
+    the run directory and the telemetry (whose worker process takes a second or two to start).
+
+    ``can_bitrate_bps`` is the bus's nominal bit rate (telemetry's bus-load estimate).
 
     Raises:
         ConfigError: bad options, scenario or case; the run directory cannot be written.
         TrajectoryError: the case's trajectory leaves the workspace.
+        TelemetryError: a telemetry sink cannot be opened.
     """
     options.check()
     scenario = node_scenario(options)
@@ -159,19 +173,43 @@ def run_controller_node(bus: can.BusABC, options: NodeOptions, *,
     check_in_workspace(trajectory, options.duration_s, scenario.arm, scenario.cylinder)
     controller = make_controller(options.controller, scenario, trajectory)
     rundir = RunDirectory.create(options.out, options.controller, options.mode)
-    stop = stop_event if stop_event is not None else threading.Event()
-    recorder = Recorder()
     telemetry = telemetry_from_args(
         options, rundir.path, rundir.path.name, scenario=scenario,
         description=f"hil run {options.mode} {options.controller} {case.name} eps {options.eps_m:g} m",
-        can_bitrate_bps=getattr(bus, "bitrate", None) or _nominal_bitrate(bus))
+        can_bitrate_bps=can_bitrate_bps)
 
     def on_event(e) -> None:
         emit(f"hil run: [{e.t_s:8.4f} s] {e.message}")
         if telemetry is not None:
             telemetry.on_supervisor_event(e)
 
-    supervisor = Supervisor(on_event=on_event)
+    return PreparedNode(options=options, scenario=scenario, case=case, controller=controller,
+                        rundir=rundir, recorder=Recorder(), telemetry=telemetry,
+                        supervisor=Supervisor(on_event=on_event))
+
+
+def run_controller_node(bus: can.BusABC, options: NodeOptions, *,
+                        stop_event: threading.Event | None = None,
+                        emit: Callable[[str], None] = print,
+                        extra_metrics: dict[str, Any] | None = None,
+                        prepared: PreparedNode | None = None) -> NodeResult:
+    """Run the controller node on ``bus`` (already open, with the controller's filters).
+
+    ``prepared`` (from :func:`prepare_controller_node` with the same options) is used as
+    built, e.g. prepared before the plant was started; otherwise the node is prepared here.
+    Writes the run directory and returns its metrics and summary. The telemetry is closed.
+
+    Raises:
+        ConfigError: bad options, scenario or case; the run directory cannot be written.
+        TrajectoryError: the case's trajectory leaves the workspace.
+    """
+    if prepared is None:
+        prepared = prepare_controller_node(
+            options, can_bitrate_bps=getattr(bus, "bitrate", None) or _nominal_bitrate(bus), emit=emit)
+    scenario, case, controller = prepared.scenario, prepared.case, prepared.controller
+    rundir, recorder, telemetry = prepared.rundir, prepared.recorder, prepared.telemetry
+    supervisor = prepared.supervisor
+    stop = stop_event if stop_event is not None else threading.Event()
     emit(f"hil run: {options.mode}, {options.controller}, {case.name}, {options.valve_mode} valve "
          f"eps {options.eps_m:g} m, {options.duration_s:g} s, bus {getattr(bus, 'channel_info', bus)}; "
          f"run directory {rundir.path}")

@@ -555,7 +555,8 @@ def test_every_nth_period_for_long_runs_keeps_every_saturation_onset(paper, tmp_
 
 
 def test_a_loop_faster_than_the_logger_waits_for_it(paper, tmp_path):
-    """Offline and lockstep loops set their own pace: the queue stays bounded, nothing lost."""
+    """Offline and lockstep loops set their own pace: they wait for a stalled worker before
+    the ring fills, and nothing is lost."""
     from controller.registry import make_controller
     from controller.trajectory import PaperTrajectory
     from hil.loop import TELEMETRY_MAX_BACKLOG
@@ -578,5 +579,7 @@ def test_a_loop_faster_than_the_logger_waits_for_it(paper, tmp_path):
     finally:
         resume.cancel()
         os.kill(tel._proc.pid, signal.SIGCONT) if tel._proc.poll() is None else None
-    assert max(peak) <= TELEMETRY_MAX_BACKLOG + 2048 and tel.dropped_bytes == 0
+    # the loop slowed to 64 periods per 5 ms wait: the ring never filled, nothing was dropped
+    assert TELEMETRY_MAX_BACKLOG < max(peak) < tel.config.buffer_rows
+    assert tel.dropped_rows == 0 and tel.dropped_bytes == 0
     assert len(read_rrd(path)[layout.E].time_s) == 30000
