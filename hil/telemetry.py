@@ -54,7 +54,7 @@ import uuid
 import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from operator import attrgetter, itemgetter
+from operator import itemgetter
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
@@ -445,8 +445,6 @@ _RECORDING_COLUMNS = ("t_s", None, "q_rad", "p1_pa", "p2_pa", "u_v", "saturated"
                       "q_d_rad", "u_unsat_v", "u_a", "u_s", "z_hat1", "z_hat2", "e1", "e2", "e3",
                       "theta_hat1", "theta_hat2", "theta_hat3", "theta_hat4", "theta_hat5",
                       "theta_hat6")
-_MEAS = attrgetter("q_rad", "p1_pa", "p2_pa")
-_ARC = attrgetter("q_d", "u_unsat", "u_a", "u_s", "z_hat1", "z_hat2", "e1", "e2", "e3")
 _NAN13 = (math.nan,) * 13
 #: Timing values a row of the ring holds (the first key set a loop pushes; others are piped).
 MAX_TIMING_KEYS = 12
@@ -454,6 +452,7 @@ MAX_TIMING_KEYS = 12
 #: written last (the worker takes a row only once its number is there).
 _RING_COLS = _NCOLS + MAX_TIMING_KEYS + 1
 _RING_ROW = struct.Struct(f"{_RING_COLS}d")          # native: one memcpy per value
+_pack_row = _RING_ROW.pack_into
 _RING_INDEX = struct.Struct("Q")
 #: Ring header: rows written (the loop's), rows taken (the worker's), 8 bytes each.
 _RING_HEADER = 64
@@ -892,24 +891,25 @@ class Telemetry:
         else:
             values = self._timing_other(t, tick, timing)
         offset = _RING_HEADER + (n & self._mask) * _RING_ROW.size
-        if type(signals) is ArcSignals:
-            head = (t, tick, *_MEAS(sample.measurement), command.u_v,
-                    1.0 if command.saturated else 0.0, z_true, *_ARC(signals), *signals.theta_hat)
-        else:
-            if type(signals) is PidSignals:
-                q_d, u_un = signals.q_d, signals.u_unsat
-            else:
-                q_d, u_un = math.nan, command.u_v
-            head = (t, tick, *_MEAS(sample.measurement), command.u_v,
-                    1.0 if command.saturated else 0.0, z_true, q_d, u_un, *_NAN13)
+        m = sample.measurement
+        sat = 1.0 if command.saturated else 0.0
+        # One pack_into with the attributes read in its arguments: 0.6 us, where building
+        # the row as a tuple first cost 1.4 us.
         try:
-            _RING_ROW.pack_into(self._ring, offset, *head, *values, n)
-        except (struct.error, TypeError) as exc:            # a timing value is not a number
-            try:
-                _RING_ROW.pack_into(self._ring, offset, *head, *self._timing_nan, n)
-            except (struct.error, TypeError):                # nor is a sample's or command's
-                if len(self.errors) < 20:
-                    self.errors.append(f"period {tick} not logged: {exc}")
+            if type(signals) is ArcSignals:
+                _pack_row(self._ring, offset, t, tick, m.q_rad, m.p1_pa, m.p2_pa, command.u_v, sat,
+                          z_true, signals.q_d, signals.u_unsat, signals.u_a, signals.u_s,
+                          signals.z_hat1, signals.z_hat2, signals.e1, signals.e2, signals.e3,
+                          *signals.theta_hat, *values, n)
+            else:
+                if type(signals) is PidSignals:
+                    q_d, u_un = signals.q_d, signals.u_unsat
+                else:
+                    q_d, u_un = math.nan, command.u_v
+                _pack_row(self._ring, offset, t, tick, m.q_rad, m.p1_pa, m.p2_pa, command.u_v, sat,
+                          z_true, q_d, u_un, *_NAN13, *values, n)
+        except (struct.error, TypeError):                   # a timing value is not a number?
+            if not self._push_without_timing(offset, sample, command, signals, z_true, tick, n):
                 return
             if values is not self._timing_nan:
                 self._send(("timing", t, tick, dict(timing)))
@@ -917,6 +917,27 @@ class Telemetry:
         self._n = n + 1
         if can:
             self._send(("can", t, tick, can))
+
+    def _push_without_timing(self, offset: int, sample: Any, command: Any, signals: Any,
+                             z_true: float, tick: int, n: int) -> bool:
+        """The slow path of a period whose row did not pack: again with NaN timing (the
+        timing then goes through the pipe). False, with an error noted, if that fails too."""
+        t, m = sample.t_s, sample.measurement
+        if type(signals) is ArcSignals:
+            terms = (signals.q_d, signals.u_unsat, signals.u_a, signals.u_s, signals.z_hat1,
+                     signals.z_hat2, signals.e1, signals.e2, signals.e3, *signals.theta_hat)
+        elif type(signals) is PidSignals:
+            terms = (signals.q_d, signals.u_unsat, *_NAN13)
+        else:
+            terms = (math.nan, command.u_v, *_NAN13)
+        try:
+            _pack_row(self._ring, offset, t, tick, m.q_rad, m.p1_pa, m.p2_pa, command.u_v,
+                      1.0 if command.saturated else 0.0, z_true, *terms, *self._timing_nan, n)
+        except (struct.error, TypeError) as exc:
+            if len(self.errors) < 20:
+                self.errors.append(f"period {tick} not logged: {exc}")
+            return False
+        return True
 
     def _timing_other(self, t: float, tick: int, timing: Mapping[str, float]) -> tuple:
         """The ring's timing slots for ``timing``: the first key set defines them (told to the

@@ -62,13 +62,14 @@ Both modes
   broadcast manager (``send_periodic`` of 16 frames, one per alive counter; a state change
   is a ``modify_data``, and ``uptime_ms`` is that of the last change), elsewhere from the
   node's loop. ``stats["heartbeat"]`` says which (``"kernel"`` or ``"software"``).
-* Command timeout (a valve's watchdog): once the first command has been taken, no taken
-  command for ``command_timeout_s`` of wall time puts the valve in fault: u = 0
-  (neutral), ``ValveStatus`` state=fault fault_code=command_timeout, sent at once;
+* Command timeout (a valve's watchdog): while the valve is active (driven by an enabled
+  command), no taken command for ``command_timeout_s`` of wall time puts it in fault:
+  u = 0 (neutral), ``ValveStatus`` state=fault fault_code=command_timeout, sent at once;
   counted as ``command_timeouts``. In real time the plant keeps integrating with u = 0.
-  Before the first command the valve is disabled (already neutral) and the watchdog is
-  not armed, so a controller may start late. Commands taken while in fault feed the
-  watchdog but do not drive the valve.
+  A disabled valve (before the first command, or after a safe-stop or disabling command)
+  is already neutral and the watchdog is not armed: a controller may start late, and one
+  that disabled the valve at the end of its run may go quiet. Commands taken while in
+  fault do not drive the valve.
 * Fault recovery policy (``fault_recovery``): ``"fault_reset"`` (default, latched like a
   real valve): only a taken command with ``mode = fault_reset`` clears the fault; that
   same command is then applied like a normal one (u = command_v if enable = 1).
@@ -280,7 +281,7 @@ class EmulatorNode:
         mode: ``"lockstep"`` or ``"realtime"`` (:data:`TIMING_MODES`).
         period_s: control period [s]; default ``scenario.timing.control_period_s``.
         sensor_rate_hz: real time only: sensor frame rate [Hz].
-        command_timeout_s: wall time without a taken command before the valve faults [s]
+        command_timeout_s: wall time without a taken command before an active valve faults [s]
             (``math.inf`` disables the watchdog).
         republish_s: lockstep only: wall time between re-sends of a sample set [s].
         log_path: python-can log file of every frame sent and received (format by suffix).
@@ -516,8 +517,8 @@ class EmulatorNode:
     # ------------------------------------------------------------------ internals
 
     def _watchdog_deadline(self) -> float:
-        if self._last_command_wall is None or self.valve_state == "fault":
-            return math.inf
+        if self._last_command_wall is None or self.valve_state != "active":
+            return math.inf                 # nothing to guard: the valve is neutral already
         return self._last_command_wall + self.command_timeout_s
 
     def _recv(self, wait_s: float) -> can.Message | None:

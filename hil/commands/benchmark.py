@@ -2,7 +2,8 @@
 
 Reports ratios (step time per control period, simulated seconds per wall second, and the
 compute per period with telemetry on against off), as absolute timings on a shared
-2-core machine are noisy. Exits 1 if telemetry adds more than 10 % (the median ratio).
+2-core machine are noisy. Exits 1 if telemetry adds more than 10 % (the ratio of the means).
+``hil bench-hil`` measures the same in the real-time loop over the bus.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-#: Telemetry may add at most 10 % to the controller's compute per period (median, on/off).
+#: Telemetry may add at most 10 % to the compute per period (the mean, on/off).
 TELEMETRY_BUDGET = 1.10
 
 
@@ -70,14 +71,16 @@ def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
 
 
 def measure_telemetry(scenario, seconds: float, block: int = 250) -> dict[str, float]:
-    """ARCBF on Case 1, telemetry off and on in alternate blocks of ``block`` periods.
+    """ARCBF on Case 1 offline, telemetry off and on in alternate blocks of ``block`` periods.
 
-    "Off" times the controller step; "on" times the step, the loop's timing dict and
-    :meth:`hil.telemetry.Telemetry.push`, while the worker process sends to an .rrd as in
-    a run. Alternating blocks in one closed loop keep the load of a shared machine out of
-    the ratio. Reported as on/off ratios of the median (the typical period: the budget,
-    1.10) and of the mean, which also carries the conversion every 16th push does (~30 us,
-    ~2 us a period on average), and the share of such pushes.
+    The compute per period is what the loops report as ``compute_s``: read + step + write
+    (offline, read samples the sensors and write integrates the plant). "On" adds what the
+    loop does for telemetry: the timing dict and :meth:`hil.telemetry.Telemetry.push`,
+    while the worker process sends to an .rrd as in a run. Alternating blocks in one closed
+    loop keep the load of a shared machine out of the ratio. Reported: the on/off ratios of
+    the mean (the budget, 1.10: it carries every push) and of the median; the telemetry's
+    own time per period, also against the controller step alone (the strictest
+    denominator); and one push in a tight loop.
     """
     import tempfile
 
@@ -92,6 +95,8 @@ def measure_telemetry(scenario, seconds: float, block: int = 250) -> dict[str, f
                          scenario.timing.plant_substeps)
     off: list[int] = []
     on: list[int] = []
+    step: list[int] = []
+    telemetry_ns: list[int] = []
     with tempfile.TemporaryDirectory() as tmp:
         rrd = Path(tmp) / "bench.rrd"
         tel = Telemetry(TelemetryConfig(rrd_path=rrd), name="benchmark", arm=scenario.arm,
@@ -100,33 +105,43 @@ def measure_telemetry(scenario, seconds: float, block: int = 250) -> dict[str, f
         with tel:
             push = tel.push
             for k in range(2 * n):
-                sample = link.read()
                 t0 = clock()
+                sample = link.read()
+                t1 = clock()
                 command = controller.step(sample.t_s, sample.measurement)
-                if (k // block) % 2:
-                    t1 = clock()
-                    push(sample, command, controller.signals,
-                         {"step_s": (t1 - t0) * 1e-9, "compute_s": (t1 - t0) * 1e-9}, None, k)
-                    on.append(clock() - t0)
-                else:
-                    off.append(clock() - t0)
+                t2 = clock()
                 link.write(command)
-            bare: list = []                           # the bare push: appends to a scratch list
-            tel._append = bare.append
-            tel._next_t = math.inf
+                t3 = clock()
+                step.append(t2 - t1)
+                if (k // block) % 2:
+                    push(sample, command, controller.signals,
+                         {"read_s": (t1 - t0) * 1e-9, "step_s": (t2 - t1) * 1e-9,
+                          "write_s": (t3 - t2) * 1e-9, "compute_s": (t3 - t0) * 1e-9}, None, k)
+                    t4 = clock()
+                    on.append(t4 - t0)
+                    telemetry_ns.append(t4 - t3)
+                else:
+                    off.append(t3 - t0)
+                if k & 1023 == 1023:
+                    tel.wait_for_logger(8192)           # as the offline loop does
+            signals = controller.signals
+            timing = {"read_s": 1e-5, "step_s": 1e-5, "write_s": 1e-5, "compute_s": 1e-5}
+            tel.wait_for_logger(0)
             t0 = clock()
-            for _ in range(10000):
-                push(sample, command, None)
-            push_ns = (clock() - t0) / 10000
+            for k in range(2 * n, 2 * n + 2000):       # one push, hot, into the same ring
+                push(sample, command, signals, timing, None, k)
+            push_ns = (clock() - t0) / 2000
         rrd_bytes = rrd.stat().st_size
     med_off, med_on = statistics.median(off), statistics.median(on)
     mean_off, mean_on = statistics.fmean(off), statistics.fmean(on)
-    slow = sum(1 for x in on if x > 2 * med_off + 10_000)
+    tel_mean = statistics.fmean(telemetry_ns)
     return {"periods_each": len(on), "off_median_us": med_off / 1e3, "on_median_us": med_on / 1e3,
             "off_mean_us": mean_off / 1e3, "on_mean_us": mean_on / 1e3,
             "median_ratio": med_on / med_off, "mean_ratio": mean_on / mean_off,
-            "push_us": push_ns / 1e3, "converting_push_share": slow / len(on),
-            "rrd_bytes_per_s": 2.0 * rrd_bytes / (2 * n * period)}
+            "telemetry_mean_us": tel_mean / 1e3,
+            "telemetry_per_step": tel_mean / statistics.fmean(step),
+            "push_us": push_ns / 1e3, "dropped_rows": tel.dropped_rows,
+            "rrd_bytes_per_s": rrd_bytes / ((2 * n + 2000) * period)}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -144,13 +159,15 @@ def run(args: argparse.Namespace) -> int:
     status = 0
     if not args.no_telemetry:
         t = measure_telemetry(scenario, args.seconds)
-        print(f"telemetry on/off (ARCBF, compute + push per period): median "
-              f"{t['on_median_us']:.1f} / {t['off_median_us']:.1f} us = {t['median_ratio']:.3f}, "
-              f"mean {t['on_mean_us']:.1f} / {t['off_mean_us']:.1f} us = {t['mean_ratio']:.3f} "
-              f"(budget {TELEMETRY_BUDGET:.2f}); push {t['push_us']:.2f} us; .rrd "
+        print(f"telemetry on/off (ARCBF, compute = read + step + write per period): mean "
+              f"{t['on_mean_us']:.1f} / {t['off_mean_us']:.1f} us = {t['mean_ratio']:.3f} "
+              f"(budget {TELEMETRY_BUDGET:.2f}), median {t['on_median_us']:.1f} / "
+              f"{t['off_median_us']:.1f} us = {t['median_ratio']:.3f}")
+        print(f"  telemetry {t['telemetry_mean_us']:.2f} us a period ({t['telemetry_per_step']:.1%} "
+              f"of the controller step alone); one push, hot, {t['push_us']:.2f} us; .rrd "
               f"{t['rrd_bytes_per_s'] / 1e6:.2f} MB per simulated s")
         results.append({"controller": "ARCBF", "telemetry": t})
-        if t["median_ratio"] > TELEMETRY_BUDGET:
+        if t["mean_ratio"] > TELEMETRY_BUDGET:
             print(f"telemetry adds more than {TELEMETRY_BUDGET - 1:.0%} to the compute per period")
             status = 1
     if args.json:

@@ -22,6 +22,7 @@ from hil.commands.run import (
     MODES,
     NodeOptions,
     node_scenario,
+    prepare_controller_node,
     run_controller_node,
     stop_on_signals,
 )
@@ -56,12 +57,21 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
         except BaseException as exc:  # reported after the controller stops
             errors.append(exc)
 
+    # The node first (its telemetry worker takes a second or two to start), then the plant.
+    try:
+        prepared = prepare_controller_node(options, emit=emit)
+    except BaseException:
+        safe_shutdown(controller_bus)
+        safe_shutdown(emulator_bus)
+        raise
     thread = threading.Thread(target=serve, name="plant-emulator", daemon=True)
     thread.start()
     try:
         result = run_controller_node(controller_bus, options, stop_event=stop, emit=emit,
-                                     extra_metrics={"demo": {"channel": channel}})
+                                     extra_metrics={"demo": {"channel": channel}}, prepared=prepared)
     finally:
+        if prepared.telemetry is not None:
+            prepared.telemetry.close()           # closed by the run; here if it never ran
         emulator_stop.set()
         node.close()
         thread.join(5.0)

@@ -348,6 +348,25 @@ def test_realtime_bad_frames_are_counted_and_never_used(buses, reason):
     assert link.read().measurement.q_rad == pytest.approx(0.2, abs=1e-6)   # the next valid one is
 
 
+def test_realtime_backlog_before_the_loop_is_logged_not_checked_and_counters_resync(buses):
+    emu, ctl = buses
+    log = ListLog()
+    link = RealtimeCanLink(ctl, sensor_timeout_s=1.0, log=log)
+    emu.sensors(q=0.1)
+    assert link.read().measurement.q_rad == pytest.approx(0.1, abs=1e-6)
+    for _ in range(50):                         # queued while the node was starting
+        emu.sensors(q=0.3)
+    emu.bus.send(bad_frame(RejectReason.BAD_CRC)[0])
+    assert link.discard_backlog() == 151
+    assert link.discarded_at_start == 151 == link.stats()["discarded_at_start"]
+    assert link.frames_received == 154 and len(log.messages) == 154   # every frame logged
+    assert link.counts.total_rejected == 0      # not checked
+    emu.sensors(q=0.4)                          # counters 51 on, after 1-50 were not seen
+    assert link.read().measurement.q_rad == pytest.approx(0.4, abs=1e-6)
+    assert link.counts.total_rejected == 0      # resynchronised, not "skipped counter"
+    assert link.discard_backlog() == 0
+
+
 def test_realtime_write_safe_and_fault_reset_and_heartbeat(buses):
     emu, ctl = buses
     link = RealtimeCanLink(ctl, sensor_timeout_s=1.0)

@@ -342,8 +342,21 @@ def test_timing_statistics_and_latency():
     assert s["compute_p50_frac"] == pytest.approx(0.12)
     # encoder frame sampled at the period start, command sent 120 us later
     assert s["latency_p50_s"] == pytest.approx(120e-6, abs=1e-6)
+    # the whole work of a period: compute, then recording, then housekeeping (free here)
+    assert s["work_p50_s"] == pytest.approx(120e-6) and s["record_max_s"] == 0.0
+    assert len(result.stats.work_s) == 100 and len(result.stats.record_s) == 100
     text = format_timing(s)
     assert "deadline misses 0" in text and "p99" in text
+
+
+def test_frames_queued_before_the_loop_are_taken_before_its_first_period():
+    clock = SimClock()
+    link = FakeLink(clock)
+    taken = []
+    link.discard_backlog = lambda: taken.append((clock.now(), len(link.reads))) or 0
+    loop, _ = make_loop(clock, link)
+    loop.run(0.01)
+    assert taken == [(0.0, 0)]                              # once, before the first read
 
 
 def test_deterministic():

@@ -93,7 +93,34 @@ def test_commands_are_registered():
     args = parser.parse_args(["run", "--mode", "realtime", "--rate-hz", "500", "-i", "virtual"])
     assert args.mode == "realtime" and args.rate_hz == 500 and args.interface == "virtual"
     assert parser.parse_args(["demo"]).duration_s == 20.0
-    assert parser.parse_args(["bench-hil"]).rate_hz == 1000.0
+    bench = parser.parse_args(["bench-hil"])
+    assert bench.rate_hz == 1000.0 and bench.telemetry == "both" and bench.repeat == 2
+
+
+def test_bench_hil_telemetry_ratio_is_on_over_off_of_the_mean_work_per_period():
+    from hil.commands.bench_hil import compare_telemetry, format_comparison
+
+    def figures(work_us, compute_us, record_us, misses):
+        return {"work_mean_us": work_us, "work_p50_us": work_us - 5, "compute_mean_us": compute_us,
+                "compute_p50_us": compute_us - 5, "record_mean_us": record_us,
+                "read_p50_us": 150.0, "write_p50_us": 80.0, "deadline_miss_rate": misses}
+
+    runs = {"off": [figures(300, 280, 8, 0.002), figures(340, 320, 8, 0.004)],
+            "on": [figures(330, 290, 22, 0.003), figures(350, 320, 24, 0.001)]}
+    c = compare_telemetry(runs)
+    assert c["runs_each"] == 2
+    assert c["work_mean_ratio"] == pytest.approx(340 / 320)
+    assert c["compute_mean_ratio"] == pytest.approx(305 / 300)
+    assert c["telemetry_block_mean_us"] == pytest.approx(15.0)
+    assert c["within_budget"] and "within budget" in format_comparison(c)
+    runs["on"] = [figures(400, 330, 40, 0.01)] * 2
+    c = compare_telemetry(runs)
+    assert not c["within_budget"] and "more than 10%" in format_comparison(c)
+
+
+def test_bench_hil_refuses_a_repeat_below_one(capsys):
+    assert cli.main(["bench-hil", "--repeat", "0"]) == 2
+    assert "--repeat" in capsys.readouterr().err
 
 
 def test_run_controller_node_realtime_without_sensors_faults(tmp_path):

@@ -305,7 +305,7 @@ _WRITER = textwrap.dedent("""
 """)
 
 
-def test_a_run_killed_with_sigkill_leaves_an_rrd_readable_to_its_last_second(tmp_path):
+def test_a_run_killed_with_sigkill_leaves_an_rrd_readable_to_its_last_period(tmp_path):
     path = tmp_path / RRD_NAME
     proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(path)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -322,13 +322,86 @@ def test_a_run_killed_with_sigkill_leaves_an_rrd_readable_to_its_last_second(tmp
     assert proc.returncode == -signal.SIGKILL and last >= 3.0
     data = read_rrd(path)                                # repairs a cut last frame if need be
     t_e = data[layout.E].time_s
-    assert t_e[0] == 0.0 and t_e[-1] >= last - 1.0, (t_e[-1], last)
+    # the worker, seeing the pipe close, took every period in the ring: the one printed last
+    # was pushed before it was printed
+    assert t_e[0] == 0.0 and t_e[-1] >= last - 1e-9, (t_e[-1], last)
     assert np.all(np.diff(data[layout.E].tick) == 1)     # no hole before the cut
     assert data[f"{layout.ARM}/boom"].time_s[-1] >= last - 1.0
     fixed = tmp_path / "fixed.rrd"
     size = recover_rrd(path, fixed)
     assert 0 < size <= path.stat().st_size
     assert len(_reader(fixed).recordings()) == 1 and len(_reader(fixed).blueprints()) == 1
+
+
+def test_a_real_time_loop_never_waits_a_full_ring_drops_periods_and_counts_them(tmp_path):
+    path = tmp_path / RRD_NAME
+    m = Measurement(q_rad=0.0, dq_rad_s=0.0, ddq_rad_s2=0.0, p1_pa=5e6, p2_pa=3e6, ps_pa=1e7)
+    tel = Telemetry(TelemetryConfig(rrd_path=path, buffer_rows=1024), name="stalled worker")
+    os.kill(tel._proc.pid, signal.SIGSTOP)               # a worker that does not take rows
+    try:
+        for k in range(3000):
+            tel.push(SensorSample(k * 1e-3, m), ValveCommand(1.0), None, {"compute_s": 1e-4})
+        assert tel.dropped_rows == 3000 - 1024 and tel.backlog == 1024
+    finally:
+        os.kill(tel._proc.pid, signal.SIGCONT)
+    tel.close()
+    assert any("1976 periods of telemetry dropped" in e for e in tel.errors)
+    data = read_rrd(path)
+    assert list(data[layout.CONTROL].tick) == list(range(1024))           # the first 1024 kept
+    assert len(data[f"{layout.TIMING}/compute"].tick) == 1024
+
+
+def test_ring_reader_takes_rows_in_order_and_stops_at_one_not_yet_numbered():
+    from hil.telemetry import _RING_COLS, _RING_HEADER, _RING_INDEX, _RING_ROW, RingReader, _open_ring
+
+    fd, ring = _open_ring(1024)
+    os.close(fd)
+
+    def write(n, seq=None, advance=True):
+        row = [float(n)] * (_RING_COLS - 1) + [float(n if seq is None else seq)]
+        _RING_ROW.pack_into(ring, _RING_HEADER + (n % 1024) * _RING_ROW.size, *row)
+        if advance:
+            _RING_INDEX.pack_into(ring, 0, n + 1)
+
+    reader = RingReader(ring, 1024)
+    for n in range(10):
+        write(n, seq=-1.0 if n == 5 else None)            # row 5 half-written
+    rows = reader.take(reader.written)
+    assert list(rows[:, 0]) == [0, 1, 2, 3, 4] and reader.taken == 5
+    assert _RING_INDEX.unpack_from(ring, 8)[0] == 5      # slots handed back to the writer
+    write(5, advance=False)                               # its number lands
+    assert list(reader.take(reader.written)[:, 0]) == [5, 6, 7, 8, 9]
+    for n in range(10, 1030):                             # across the end of the ring
+        write(n)
+    rows = np.concatenate([reader.take(reader.written, limit=600),
+                           reader.take(reader.written, limit=600)])
+    assert list(rows[:, 0]) == list(range(10, 1030)) and rows.shape[1] == _RING_COLS
+    assert len(reader.take(reader.written)) == 0
+    del reader, rows
+    ring.close()
+
+
+def test_timing_of_other_key_sets_and_non_numbers_is_kept(tmp_path):
+    path = tmp_path / RRD_NAME
+    m = Measurement(q_rad=0.0, dq_rad_s=0.0, ddq_rad_s2=0.0, p1_pa=5e6, p2_pa=3e6, ps_pa=1e7)
+    with Telemetry(TelemetryConfig(rrd_path=path), name="timing") as tel:
+        for k in range(300):
+            if k < 100:
+                timing = {"compute_s": 1e-4, "jitter_s": 2e-6}       # the ring's slots
+            elif k < 200:
+                timing = {"read_s": 3e-6}                          # another set: piped
+            else:
+                timing = {"compute_s": "slow", "jitter_s": 1e-6}   # not a number: piped
+            tel.push(SensorSample(k * 1e-3, m), ValveCommand(1.0), None, timing, None, k)
+    assert tel.errors == []
+    data = read_rrd(path)
+    assert list(data[layout.CONTROL].tick) == list(range(300))
+    assert list(data[f"{layout.TIMING}/read"].tick) == list(range(100, 200))
+    np.testing.assert_allclose(data[f"{layout.TIMING}/read"].values, 3.0)        # us
+    assert list(data[f"{layout.TIMING}/jitter"].tick) == [*range(100), *range(200, 300)]
+    assert list(data[f"{layout.TIMING}/compute"].tick) == list(range(100))       # "slow": NaN
+    with pytest.raises(ConfigError, match="power of two"):
+        TelemetryConfig(buffer_rows=1000)
 
 
 def test_recover_rrd_drops_a_partial_last_frame(arcbf_run, tmp_path):

@@ -378,6 +378,25 @@ def test_watchdog_waits_for_the_first_command(paper, buses):
         assert node.valve_state == "disabled" and node.stats["command_timeouts"] == 0
 
 
+def test_watchdog_is_not_armed_once_the_controller_disabled_the_valve(paper, buses):
+    emu_bus, ctl_bus = buses
+    ctl = Controller(ctl_bus)
+    now = [0.0]
+    with EmulatorNode(emu_bus, paper, command_timeout_s=0.05, republish_s=1e6,
+                      heartbeat_period_s=1e6, clock=lambda: now[0]) as node:
+        node.start()
+        _take(node, ctl, 1.0)
+        assert node.valve_state == "active"
+        _take(node, ctl, 0.0, mode="safe_stop", enable=False)   # the end of a run
+        now[0] = 10.0
+        node.step_once(0.0)
+        assert node.valve_state == "disabled" and node.stats["command_timeouts"] == 0
+        _take(node, ctl, 2.0)                                     # enabled again: armed again
+        now[0] = 10.1
+        node.step_once(0.0)
+        assert node.valve_state == "fault" and node.stats["command_timeouts"] == 1
+
+
 # --------------------------------------------------------------------------- real time
 
 
