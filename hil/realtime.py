@@ -184,6 +184,11 @@ class TimingStats:
     work_s: list[float] = field(default_factory=list)
     """Everything the loop thread did in a period: compute, record/telemetry, housekeeping."""
     latency_s: list[float] = field(default_factory=list)
+    cycle_ticks: list[int] = field(default_factory=list)
+    """The period index k of each ``jitter_s``/``work_s`` entry (every cycle)."""
+    compute_ticks: list[int] = field(default_factory=list)
+    """The period index k of each ``compute_s``/``record_s``/``latency_s`` entry (the
+    periods that computed and sent a command)."""
     cycles: int = 0
     overruns: int = 0
     skipped_periods: int = 0
@@ -338,6 +343,7 @@ class RealtimeLoop:
         jitter, compute, latency = stats.jitter_s, stats.compute_s, stats.latency_s
         read_s, step_s, write_s, hk_s = stats.read_s, stats.step_s, stats.write_s, stats.housekeeping_s
         record_s, work_s = stats.record_s, stats.work_s
+        cycle_ticks, compute_ticks = stats.cycle_ticks, stats.compute_ticks
         now = clock.now
         safe_commands = safe_failures = 0
         first_safe_t: float | None = None
@@ -458,6 +464,7 @@ class RealtimeLoop:
                                     t3 = now()
                                     write_s.append(t3 - t2)
                                     compute.append(t3 - t0)
+                                    compute_ticks.append(k)
                                     latency.append(link.last_send_s - link.encoder_rx_s)
                                     if rec is not None or telemetry is not None:
                                         row = SensorSample(t_s=t_ctrl, measurement=sample.measurement)
@@ -472,7 +479,7 @@ class RealtimeLoop:
                                                         "skipped_periods": stats.skipped_periods},
                                                 can=link.stats() if k % can_every == 0 else None,
                                                 tick=k)
-                                        record_s.append(now() - t3)
+                                    record_s.append(now() - t3)
 
                 # housekeeping, after the command went out
                 t4 = now()
@@ -486,6 +493,7 @@ class RealtimeLoop:
                 t5 = now()
                 hk_s.append(t5 - t4)
                 work_s.append(t5 - t0)
+                cycle_ticks.append(k)
                 stats.cycles += 1
                 if t5 > deadline + period:
                     stats.overruns += 1

@@ -3,24 +3,28 @@ telemetry costs it.
 
 Starts a python-can-remote hub on 127.0.0.1 (a free port; never another address), the
 plant emulator as a subprocess in real-time mode on it, and runs the controller node's
-real-time loop in this process for ``--duration-s``. Prints, from one run: the
+real-time loop in this process for ``--duration-s``. Prints, from that one run: the
 deadline-miss rate, the period jitter p50/p99/max as a fraction of the period, the
 compute time (read + step + write) per period, the loop's whole work per period (compute,
 then recording and telemetry, then housekeeping), and the sensor-frame-to-command
 latency, plus the tracking error.
 
-Telemetry on against off (``--telemetry both``, the default): the bench runs with
-telemetry off (no sink: the loop builds nothing) and on (``telemetry.rrd`` written by the
-worker process, as in every ``hil run``), ``--repeat`` pairs in the order off, on, on,
-off, ... (so that a drift in the machine's load weighs on both alike), and reports the
-on/off ratios of the work and of the compute per period (mean and median). The mean
-carries everything telemetry adds: the pushes, the conversion every 16th period, the
-batch piped every 0.1 s and the worker process competing for the CPU (which shows in
-read and write). Telemetry may add at most 10 % (:data:`TELEMETRY_BUDGET`, on the mean
-work); the command exits 1 beyond it. Absolute timings on a shared 2-core machine are
-noisy: the fractions of the period and the ratios are the figures to compare.
+Telemetry on against off (``--telemetry both``, the default): in the same run, telemetry
+(``telemetry.rrd`` written by the worker process, as in every ``hil run``) is on in every
+other block of ``--block-s`` (0.25 s) and off in the blocks between, and the work and
+compute per period of each on block are compared with those of the off blocks beside it
+(:func:`paired_ratio`), as on/off ratios of the mean and the median. Alternating within
+one run pairs the two under the same load: two separate runs on this shared 2-core
+machine differed by 10-15 % with telemetry the same, and within a run the load drifts by
+as much over a few seconds. The mean carries everything telemetry adds on the loop's side (each push, the
+CAN counters piped every 0.1 s) and what the worker process takes from it (caches, the
+other core), which shows in read and write. Telemetry may add at most 10 %
+(:data:`TELEMETRY_BUDGET`, on the mean work); the command exits 1 beyond it. The run's
+``telemetry.rrd`` then holds the on blocks only. ``--telemetry on``/``off`` run it whole.
 
-Each run directory holds the usual files plus ``hub.log`` and ``emulator.log``.
+Absolute timings on a shared machine are noisy: the fractions of the period and the
+ratios are the figures to compare. The run directory holds the usual files plus
+``hub.log`` and ``emulator.log``.
 """
 
 from __future__ import annotations
@@ -32,8 +36,9 @@ import subprocess
 import sys
 import tempfile
 import threading
-from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 from controller.errors import ConfigError
 from hil.busconfig import open_bus, safe_shutdown
@@ -42,8 +47,26 @@ from hil.commands.benchmark import TELEMETRY_BUDGET
 from hil.commands.run import NodeOptions, prepare_controller_node, run_controller_node, stop_on_signals
 from hil.hub import child_env, remote_hub, set_fifo, stop_process
 
-#: ``--telemetry`` choices: the runs of one repetition, in order.
-TELEMETRY_RUNS = {"both": ("off", "on"), "on": ("on",), "off": ("off",)}
+#: ``--telemetry`` choices.
+TELEMETRY_MODES = ("both", "on", "off")
+
+
+class AlternatingTelemetry:
+    """A :class:`hil.telemetry.Telemetry` that takes the periods of every other block of
+    ``block`` ticks (the odd blocks) and drops the others, for on/off comparisons in one
+    run; everything else (events, close) goes to the telemetry itself."""
+
+    def __init__(self, telemetry, block: int) -> None:
+        self.telemetry = telemetry
+        self.block = block
+
+    def push(self, sample, command, signals, timing=None, can=None, tick=None) -> None:
+        if tick is not None and (tick // self.block) % 2:
+            self.telemetry.push(sample, command, signals, timing, can, tick)
+
+    def __getattr__(self, name: str):
+        return getattr(self.telemetry, name)
+
 
 
 def emulator_command(url: str, options: NodeOptions, command_timeout_s: float) -> list[str]:
@@ -70,24 +93,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--spin-s", type=float, default=200e-6, help="busy-wait before each deadline")
     p.add_argument("--sensor-timeout-s", type=float, default=0.05, help="sensor frame timeout")
     p.add_argument("--command-timeout-s", type=float, default=0.1, help="the emulator's valve watchdog")
-    p.add_argument("--telemetry", choices=tuple(TELEMETRY_RUNS), default="both",
-                   help="run with telemetry off and on and compare (both, the default), or one")
-    p.add_argument("--repeat", type=int, default=2,
-                   help="with --telemetry both: this many off/on pairs, in the order off, on, "
-                        "on, off, ... (default 2)")
+    p.add_argument("--telemetry", choices=TELEMETRY_MODES, default="both",
+                   help="both (default): telemetry on in every other block of the run, compared "
+                        "with the blocks between; on or off: the whole run")
+    p.add_argument("--block-s", type=float, default=0.25,
+                   help="with --telemetry both: length of the on and off blocks (default 0.25 s)")
     p.add_argument("--out", type=Path, default=Path("runs"), help="root of run directories")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     p.set_defaults(func=run)
 
 
 def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout_s: float,
-          stop_event: threading.Event | None = None, emit=print) -> dict:
-    """Hub + emulator subprocess + controller loop here; returns the benchmark figures."""
+          stop_event: threading.Event | None = None, emit=print,
+          alternate_block_s: float | None = None) -> dict:
+    """Hub + emulator subprocess + controller loop here; returns the benchmark figures.
+
+    ``alternate_block_s``: telemetry on in every other block of that length only, and the
+    figures get a ``"telemetry"`` comparison of the on and off blocks
+    (:func:`compare_blocks`).
+    """
     if options.mode != "realtime":
         raise ConfigError("bench-hil measures the real-time loop")
-    # The node first (its telemetry worker takes a second or two to start), the plant after:
-    # runs with telemetry on and off then start controlling after the same wait.
+    if alternate_block_s is not None and options.no_rrd:
+        raise ConfigError("an on/off comparison needs the telemetry on (no --no-rrd)")
+    # The node first (its telemetry worker takes a second or two to start), then the plant.
     prepared = prepare_controller_node(options, emit=emit)
+    block = None
+    if alternate_block_s is not None and prepared.telemetry is not None:
+        block = max(1, int(round(alternate_block_s * options.rate_hz)))
+        prepared.telemetry = AlternatingTelemetry(prepared.telemetry, block)
     tmp = Path(tempfile.mkdtemp(prefix="hil-bench-"))
     hub_log, emu_log = tmp / "hub.log", tmp / "emulator.log"
     result = None
@@ -143,8 +177,10 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
         "rms_deg": m["rms_deg"], "max_abs_deg": m["max_abs_deg"], "outcome": m["outcome"],
         "rt_priority": m.get("rt_priority"), "peer_rt_priority": m["bench"]["peer_rt_priority"],
         "drain": options.drain, "run_directory": str(result.rundir.path),
-        "telemetry": "off" if options.no_rrd else "on",
+        "telemetry": "off" if options.no_rrd else ("alternating" if block else "on"),
     }
+    if block is not None and result.timing_stats is not None:
+        figures["telemetry_comparison"] = compare_blocks(result.timing_stats, block)
     result.metrics["bench"].update(figures)
     result.rundir.write_metrics(result.metrics)
     return figures
@@ -174,21 +210,64 @@ def format_figures(f: dict) -> str:
     ])
 
 
-def compare_telemetry(runs: dict[str, list[dict]]) -> dict:
-    """On/off ratios of the per-period work and compute, from the figures of the runs of each.
+def paired_ratio(ticks: np.ndarray, values: np.ndarray, block: int, statistic=np.mean) -> float:
+    """On/off ratio of ``statistic`` of ``values`` by blocks of ``block`` ticks (odd: on):
+    each on block against the mean of the off blocks either side, which cancels a drift
+    of the machine's load; the ratios are averaged. Blocks with fewer than half their
+    periods (the last one, say) are left out.
 
-    Per kind, the means and medians are averaged over its runs; the ratio is on / off.
+    Raises:
+        ConfigError: not one on block next to an off block.
     """
-    def avg(kind: str, key: str) -> float:
-        values = [f[key] for f in runs[kind]]
-        return sum(values) / len(values)
+    index = ticks // block
+    per = {int(i): float(statistic(values[index == i])) for i in np.unique(index)
+           if np.count_nonzero(index == i) >= max(1, block // 2)}
+    ratios = []
+    for i, value in per.items():
+        if i % 2 == 1:
+            sides = [per[j] for j in (i - 1, i + 1) if j in per]
+            if sides:
+                ratios.append(value / (sum(sides) / len(sides)))
+    if not ratios:
+        raise ConfigError("no on block next to an off block: --duration-s must cover at least "
+                          "two blocks of --block-s")
+    return float(np.mean(ratios))
 
-    out: dict = {"runs_each": len(runs["on"]), "budget": TELEMETRY_BUDGET}
-    for key in ("work_mean_us", "work_p50_us", "compute_mean_us", "compute_p50_us",
-                "record_mean_us", "read_p50_us", "write_p50_us", "deadline_miss_rate"):
-        out[f"off_{key}"], out[f"on_{key}"] = avg("off", key), avg("on", key)
-    for key in ("work_mean", "work_p50", "compute_mean", "compute_p50"):
-        out[f"{key}_ratio"] = out[f"on_{key}_us"] / out[f"off_{key}_us"]
+
+def compare_blocks(stats, block: int) -> dict:
+    """Telemetry on against off within one run, from its :class:`hil.realtime.TimingStats`:
+    the per-period timing of the on blocks (odd blocks of ``block`` ticks,
+    :class:`AlternatingTelemetry`) against the off blocks, as :func:`paired_ratio` ratios;
+    the pooled means and medians of each kind are given too. Only the periods that computed
+    and sent a command count; work, compute and record are split by the tick of their
+    period; a cycle overran if it ended after the next deadline (jitter + work > period).
+    """
+    period = stats.period_s
+    compute_ticks = np.asarray(stats.compute_ticks)
+    # the cycles that computed and sent a command: the start-up wait (short cycles, all in
+    # the first, off, block) and a fault's safe-state cycles are not the loop's work
+    active = np.isin(np.asarray(stats.cycle_ticks), compute_ticks)
+    cycle_ticks = np.asarray(stats.cycle_ticks)[active]
+    work, late = np.asarray(stats.work_s)[active], np.asarray(stats.jitter_s)[active]
+    compute, record = np.asarray(stats.compute_s), np.asarray(stats.record_s)
+    on_cycle = (cycle_ticks // block) % 2 == 1
+    on_compute = (compute_ticks // block) % 2 == 1
+    out: dict = {"block_periods": block, "budget": TELEMETRY_BUDGET}
+    for kind, cycles, computed in (("on", on_cycle, on_compute), ("off", ~on_cycle, ~on_compute)):
+        if not cycles.any() or not computed.any():
+            raise ConfigError(f"no {kind} block in the run: --duration-s must cover at least two "
+                              f"blocks of --block-s")
+        out[f"{kind}_cycles"] = int(cycles.sum())
+        out[f"{kind}_work_mean_us"] = float(work[cycles].mean() * 1e6)
+        out[f"{kind}_work_p50_us"] = float(np.median(work[cycles]) * 1e6)
+        out[f"{kind}_compute_mean_us"] = float(compute[computed].mean() * 1e6)
+        out[f"{kind}_compute_p50_us"] = float(np.median(compute[computed]) * 1e6)
+        out[f"{kind}_record_mean_us"] = float(record[computed].mean() * 1e6)
+        out[f"{kind}_overrun_rate"] = float(np.mean(late[cycles] + work[cycles] > period))
+    out["work_mean_ratio"] = paired_ratio(cycle_ticks, work, block)
+    out["work_p50_ratio"] = paired_ratio(cycle_ticks, work, block, np.median)
+    out["compute_mean_ratio"] = paired_ratio(compute_ticks, compute, block)
+    out["compute_p50_ratio"] = paired_ratio(compute_ticks, compute, block, np.median)
     out["telemetry_block_mean_us"] = out["on_record_mean_us"] - out["off_record_mean_us"]
     out["within_budget"] = out["work_mean_ratio"] <= TELEMETRY_BUDGET
     return out
@@ -196,54 +275,47 @@ def compare_telemetry(runs: dict[str, list[dict]]) -> dict:
 
 def format_comparison(c: dict) -> str:
     return "\n".join([
-        f"telemetry on/off ({c['runs_each']} run(s) each; budget {c['budget']:.2f} on the mean work):",
-        f"  work/period       mean {c['on_work_mean_us']:5.0f} / {c['off_work_mean_us']:5.0f} us = "
-        f"{c['work_mean_ratio']:.3f}   p50 {c['on_work_p50_us']:5.0f} / {c['off_work_p50_us']:5.0f} us = "
-        f"{c['work_p50_ratio']:.3f}",
-        f"  compute/period    mean {c['on_compute_mean_us']:5.0f} / {c['off_compute_mean_us']:5.0f} us = "
-        f"{c['compute_mean_ratio']:.3f}   p50 {c['on_compute_p50_us']:5.0f} / "
-        f"{c['off_compute_p50_us']:5.0f} us = {c['compute_p50_ratio']:.3f}",
+        f"telemetry on/off, alternate blocks of {c['block_periods']} periods in this run "
+        f"({c['on_cycles']} cycles on, {c['off_cycles']} off); ratio = each on block against "
+        f"the off blocks beside it, averaged; budget {c['budget']:.2f} on the mean work:",
+        f"  work/period       mean {c['work_mean_ratio']:.3f}  p50 {c['work_p50_ratio']:.3f}   "
+        f"(pooled: mean {c['on_work_mean_us']:.0f} / {c['off_work_mean_us']:.0f} us, p50 "
+        f"{c['on_work_p50_us']:.0f} / {c['off_work_p50_us']:.0f} us)",
+        f"  compute/period    mean {c['compute_mean_ratio']:.3f}  p50 {c['compute_p50_ratio']:.3f}   "
+        f"(pooled: mean {c['on_compute_mean_us']:.0f} / {c['off_compute_mean_us']:.0f} us, p50 "
+        f"{c['on_compute_p50_us']:.0f} / {c['off_compute_p50_us']:.0f} us)",
         f"  telemetry in the loop {c['telemetry_block_mean_us']:.1f} us a period on average "
-        f"({c['telemetry_block_mean_us'] / c['off_work_mean_us']:.1%} of the work off); "
-        f"deadline misses {c['on_deadline_miss_rate']:.3%} on, {c['off_deadline_miss_rate']:.3%} off",
+        f"({c['telemetry_block_mean_us'] / c['off_work_mean_us']:.1%} of the work off); overruns "
+        f"{c['on_overrun_rate']:.3%} of the cycles on, {c['off_overrun_rate']:.3%} off",
         "  within budget" if c["within_budget"] else
         f"  telemetry adds more than {c['budget'] - 1:.0%} to the work per period",
     ])
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.repeat < 1:
-        raise ConfigError(f"--repeat must be >= 1, got {args.repeat}")
+    if not (args.block_s > 0.0):
+        raise ConfigError(f"--block-s must be > 0, got {args.block_s}")
     options = NodeOptions(mode="realtime", duration_s=args.duration_s, rate_hz=args.rate_hz,
                           sensor_timeout_s=args.sensor_timeout_s, out=args.out,
                           rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
-                          startup_timeout_s=10.0)
+                          startup_timeout_s=10.0, no_rrd=args.telemetry == "off")
     options.check()
-    kinds = TELEMETRY_RUNS[args.telemetry]
-    runs: dict[str, list[dict]] = {kind: [] for kind in kinds}
+    if args.telemetry == "both" and args.duration_s < 2 * args.block_s:
+        raise ConfigError(f"--duration-s {args.duration_s:g} must cover at least two blocks of "
+                          f"--block-s {args.block_s:g}")
     stop = threading.Event()
-    status = 0
     with stop_on_signals(stop):
-        for repetition in range(args.repeat if len(kinds) > 1 else 1):
-            # off, on | on, off | ...: a drift of the machine's load weighs on both alike
-            for kind in kinds if repetition % 2 == 0 else kinds[::-1]:
-                if stop.is_set():
-                    break
-                figures = bench(replace(options, no_rrd=kind == "off"),
-                                peer_rt_priority=args.peer_rt_priority or None,
-                                command_timeout_s=args.command_timeout_s, stop_event=stop,
-                                emit=lambda text: None)
-                runs[kind].append(figures)
-                print(format_figures(figures), flush=True)
-                if figures["outcome"] == "fault":
-                    status = 1
-    result: dict = {"runs": [f for kind in kinds for f in runs[kind]]}
-    if len(kinds) > 1 and all(runs[kind] for kind in kinds):
-        comparison = compare_telemetry(runs)
-        result["telemetry"] = comparison
+        figures = bench(options, peer_rt_priority=args.peer_rt_priority or None,
+                        command_timeout_s=args.command_timeout_s, stop_event=stop,
+                        emit=lambda text: None,
+                        alternate_block_s=args.block_s if args.telemetry == "both" else None)
+    print(format_figures(figures), flush=True)
+    status = 1 if figures["outcome"] == "fault" else 0
+    comparison = figures.get("telemetry_comparison")
+    if comparison is not None:
         print(format_comparison(comparison), flush=True)
         if not comparison["within_budget"]:
             status = 1
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        args.json.write_text(json.dumps(figures, indent=2) + "\n")
     return status

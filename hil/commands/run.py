@@ -48,6 +48,7 @@ from hil.metrics import tracking_metrics
 from hil.realtime import (
     LoopClock,
     RealtimeLoop,
+    TimingStats,
     format_timing,
     realtime_priority,
     run_lockstep_supervised,
@@ -132,6 +133,8 @@ class NodeResult:
     metrics: dict[str, Any]
     summary: str
     state: State
+    timing_stats: TimingStats | None = None
+    """Real time: the per-period timing of the loop (None in lockstep)."""
 
     @property
     def exit_status(self) -> int:
@@ -218,6 +221,7 @@ def run_controller_node(bus: can.BusABC, options: NodeOptions, *,
     with CanLog(rundir.can_log_path) as log, contextlib.ExitStack() as closing:
         if telemetry is not None:
             closing.callback(telemetry.close)
+        timing_stats = None
         if options.mode == "lockstep":
             period = options.period_s or scenario.timing.control_period_s
             link = LockstepCanLink(bus, period, options.lockstep_timeout_s, log=log,
@@ -245,6 +249,7 @@ def run_controller_node(bus: can.BusABC, options: NodeOptions, *,
                                     telemetry=telemetry)
                 with realtime_priority(options.rt_priority) as priority:
                     rt = loop.run(options.duration_s, stop_event=stop)
+            timing_stats = rt.stats
             info["rt_priority"] = priority
             if options.rt_priority and priority is None:
                 emit(f"hil run: note: could not set SCHED_FIFO priority {options.rt_priority} "
@@ -299,7 +304,8 @@ def run_controller_node(bus: can.BusABC, options: NodeOptions, *,
     summary = format_summary(metrics, timing_text)
     rundir.write_summary(summary)
     emit(summary)
-    return NodeResult(rundir=rundir, metrics=metrics, summary=summary, state=supervisor.state)
+    return NodeResult(rundir=rundir, metrics=metrics, summary=summary, state=supervisor.state,
+                      timing_stats=timing_stats)
 
 
 def _nominal_bitrate(bus: can.BusABC) -> float | None:

@@ -16,6 +16,7 @@ import can
 import numpy as np
 import pytest
 
+from controller.errors import ConfigError
 from hil import cli
 from hil.commands.demo import run_demo
 from hil.commands.run import NodeOptions, run_controller_node
@@ -94,33 +95,71 @@ def test_commands_are_registered():
     assert args.mode == "realtime" and args.rate_hz == 500 and args.interface == "virtual"
     assert parser.parse_args(["demo"]).duration_s == 20.0
     bench = parser.parse_args(["bench-hil"])
-    assert bench.rate_hz == 1000.0 and bench.telemetry == "both" and bench.repeat == 2
+    assert bench.rate_hz == 1000.0 and bench.telemetry == "both" and bench.block_s == 0.25
 
 
-def test_bench_hil_telemetry_ratio_is_on_over_off_of_the_mean_work_per_period():
-    from hil.commands.bench_hil import compare_telemetry, format_comparison
+def test_bench_hil_compares_the_on_and_off_blocks_of_one_run():
+    from hil.commands.bench_hil import AlternatingTelemetry, compare_blocks, format_comparison
+    from hil.realtime import TimingStats
 
-    def figures(work_us, compute_us, record_us, misses):
-        return {"work_mean_us": work_us, "work_p50_us": work_us - 5, "compute_mean_us": compute_us,
-                "compute_p50_us": compute_us - 5, "record_mean_us": record_us,
-                "read_p50_us": 150.0, "write_p50_us": 80.0, "deadline_miss_rate": misses}
+    pushed = []
 
-    runs = {"off": [figures(300, 280, 8, 0.002), figures(340, 320, 8, 0.004)],
-            "on": [figures(330, 290, 22, 0.003), figures(350, 320, 24, 0.001)]}
-    c = compare_telemetry(runs)
-    assert c["runs_each"] == 2
-    assert c["work_mean_ratio"] == pytest.approx(340 / 320)
-    assert c["compute_mean_ratio"] == pytest.approx(305 / 300)
+    class Sink:
+        def push(self, *args):
+            pushed.append(args[-1])
+
+        def close(self):
+            pushed.append("closed")
+
+    gate = AlternatingTelemetry(Sink(), block=10)
+    for k in range(40):
+        gate.push(None, None, None, None, None, k)
+    gate.close()                                         # the rest goes to the telemetry itself
+    assert pushed == [*range(10, 20), *range(30, 40), "closed"]
+
+    stats = TimingStats(period_s=1e-3)
+    for k in range(40):                                  # on blocks: 20 us more work, 15 of it telemetry
+        on = (k // 10) % 2 == 1
+        stats.cycle_ticks.append(k)
+        stats.jitter_s.append(0.9e-3 if k == 35 else 0.0)  # one overrun, in an on block
+        stats.work_s.append((320e-6 if on else 300e-6))
+        stats.compute_ticks.append(k)
+        stats.compute_s.append(285e-6 if on else 280e-6)
+        stats.record_s.append(23e-6 if on else 8e-6)
+    c = compare_blocks(stats, 10)
+    assert c["on_cycles"] == c["off_cycles"] == 20
+    assert c["work_mean_ratio"] == pytest.approx(320 / 300)
+    assert c["compute_mean_ratio"] == pytest.approx(285 / 280)
     assert c["telemetry_block_mean_us"] == pytest.approx(15.0)
+    assert c["on_overrun_rate"] == pytest.approx(1 / 20) and c["off_overrun_rate"] == 0.0
     assert c["within_budget"] and "within budget" in format_comparison(c)
-    runs["on"] = [figures(400, 330, 40, 0.01)] * 2
-    c = compare_telemetry(runs)
+    stats.work_s[:] = [400e-6 if (k // 10) % 2 else 300e-6 for k in range(40)]
+    c = compare_blocks(stats, 10)
     assert not c["within_budget"] and "more than 10%" in format_comparison(c)
 
 
-def test_bench_hil_refuses_a_repeat_below_one(capsys):
-    assert cli.main(["bench-hil", "--repeat", "0"]) == 2
-    assert "--repeat" in capsys.readouterr().err
+def test_bench_hil_paired_ratio_cancels_a_drift_of_the_load():
+    from hil.commands.bench_hil import paired_ratio
+
+    ticks = np.arange(50)                                # blocks off, on, off, on, off
+    block_index = ticks // 10
+    drift = 300e-6 + 2e-6 * block_index                  # the machine gets slower
+    work = drift * np.where(block_index % 2 == 1, 1.05, 1.0)   # telemetry adds 5 %
+    assert paired_ratio(ticks, work, 10) == pytest.approx(1.05, rel=1e-9)
+    ticks = np.arange(60)                                # off, on, ... on: pooling is biased
+    block_index = ticks // 10
+    work = (300e-6 + 6e-6 * block_index) * np.where(block_index % 2 == 1, 1.05, 1.0)
+    pooled = work[block_index % 2 == 1].mean() / work[block_index % 2 == 0].mean()
+    assert abs(paired_ratio(ticks, work, 10) - 1.05) < abs(pooled - 1.05) / 2
+    with pytest.raises(ConfigError, match="two blocks"):
+        paired_ratio(ticks[:10], work[:10], 10)         # an off block only
+
+
+def test_bench_hil_refuses_a_run_shorter_than_two_blocks(capsys):
+    assert cli.main(["bench-hil", "--duration-s", "0.5", "--block-s", "0.5"]) == 2
+    assert "two blocks" in capsys.readouterr().err
+    assert cli.main(["bench-hil", "--block-s", "0"]) == 2
+    assert "--block-s" in capsys.readouterr().err
 
 
 def test_run_controller_node_realtime_without_sensors_faults(tmp_path):
