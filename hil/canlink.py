@@ -63,6 +63,9 @@ DRAIN_MODES = ("poll", "notifier")
 
 #: The three sensor messages a sample is built from (protocol.to_measurement).
 SENSOR_MESSAGES = ("ArmEncoder", "ArmAcceleration", "Pressures")
+#: Messages whose latest frame in a discarded backlog is still checked: the valve's state
+#: (a fault latched before the node started must be seen before it activates).
+_STATE_MESSAGES = ("ValveStatus", "EmulatorHeartbeat")
 
 NODE = "CONTROLLER"
 
@@ -534,18 +537,32 @@ class RealtimeCanLink(_CanLinkBase):
         first period, and checking the thousands that queue while a node starts (its
         telemetry worker takes a second or two) made the first periods 10 ms each. The
         receiver's alive counters are then reset, so the next frame of each message is
-        accepted to resynchronise rather than rejected as skipped.
+        accepted to resynchronise rather than rejected as skipped, and the last ValveStatus
+        and EmulatorHeartbeat of the backlog are checked and kept: a valve fault latched
+        before the node started is known before the loop activates.
 
         Raises:
             TransportError: the bus failed.
         """
+        state_ids = {protocol.database().get_message_by_name(name).frame_id for name in _STATE_MESSAGES}
+        latest: dict[int, can.Message] = {}
         n = 0
-        while n < max_frames and self._recv(0.0) is not None:
+        while n < max_frames:
+            msg = self._recv(0.0)
+            if msg is None:
+                break
             n += 1
+            if msg.arbitration_id in state_ids and not msg.is_extended_id:
+                latest[msg.arbitration_id] = msg
             if len(self._pending_log) > self.max_log_queue:
                 self.flush_log()
         self.flush_log()
         self.receiver.reset()
+        for msg in latest.values():
+            n -= 1                                   # checked after all: not discarded
+            decoded = self._accept(msg)
+            if decoded is not None:
+                self._on_accepted(decoded)
         self.discarded_at_start += n
         return n
 

@@ -304,15 +304,19 @@ class RealtimeLoop:
             run (None: until the duration is over).
         manage_gc: pause the garbage collector around the loop.
         telemetry: a :class:`hil.telemetry.Telemetry` that gets every ACTIVE period with its
-            timing (a list append on the loop thread; Rerun runs in a worker process), the
-            link's frame counts every ``TELEMETRY_CAN_PERIOD_S``; None builds nothing.
+            timing (one row written to a ring shared with the telemetry's worker process),
+            the link's frame counts every ``TELEMETRY_CAN_PERIOD_S``; None builds nothing.
+        telemetry_gate: if given, telemetry's work (the timing dict, the frame counts, the
+            push) is done only in the periods k it returns True for (``hil bench-hil``
+            compares blocks with telemetry on and off in one run).
     """
 
     def __init__(self, controller: Controller, link: RealtimeLink, supervisor: Supervisor,
                  period_s: float, *, clock: Clock | None = None, recorder: Recorder | None = None,
                  heartbeat_period_s: float = 0.1, startup_timeout_s: float = 2.0,
                  reset_valve_fault_at_start: bool = True, fault_hold_s: float | None = 1.0,
-                 manage_gc: bool = True, telemetry=None) -> None:
+                 manage_gc: bool = True, telemetry=None,
+                 telemetry_gate: Callable[[int], bool] | None = None) -> None:
         if not period_s > 0.0:
             raise ValueError("period_s must be > 0")
         self.controller = controller
@@ -327,6 +331,7 @@ class RealtimeLoop:
         self.fault_hold_s = fault_hold_s
         self.manage_gc = manage_gc
         self.telemetry = telemetry
+        self.telemetry_gate = telemetry_gate
 
     def run(self, duration_s: float, stop_event: threading.Event | None = None) -> RealtimeResult:
         """Run ``duration_s`` of ACTIVE control (plus the start-up wait); see the class docstring."""
@@ -334,6 +339,7 @@ class RealtimeLoop:
         clock, link, sup, ctrl = self.clock, self.link, self.supervisor, self.controller
         rec = self.recorder
         telemetry = self.telemetry
+        gate = self.telemetry_gate
         can_every = max(1, int(round(TELEMETRY_CAN_PERIOD_S / period)))
         stats = TimingStats(period_s=period)
         n_active = int(round(duration_s / period))
@@ -470,7 +476,7 @@ class RealtimeLoop:
                                         row = SensorSample(t_s=t_ctrl, measurement=sample.measurement)
                                         if rec is not None:
                                             rec.record(row, command, ctrl.signals)
-                                        if telemetry is not None:
+                                        if telemetry is not None and (gate is None or gate(k)):
                                             telemetry.push(
                                                 row, command, ctrl.signals,
                                                 timing={"jitter_s": late, "compute_s": t3 - t0,

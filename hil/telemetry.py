@@ -2,9 +2,9 @@
 
 The control loop never calls Rerun. :meth:`Telemetry.push` packs the period (sample,
 command, the controller's signals, its timing) into the next row of a ring of float rows in
-memory shared with a worker process (``python -m hil.telemetry --worker``, niced), about
-2 us, and advances the ring's write index: no conversion, pipe, system call or thread on
-the loop's side. The worker owns the recording stream: every ``flush_interval_s`` (0.1 s)
+memory shared with a worker process (``python -m hil.telemetry --worker``, niced), 1-1.5
+us hot and 5-10 us in a 1 kHz loop, and advances the ring's write index: per period, no
+conversion, pipe, system call or thread on the loop's side. The worker owns the recording stream: every ``flush_interval_s`` (0.1 s)
 of its own clock it takes the rows written, sends one ``rr.send_columns`` per entity
 (:mod:`hil.blueprint` has the layout) on the ``time`` (plant time) and ``tick`` (loop
 sequence) timelines and starts a flush of the sinks. The 3D arm is sent at no more than
@@ -419,7 +419,7 @@ def _keyed(samples: list[tuple]) -> tuple[np.ndarray, np.ndarray, list[str], np.
         try:
             values = np.array([list(m.values()) for _t, _k, m in samples], dtype=float)
             return t_ns, ticks, list(first), values.reshape(len(samples), len(first))
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             pass
     keys: dict[str, int] = {}
     for _t, _k, mapping in samples:
@@ -429,11 +429,14 @@ def _keyed(samples: list[tuple]) -> tuple[np.ndarray, np.ndarray, list[str], np.
     for i, (_t, _k, mapping) in enumerate(samples):
         for key, value in mapping.items():
             if isinstance(value, (int, float)) and not isinstance(value, bool):
-                values[i, keys[key]] = value
+                try:
+                    values[i, keys[key]] = value
+                except OverflowError:                 # an int beyond a double: not a count
+                    pass
     return t_ns, ticks, list(keys), values
 
 
-#: Row layout of the table the logger thread builds from the pushed tuples (and the study
+#: Row layout of the ring's rows (see Telemetry.push) and of the tables the worker sends (and the study
 #: writer from a Recording): time, tick, the measurement, the command, z, then the law's
 #: terms (NaN for a PID) and theta_hat.
 (_R_T, _R_TICK, _R_Q, _R_P1, _R_P2, _R_U, _R_SAT, _R_ZT, _R_QD, _R_UUN, _R_UA, _R_US, _R_Z1, _R_Z2,
@@ -578,9 +581,9 @@ class _EntityWriter:
         ``tracking=False`` leaves out q, q_d, e (sent by :meth:`send_tracking` at another
         rate); ``saturation=False`` the saturation events (found by :meth:`saturation`).
         """
-        self._send_timing(timing)
+        self.send_timing(timing)
         if can:
-            self._send_can(can)
+            self.send_can(can)
         if len(table) == 0:
             return
         t, ticks = table[:, _R_T], table[:, _R_TICK].astype(np.int64)
@@ -612,7 +615,7 @@ class _EntityWriter:
             self.send_bounds(t[keep], ticks[keep])
         self.last_t, self.last_tick = float(t[-1]), int(ticks[-1])
 
-    def _send_timing(self, timing: list[tuple] | None) -> None:
+    def send_timing(self, timing: list[tuple] | None) -> None:
         """Groups (t_ns, ticks, keys, values) of loop timing: ``*_s`` keys shown in us."""
         for t_k, k_k, keys, values in timing or ():
             if len(t_k) == 0:
@@ -648,7 +651,7 @@ class _EntityWriter:
             for path, value in zip(layout.THETA, self.truth_theta):
                 self.scalars(f"{path}/true", t_ns, ticks, np.full(n, float(value)), idx)
 
-    def _send_can(self, can: list[tuple]) -> None:
+    def send_can(self, can: list[tuple]) -> None:
         flat = []
         for t, k, mapping in can:
             values: dict[str, float] = {}
@@ -737,10 +740,11 @@ class Telemetry:
     that owns the recording stream and the sinks. The loop's side is a ring of float rows
     in memory shared with the worker (a memfd, or an unlinked temporary file, mapped by
     both): :meth:`push` packs the period into the next row (one ``struct.pack_into``,
-    ~2 us) and advances the ring's write index. Nothing else happens per period: no
+    1-1.5 us hot) and advances the ring's write index. Nothing else happens per period: no
     conversion, no pipe, no system call, no thread; the worker takes the rows every
     ``flush_interval_s`` of its own clock. What is irregular and rare (events, CAN
-    counters, timing of an unexpected key set) goes through a non-blocking pipe.
+    counters every few periods, timing of an unexpected key set) is pickled into a
+    non-blocking pipe. :meth:`push` never blocks and never raises.
 
     Why not a logger thread in the loop's process: ``rr.send_columns`` holds the GIL for
     up to a millisecond, and any thread that wakes on its own clock takes the GIL from the
@@ -813,7 +817,11 @@ class Telemetry:
             port = config.serve_grpc_port or free_port()
             self.serve_url = f"rerun+http://127.0.0.1:{port}/proxy"
         geometry = ArmGeometry.from_params(arm) if arm is not None else None
-        ring_fd, self._ring = _open_ring(config.buffer_rows)
+        try:
+            ring_fd, self._ring = _open_ring(config.buffer_rows)
+        except TelemetryError:
+            self._stop_viewer()
+            raise
         init = {"recording_id": self.recording_id, "name": name, "description": description,
                 "blueprint": self.blueprint,
                 "rrd_path": str(self.rrd_path) if self.rrd_path is not None else None,
@@ -825,18 +833,21 @@ class Telemetry:
                 "ring_fd": ring_fd, "ring_rows": config.buffer_rows}
         try:
             self._proc = _start_worker(ring_fd)
+        except TelemetryError:
+            self._ring.close()
+            self._stop_viewer()
+            raise
         finally:
             os.close(ring_fd)                      # both sides keep their mapping
         self._fd = self._proc.stdin.fileno()
         try:
             self._send(init, block=True)
             kind, detail = self._reply(timeout_s=60.0)
+            if kind != "ready":
+                raise TelemetryError(f"telemetry: {detail}")
         except TelemetryError:
-            self._proc.kill()
+            self._abandon_worker()
             raise
-        if kind != "ready":
-            self._proc.wait(10)
-            raise TelemetryError(f"telemetry: {detail}")
         os.set_blocking(self._fd, False)          # the loop never waits for the worker
         _grow_pipe(self._fd)
         if self.rrd_path is not None:
@@ -878,7 +889,7 @@ class Telemetry:
             z_true = truth.z_rad
             if truth.theta is not self._truth_theta:
                 self._truth_theta = truth.theta
-                self._send(("truth", tuple(truth.theta)), block=True)
+                self._send(("truth", tuple(truth.theta)))
         else:
             z_true = math.nan
         if not timing:
@@ -893,8 +904,8 @@ class Telemetry:
         offset = _RING_HEADER + (n & self._mask) * _RING_ROW.size
         m = sample.measurement
         sat = 1.0 if command.saturated else 0.0
-        # One pack_into with the attributes read in its arguments: 0.6 us, where building
-        # the row as a tuple first cost 1.4 us.
+        # One pack_into with the attributes read in its arguments (0.6 us hot): building the
+        # row as a tuple first cost 1.4 us.
         try:
             if type(signals) is ArcSignals:
                 _pack_row(self._ring, offset, t, tick, m.q_rad, m.p1_pa, m.p2_pa, command.u_v, sat,
@@ -944,13 +955,17 @@ class Telemetry:
         worker before the row that uses them); another one goes through the pipe."""
         if self._timing_keys is None:
             keys = tuple(timing)[:MAX_TIMING_KEYS]
-            self._timing_keys, self._timing_len = keys, len(keys)
+            if len(timing) > MAX_TIMING_KEYS:
+                self.errors.append(f"timing keys beyond the first {MAX_TIMING_KEYS} not logged: "
+                                   f"{list(timing)[MAX_TIMING_KEYS:]}")
+            self._timing_keys, self._timing_len = keys, len(timing)
             getter = itemgetter(*keys)
             self._timing_get = getter if len(keys) > 1 else (lambda m, _g=getter: (_g(m),))
             self._timing_pad = (math.nan,) * (MAX_TIMING_KEYS - len(keys))
-            self._send(("timing_keys", keys), block=True)
-            if len(timing) == len(keys):
-                return self._timing_get(timing) + self._timing_pad
+            # Before the first row with them: the worker reads the ring's index before the
+            # pipe, and holds rows with timing until it knows their keys.
+            self._send(("timing_keys", keys))
+            return self._timing_get(timing) + self._timing_pad
         self._send(("timing", t, tick, dict(timing)))
         return self._timing_nan
 
@@ -1025,10 +1040,9 @@ class Telemetry:
             self._proc.wait(30.0)
         except (OSError, subprocess.TimeoutExpired):
             self._proc.kill()
-        try:
-            self._ring.close()
-        except BufferError:                        # pragma: no cover - no views are kept
-            pass
+            self._proc.wait()
+        self._proc.stdout.close()
+        self._ring.close()
         if self.dropped_rows:
             self.errors.append(f"{self.dropped_rows} periods of telemetry dropped "
                                f"(the worker was {self.config.buffer_rows} periods behind)")
@@ -1044,6 +1058,23 @@ class Telemetry:
         for err in self.errors:
             print(f"telemetry: {err}", file=sys.stderr)
 
+    def _abandon_worker(self) -> None:
+        """After a failed start: end the worker, close its pipes, the ring and a viewer."""
+        self._closed = self._dead = True
+        self._proc.kill()
+        self._proc.wait()
+        for stream in (self._proc.stdin, self._proc.stdout):
+            try:
+                stream.close()
+            except OSError:
+                pass
+        self._ring.close()
+        self._stop_viewer()
+
+    def _stop_viewer(self) -> None:
+        if self.viewer is not None:
+            self.viewer.process.terminate()
+
     def __enter__(self) -> Telemetry:  # noqa: PYI034
         return self
 
@@ -1054,9 +1085,15 @@ class Telemetry:
 
     def _send(self, message: Any, block: bool = False, closing: bool = False) -> None:
         """Queue ``message`` (length-prefixed pickle) for the worker and write what the pipe
-        takes without waiting (``block``: all of it). Past :data:`_MAX_OUT` queued bytes,
-        it is dropped (counted)."""
-        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        takes without waiting. Past :data:`_MAX_OUT` queued bytes, or if it does not pickle,
+        it is dropped (counted). ``block`` (start and close only, never from the loop's
+        calls): write all of it, and raise :class:`TelemetryError` if the worker is gone."""
+        try:
+            data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception as exc:  # noqa: BLE001  e.g. a CAN mapping holding an object
+            if len(self.errors) < 20:
+                self.errors.append(f"telemetry message not sent: {type(exc).__name__}: {exc}")
+            return
         with self._wlock:
             if self._dead or (self._closed and not closing):
                 return
@@ -1114,11 +1151,14 @@ def _open_ring(rows: int) -> tuple[int, mmap.mmap]:
             os.unlink(name)
         os.ftruncate(fd, size)
         ring = mmap.mmap(fd, size)
-        # Touch every page now: a first write to a page faults, and in a VM at 1 kHz that
-        # was a fault every 14 periods on the loop's time.
-        zeros = bytes(mmap.PAGESIZE)
-        for offset in range(0, size - mmap.PAGESIZE + 1, mmap.PAGESIZE):
-            ring[offset:offset + mmap.PAGESIZE] = zeros
+        # Touch every page now (a first write to a page faults, and in a VM at 1 kHz that was
+        # a fault every 14 periods on the loop's time), with all-ones bytes: NaN doubles, so
+        # that no row's sequence number matches before it is written. The header is zero.
+        ones = b"\xff" * mmap.PAGESIZE
+        for offset in range(0, size, mmap.PAGESIZE):
+            end = min(size, offset + mmap.PAGESIZE)
+            ring[offset:end] = ones[:end - offset]
+        ring[:_RING_HEADER] = bytes(_RING_HEADER)
         return fd, ring
     except OSError as exc:
         raise TelemetryError(f"cannot create the telemetry buffer ({size} bytes): {exc}") from exc
@@ -1178,6 +1218,8 @@ class _Worker:
         finally:
             os.close(fd)
         self.timing_keys: tuple[str, ...] = ()
+        self.held: np.ndarray | None = None          # rows waiting for their timing keys
+        self.held_since = math.inf
         self.can: list[tuple] = []
         self.timing: list[tuple] = []
         self.events: list[tuple[float, str, str]] = []
@@ -1188,7 +1230,15 @@ class _Worker:
     # ------------------------------------------------------------------ inputs
 
     def message(self, message: tuple) -> bool:
-        """One pipe message; True for "close"."""
+        """One pipe message; True for "close". A malformed one is noted and skipped."""
+        try:
+            return self._message(message)
+        except Exception as exc:  # noqa: BLE001  one bad message must not stop the worker
+            if len(self.errors) < 20:
+                self.errors.append(f"message: {type(exc).__name__}: {exc}")
+            return False
+
+    def _message(self, message: tuple) -> bool:
         kind = message[0]
         if kind == "events":
             self.events.extend(message[1])
@@ -1206,39 +1256,71 @@ class _Worker:
 
     # ------------------------------------------------------------------ sending
 
+    def hold_for_keys(self, rows: np.ndarray, final: bool) -> np.ndarray:
+        """``rows`` to send now: rows with timing values wait (up to 1 s) until the message
+        naming their keys has come, which is sent before the first such row but may still
+        be queued in the pipe."""
+        if self.held is not None:
+            rows = np.concatenate([self.held, rows])
+            self.held = None
+        if (self.timing_keys or final or not len(rows)
+                or not np.isfinite(rows[:, _NCOLS:_NCOLS + MAX_TIMING_KEYS]).any()):
+            self.held_since = math.inf
+            return rows
+        now = time.monotonic()
+        self.held_since = min(self.held_since, now)
+        if now - self.held_since > 1.0:
+            if len(self.errors) < 20:
+                self.errors.append("timing keys never came: timing of the first periods not logged")
+            self.held_since = math.inf
+            return rows
+        self.held = rows
+        return rows[:0]
+
     def batch(self, rows: np.ndarray, final: bool) -> None:
-        """Send ``rows`` of the ring and what the pipe brought since the last batch."""
+        """Send ``rows`` of the ring and what the pipe brought since the last batch. Each
+        part (piped timing, CAN counters, the rows, events) is sent on its own: a bad value
+        in one costs that part only (noted in the errors)."""
         w = self.writer
+        rows = self.hold_for_keys(rows, final)
         can, self.can = self.can, []
         piped, self.timing = self.timing, []
-        try:
-            table = rows[:, :_NCOLS]
-            timing: list[tuple] = []
-            k = len(self.timing_keys)
-            if k and len(rows):
-                ticks = table[:, _R_TICK].astype(np.int64)
-                timing.append((_ns(table[:, _R_T]), ticks, list(self.timing_keys),
-                               rows[:, _NCOLS:_NCOLS + k]))
-            if piped:
-                timing.extend(_keyed_groups(piped))
-            if len(table) or can or timing:
-                if self.every > 1:
-                    w.saturation(table)
-                    keep = table[:, _R_TICK].astype(np.int64) % self.every == 0
-                    groups = []
-                    for t_k, k_k, keys, values in timing:
-                        on = k_k % self.every == 0
-                        groups.append((t_k[on], k_k[on], keys, values[on]))
-                    w.send_table(table[keep], groups, can, saturation=False)
-                else:
-                    w.send_table(table, timing, can)       # may add saturation events
-            if final:
-                self.finish()
-            events, self.events = self.events, []
-            w.send_events(events + _take(w.events))
-        except Exception as exc:  # noqa: BLE001  a bad batch must not stop the logging
-            if len(self.errors) < 20:
-                self.errors.append(f"batch: {type(exc).__name__}: {exc}")
+        table = rows[:, :_NCOLS]
+        every = self.every
+        keep = table[:, _R_TICK].astype(np.int64) % every == 0 if every > 1 else slice(None)
+
+        def thin(groups: list[tuple]) -> list[tuple]:
+            if every == 1:
+                return groups
+            return [(t_k[on], k_k[on], keys, values[on]) for t_k, k_k, keys, values in groups
+                    for on in (k_k % every == 0,)]
+
+        def part(name: str, send: Any) -> None:
+            try:
+                send()
+            except Exception as exc:  # noqa: BLE001  a bad part must not stop the logging
+                if len(self.errors) < 20:
+                    self.errors.append(f"{name}: {type(exc).__name__}: {exc}")
+
+        k = len(self.timing_keys)
+        if k and len(rows):
+            ring_timing = [(_ns(table[:, _R_T]), table[:, _R_TICK].astype(np.int64),
+                            list(self.timing_keys), rows[:, _NCOLS:_NCOLS + k])]
+            part("timing", lambda: w.send_timing(thin(ring_timing)))
+        if piped:
+            part("piped timing", lambda: w.send_timing(thin(_keyed_groups(piped))))
+        if can:
+            part("CAN counters", lambda: w.send_can(can))
+        if len(table):
+            if every > 1:
+                part("saturation", lambda: w.saturation(table))
+                part("rows", lambda: w.send_table(table[keep], None, None, saturation=False))
+            else:
+                part("rows", lambda: w.send_table(table, None, None))   # may add saturation events
+        if final:
+            part("finish", self.finish)
+        events, self.events = self.events, []
+        part("events", lambda: w.send_events(events + _take(w.events)))
         try:
             self.rec.flush(timeout_sec=0.0)       # start it now: a kill loses ~1 batch
         except Exception as exc:  # noqa: BLE001  a slow or gone sink must not stop the logger
@@ -1279,6 +1361,11 @@ class RingReader:
     """The worker's side of the ring :class:`Telemetry` writes: rows in the layout ``_R_*``,
     the timing slots, the row's sequence number (written last); a header of two counters,
     rows written (the loop's) and rows taken (this reader's, which frees their slots).
+
+    There is no memory fence: a row is complete once the write index covers it where
+    stores become visible in program order (x86-64). On a weaker memory model (aarch64)
+    the sequence-number check catches a row not yet written (the ring starts as NaN), not
+    one whose number is visible before its other values.
 
     Args:
         buffer: the shared mapping (header and ``rows`` rows).
@@ -1339,6 +1426,7 @@ class _FrameReader:
         self.fd = fd
         self.buffer = bytearray()
         self.eof = False
+        self.errors: list[str] = []
 
     def read(self) -> list[Any]:
         """What one ``os.read`` brought, as whole messages (EOF sets :attr:`eof`)."""
@@ -1357,7 +1445,10 @@ class _FrameReader:
             (n,) = _FRAME_LEN.unpack_from(self.buffer)
             if len(self.buffer) < head + n:
                 break
-            out.append(pickle.loads(bytes(self.buffer[head:head + n])))
+            try:
+                out.append(pickle.loads(bytes(self.buffer[head:head + n])))
+            except Exception as exc:  # noqa: BLE001  one bad message must not stop the worker
+                self.errors.append(f"message: {type(exc).__name__}: {exc}")
             del self.buffer[:head + n]
         return out
 
@@ -1404,6 +1495,8 @@ def _worker_main() -> int:
             closing = False
             for message in reader.read():
                 closing = worker.message(message) or closing
+            worker.errors.extend(reader.errors)
+            reader.errors.clear()
             if closing:
                 reply(("closed", worker.close()))
                 return 0
@@ -1424,7 +1517,7 @@ def _worker_main() -> int:
 
 
 def _take(items: list) -> list:
-    """Remove and return the items of a list another thread only appends to.
+    """Remove and return the items of a list (safe against a thread that only appends).
 
     ``del items[:n]`` is one operation under the GIL, and appends land after ``n``: no
     item is lost, unlike swapping the list for a new one under an appending thread.

@@ -11,16 +11,20 @@ latency, plus the tracking error.
 
 Telemetry on against off (``--telemetry both``, the default): in the same run, telemetry
 (``telemetry.rrd`` written by the worker process, as in every ``hil run``) is on in every
-other block of ``--block-s`` (0.25 s) and off in the blocks between, and the work and
+other block of ``--block-s`` (1 s) and off in the blocks between: in an off block the
+loop builds no timing dict, reads no frame counts and pushes nothing. The work and
 compute per period of each on block are compared with those of the off blocks beside it
-(:func:`paired_ratio`), as on/off ratios of the mean and the median. Alternating within
-one run pairs the two under the same load: two separate runs on this shared 2-core
-machine differed by 10-15 % with telemetry the same, and within a run the load drifts by
-as much over a few seconds. The mean carries everything telemetry adds on the loop's side (each push, the
-CAN counters piped every 0.1 s) and what the worker process takes from it (caches, the
+(:func:`paired_ratio`), leaving out the first :data:`SETTLE_S` (0.25 s) of every block (the
+worker takes a block's last rows up to 0.1 s later), as on/off ratios of the mean and the
+median. Alternating within one run pairs the two under the same load: two separate runs
+on this shared 2-core machine differed by 10-15 % with telemetry the same, and within a
+run the load drifts by as much over a few seconds. The mean carries what telemetry adds
+on the loop's side (the timing dict, each push, the CAN counters piped every 0.1 s) and
+what the worker process, busy with the on block's rows, takes from the loop (caches, the
 other core), which shows in read and write. Telemetry may add at most 10 %
-(:data:`TELEMETRY_BUDGET`, on the mean work); the command exits 1 beyond it. The run's
-``telemetry.rrd`` then holds the on blocks only. ``--telemetry on``/``off`` run it whole.
+(:data:`TELEMETRY_BUDGET`, on the mean work); the command exits 1 beyond it, or if a run
+cut short has no pair of blocks to compare. The run's ``telemetry.rrd`` then holds the on
+blocks only. ``--telemetry on``/``off`` run it whole.
 
 Absolute timings on a shared machine are noisy: the fractions of the period and the
 ratios are the figures to compare. The run directory holds the usual files plus
@@ -31,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -51,22 +56,15 @@ from hil.hub import child_env, remote_hub, set_fifo, stop_process
 TELEMETRY_MODES = ("both", "on", "off")
 
 
-class AlternatingTelemetry:
-    """A :class:`hil.telemetry.Telemetry` that takes the periods of every other block of
-    ``block`` ticks (the odd blocks) and drops the others, for on/off comparisons in one
-    run; everything else (events, close) goes to the telemetry itself."""
+def on_block(block: int):
+    """The telemetry gate of an on/off comparison: on in the odd blocks of ``block`` periods."""
+    return lambda k: (k // block) % 2 == 1
 
-    def __init__(self, telemetry, block: int) -> None:
-        self.telemetry = telemetry
-        self.block = block
 
-    def push(self, sample, command, signals, timing=None, can=None, tick=None) -> None:
-        if tick is not None and (tick // self.block) % 2:
-            self.telemetry.push(sample, command, signals, timing, can, tick)
-
-    def __getattr__(self, name: str):
-        return getattr(self.telemetry, name)
-
+#: Seconds at the start of each block left out of the comparison: the worker takes a
+#: block's rows up to one flush interval (0.1 s) later, so its work on an on block's last
+#: rows falls into the next block.
+SETTLE_S = 0.25
 
 
 def emulator_command(url: str, options: NodeOptions, command_timeout_s: float) -> list[str]:
@@ -83,7 +81,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``bench-hil`` sub-command."""
     p = subparsers.add_parser("bench-hil", help="real-time loop timing at 1 kHz over the two-process hub",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--duration-s", type=float, default=5.0, help="controller time of the run (default 5)")
+    p.add_argument("--duration-s", type=float, default=10.0, help="controller time of the run (default 10)")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="loop and sensor rate (default 1000)")
     p.add_argument("--rt-priority", type=int, default=50,
                    help="SCHED_FIFO priority of the loop thread, 0 for none (default 50)")
@@ -96,8 +94,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--telemetry", choices=TELEMETRY_MODES, default="both",
                    help="both (default): telemetry on in every other block of the run, compared "
                         "with the blocks between; on or off: the whole run")
-    p.add_argument("--block-s", type=float, default=0.25,
-                   help="with --telemetry both: length of the on and off blocks (default 0.25 s)")
+    p.add_argument("--block-s", type=float, default=1.0,
+                   help="with --telemetry both: length of the on and off blocks (default 1 s; "
+                        f"the first {SETTLE_S:g} s of each is left out)")
     p.add_argument("--out", type=Path, default=Path("runs"), help="root of run directories")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     p.set_defaults(func=run)
@@ -109,8 +108,8 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
     """Hub + emulator subprocess + controller loop here; returns the benchmark figures.
 
     ``alternate_block_s``: telemetry on in every other block of that length only, and the
-    figures get a ``"telemetry"`` comparison of the on and off blocks
-    (:func:`compare_blocks`).
+    figures get a ``"telemetry_comparison"`` of the on and off blocks
+    (:func:`compare_blocks`; ``{"error": ...}`` if the run had no pair of blocks).
     """
     if options.mode != "realtime":
         raise ConfigError("bench-hil measures the real-time loop")
@@ -121,7 +120,7 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
     block = None
     if alternate_block_s is not None and prepared.telemetry is not None:
         block = max(1, int(round(alternate_block_s * options.rate_hz)))
-        prepared.telemetry = AlternatingTelemetry(prepared.telemetry, block)
+        prepared.telemetry_gate = on_block(block)
     tmp = Path(tempfile.mkdtemp(prefix="hil-bench-"))
     hub_log, emu_log = tmp / "hub.log", tmp / "emulator.log"
     result = None
@@ -180,7 +179,11 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
         "telemetry": "off" if options.no_rrd else ("alternating" if block else "on"),
     }
     if block is not None and result.timing_stats is not None:
-        figures["telemetry_comparison"] = compare_blocks(result.timing_stats, block)
+        settle = int(round(SETTLE_S * options.rate_hz))
+        try:
+            figures["telemetry_comparison"] = compare_blocks(result.timing_stats, block, settle)
+        except ConfigError as exc:                   # a run cut short: no pair of blocks
+            figures["telemetry_comparison"] = {"error": str(exc)}
     result.metrics["bench"].update(figures)
     result.rundir.write_metrics(result.metrics)
     return figures
@@ -210,18 +213,22 @@ def format_figures(f: dict) -> str:
     ])
 
 
-def paired_ratio(ticks: np.ndarray, values: np.ndarray, block: int, statistic=np.mean) -> float:
+def paired_ratio(ticks: np.ndarray, values: np.ndarray, block: int, statistic=np.mean,
+                 settle: int = 0) -> float:
     """On/off ratio of ``statistic`` of ``values`` by blocks of ``block`` ticks (odd: on):
     each on block against the mean of the off blocks either side, which cancels a drift
-    of the machine's load; the ratios are averaged. Blocks with fewer than half their
-    periods (the last one, say) are left out.
+    of the machine's load; the ratios are averaged. The first ``settle`` ticks of each
+    block are left out, and so are blocks with fewer than half their other periods (the
+    last one, say).
 
     Raises:
         ConfigError: not one on block next to an off block.
     """
+    kept = ticks % block >= settle
+    ticks, values = ticks[kept], values[kept]
     index = ticks // block
     per = {int(i): float(statistic(values[index == i])) for i in np.unique(index)
-           if np.count_nonzero(index == i) >= max(1, block // 2)}
+           if np.count_nonzero(index == i) >= max(1, (block - settle) // 2)}
     ratios = []
     for i, value in per.items():
         if i % 2 == 1:
@@ -234,25 +241,28 @@ def paired_ratio(ticks: np.ndarray, values: np.ndarray, block: int, statistic=np
     return float(np.mean(ratios))
 
 
-def compare_blocks(stats, block: int) -> dict:
+def compare_blocks(stats, block: int, settle: int = 0) -> dict:
     """Telemetry on against off within one run, from its :class:`hil.realtime.TimingStats`:
     the per-period timing of the on blocks (odd blocks of ``block`` ticks,
-    :class:`AlternatingTelemetry`) against the off blocks, as :func:`paired_ratio` ratios;
-    the pooled means and medians of each kind are given too. Only the periods that computed
-    and sent a command count; work, compute and record are split by the tick of their
-    period; a cycle overran if it ended after the next deadline (jitter + work > period).
+    :func:`on_block`) against the off blocks, as :func:`paired_ratio` ratios; the pooled
+    means and medians of each kind are given too. Only the periods that computed and sent a
+    command count, and not the first ``settle`` of each block; work, compute and record
+    are split by the tick of their period; a cycle overran if it ended after the next
+    deadline (jitter + work > period).
     """
     period = stats.period_s
     compute_ticks = np.asarray(stats.compute_ticks)
+    compute, record = np.asarray(stats.compute_s), np.asarray(stats.record_s)
+    settled = compute_ticks % block >= settle
+    compute_ticks, compute, record = compute_ticks[settled], compute[settled], record[settled]
     # the cycles that computed and sent a command: the start-up wait (short cycles, all in
     # the first, off, block) and a fault's safe-state cycles are not the loop's work
     active = np.isin(np.asarray(stats.cycle_ticks), compute_ticks)
     cycle_ticks = np.asarray(stats.cycle_ticks)[active]
     work, late = np.asarray(stats.work_s)[active], np.asarray(stats.jitter_s)[active]
-    compute, record = np.asarray(stats.compute_s), np.asarray(stats.record_s)
     on_cycle = (cycle_ticks // block) % 2 == 1
     on_compute = (compute_ticks // block) % 2 == 1
-    out: dict = {"block_periods": block, "budget": TELEMETRY_BUDGET}
+    out: dict = {"block_periods": block, "settle_periods": settle, "budget": TELEMETRY_BUDGET}
     for kind, cycles, computed in (("on", on_cycle, on_compute), ("off", ~on_cycle, ~on_compute)):
         if not cycles.any() or not computed.any():
             raise ConfigError(f"no {kind} block in the run: --duration-s must cover at least two "
@@ -264,10 +274,10 @@ def compare_blocks(stats, block: int) -> dict:
         out[f"{kind}_compute_p50_us"] = float(np.median(compute[computed]) * 1e6)
         out[f"{kind}_record_mean_us"] = float(record[computed].mean() * 1e6)
         out[f"{kind}_overrun_rate"] = float(np.mean(late[cycles] + work[cycles] > period))
-    out["work_mean_ratio"] = paired_ratio(cycle_ticks, work, block)
-    out["work_p50_ratio"] = paired_ratio(cycle_ticks, work, block, np.median)
-    out["compute_mean_ratio"] = paired_ratio(compute_ticks, compute, block)
-    out["compute_p50_ratio"] = paired_ratio(compute_ticks, compute, block, np.median)
+    out["work_mean_ratio"] = paired_ratio(cycle_ticks, work, block, settle=settle)
+    out["work_p50_ratio"] = paired_ratio(cycle_ticks, work, block, np.median, settle)
+    out["compute_mean_ratio"] = paired_ratio(compute_ticks, compute, block, settle=settle)
+    out["compute_p50_ratio"] = paired_ratio(compute_ticks, compute, block, np.median, settle)
     out["telemetry_block_mean_us"] = out["on_record_mean_us"] - out["off_record_mean_us"]
     out["within_budget"] = out["work_mean_ratio"] <= TELEMETRY_BUDGET
     return out
@@ -275,9 +285,10 @@ def compare_blocks(stats, block: int) -> dict:
 
 def format_comparison(c: dict) -> str:
     return "\n".join([
-        f"telemetry on/off, alternate blocks of {c['block_periods']} periods in this run "
-        f"({c['on_cycles']} cycles on, {c['off_cycles']} off); ratio = each on block against "
-        f"the off blocks beside it, averaged; budget {c['budget']:.2f} on the mean work:",
+        f"telemetry on/off, alternate blocks of {c['block_periods']} periods in this run, the "
+        f"first {c['settle_periods']} of each left out ({c['on_cycles']} cycles on, "
+        f"{c['off_cycles']} off); ratio = each on block against the off blocks beside it, "
+        f"averaged; budget {c['budget']:.2f} on the mean work:",
         f"  work/period       mean {c['work_mean_ratio']:.3f}  p50 {c['work_p50_ratio']:.3f}   "
         f"(pooled: mean {c['on_work_mean_us']:.0f} / {c['off_work_mean_us']:.0f} us, p50 "
         f"{c['on_work_p50_us']:.0f} / {c['off_work_p50_us']:.0f} us)",
@@ -293,8 +304,9 @@ def format_comparison(c: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not (args.block_s > 0.0):
-        raise ConfigError(f"--block-s must be > 0, got {args.block_s}")
+    if not (math.isfinite(args.block_s) and args.block_s > SETTLE_S):
+        raise ConfigError(f"--block-s must be longer than the {SETTLE_S:g} s left out of "
+                          f"each block, got {args.block_s}")
     options = NodeOptions(mode="realtime", duration_s=args.duration_s, rate_hz=args.rate_hz,
                           sensor_timeout_s=args.sensor_timeout_s, out=args.out,
                           rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
@@ -312,7 +324,10 @@ def run(args: argparse.Namespace) -> int:
     print(format_figures(figures), flush=True)
     status = 1 if figures["outcome"] == "fault" else 0
     comparison = figures.get("telemetry_comparison")
-    if comparison is not None:
+    if comparison is not None and "error" in comparison:
+        print(f"telemetry on/off: not measured ({comparison['error']})", flush=True)
+        status = 1
+    elif comparison is not None:
         print(format_comparison(comparison), flush=True)
         if not comparison["within_budget"]:
             status = 1

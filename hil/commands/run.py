@@ -153,6 +153,8 @@ class PreparedNode:
     recorder: Recorder
     telemetry: Any
     supervisor: Supervisor
+    telemetry_gate: Callable[[int], bool] | None = None
+    """Real time: telemetry only in the periods this returns True for (RealtimeLoop)."""
 
 
 def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | None = None,
@@ -209,6 +211,18 @@ def run_controller_node(bus: can.BusABC, options: NodeOptions, *,
     if prepared is None:
         prepared = prepare_controller_node(
             options, can_bitrate_bps=getattr(bus, "bitrate", None) or _nominal_bitrate(bus), emit=emit)
+    try:
+        return _run_prepared(bus, prepared, stop_event=stop_event, emit=emit,
+                             extra_metrics=extra_metrics)
+    finally:
+        if prepared.telemetry is not None:
+            prepared.telemetry.close()       # idempotent; here if the run failed before it did
+
+
+def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
+                  stop_event: threading.Event | None, emit: Callable[[str], None],
+                  extra_metrics: dict[str, Any] | None) -> NodeResult:
+    options = prepared.options
     scenario, case, controller = prepared.scenario, prepared.case, prepared.controller
     rundir, recorder, telemetry = prepared.rundir, prepared.recorder, prepared.telemetry
     supervisor = prepared.supervisor
@@ -246,7 +260,7 @@ def run_controller_node(bus: can.BusABC, options: NodeOptions, *,
                 loop = RealtimeLoop(controller, link, supervisor, period,
                                     clock=LoopClock(spin_s=options.spin_s), recorder=recorder,
                                     startup_timeout_s=options.startup_timeout_s,
-                                    telemetry=telemetry)
+                                    telemetry=telemetry, telemetry_gate=prepared.telemetry_gate)
                 with realtime_priority(options.rt_priority) as priority:
                     rt = loop.run(options.duration_s, stop_event=stop)
             timing_stats = rt.stats

@@ -367,6 +367,21 @@ def test_realtime_backlog_before_the_loop_is_logged_not_checked_and_counters_res
     assert link.discard_backlog() == 0
 
 
+def test_realtime_backlog_keeps_the_last_valve_status(buses):
+    emu, ctl = buses
+    link = RealtimeCanLink(ctl, sensor_timeout_s=1.0)
+    emu.valve_status("active")
+    emu.sensors()
+    emu.valve_status("fault", "command_timeout")     # latched before this node started
+    emu.sensors()
+    assert link.discard_backlog() == 7               # 8 frames, the last ValveStatus checked
+    assert link.valve_status is not None and link.valve_status.is_fault
+    assert link.valve_status.fault_code == "command_timeout"
+    emu.valve_status("fault", "command_timeout")
+    link.poll()
+    assert link.counts.total_rejected == 0 and link.valve_status.is_fault
+
+
 def test_realtime_write_safe_and_fault_reset_and_heartbeat(buses):
     emu, ctl = buses
     link = RealtimeCanLink(ctl, sensor_timeout_s=1.0)

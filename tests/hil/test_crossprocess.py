@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 pytest.importorskip("can_remote", reason="python-can-remote (the two-process hub) is not installed")
@@ -120,6 +121,26 @@ def test_realtime_1khz_across_processes_tracks_and_reports_timing(tmp_path):
     assert 2000 <= metrics["samples_recorded"] <= 2500                    # minus skipped periods
     assert {"hub.log", "emulator.log", "can.blf", "summary.txt"} <= {p.name for p in rundir.iterdir()}
     assert "sensor-to-command" in (rundir / "summary.txt").read_text()
+
+
+def test_realtime_bench_compares_telemetry_on_and_off_blocks_of_one_run(tmp_path):
+    from hil import blueprint as layout
+    from hil.telemetry import RRD_NAME, read_rrd
+
+    options = NodeOptions(mode="realtime", duration_s=2.5, rate_hz=1000.0, sensor_timeout_s=0.2,
+                          startup_timeout_s=10.0, out=tmp_path)
+    figures = bench(options, peer_rt_priority=40, command_timeout_s=0.5, emit=lambda text: None,
+                    alternate_block_s=0.5)
+    assert figures["outcome"] == "completed" and figures["telemetry"] == "alternating"
+    c = figures["telemetry_comparison"]
+    print("telemetry on/off:", json.dumps({k: c[k] for k in (
+        "work_mean_ratio", "compute_mean_ratio", "telemetry_block_mean_us")}))
+    assert c["on_cycles"] > 0 and c["off_cycles"] > 0
+    for key in ("work_mean_ratio", "work_p50_ratio", "compute_mean_ratio", "compute_p50_ratio"):
+        assert math.isfinite(c[key]) and c[key] > 0, key
+    assert c["telemetry_block_mean_us"] > 0             # the pushes cost something, measured
+    ticks = read_rrd(Path(figures["run_directory"]) / RRD_NAME)[layout.CONTROL].tick
+    assert len(ticks) and np.all((ticks // 500) % 2 == 1)   # the on blocks only
 
 
 def test_sigterm_to_hil_run_leaves_a_complete_log(tmp_path):

@@ -359,6 +359,22 @@ def test_frames_queued_before_the_loop_are_taken_before_its_first_period():
     assert taken == [(0.0, 0)]                              # once, before the first read
 
 
+def test_telemetry_gate_keeps_telemetry_to_the_periods_it_allows():
+    clock = SimClock()
+    link = FakeLink(clock)
+    link.stats = lambda: {"frames_received": 1}
+    pushed = []
+
+    class Sink:
+        def push(self, sample, command, signals, timing=None, can=None, tick=None):
+            pushed.append((tick, can is not None))
+
+    loop, _ = make_loop(clock, link, telemetry=Sink(), telemetry_gate=lambda k: k % 2 == 0)
+    loop.run(0.2)
+    assert pushed and all(tick % 2 == 0 for tick, _ in pushed)
+    assert len(pushed) == 100 and any(can for _, can in pushed)   # CAN counters every 100 ms
+
+
 def test_deterministic():
     def run():
         clock = SimClock()

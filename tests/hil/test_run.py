@@ -95,27 +95,15 @@ def test_commands_are_registered():
     assert args.mode == "realtime" and args.rate_hz == 500 and args.interface == "virtual"
     assert parser.parse_args(["demo"]).duration_s == 20.0
     bench = parser.parse_args(["bench-hil"])
-    assert bench.rate_hz == 1000.0 and bench.telemetry == "both" and bench.block_s == 0.25
+    assert bench.rate_hz == 1000.0 and bench.telemetry == "both" and bench.block_s == 1.0
 
 
 def test_bench_hil_compares_the_on_and_off_blocks_of_one_run():
-    from hil.commands.bench_hil import AlternatingTelemetry, compare_blocks, format_comparison
+    from hil.commands.bench_hil import compare_blocks, format_comparison, on_block
     from hil.realtime import TimingStats
 
-    pushed = []
-
-    class Sink:
-        def push(self, *args):
-            pushed.append(args[-1])
-
-        def close(self):
-            pushed.append("closed")
-
-    gate = AlternatingTelemetry(Sink(), block=10)
-    for k in range(40):
-        gate.push(None, None, None, None, None, k)
-    gate.close()                                         # the rest goes to the telemetry itself
-    assert pushed == [*range(10, 20), *range(30, 40), "closed"]
+    gate = on_block(10)
+    assert [k for k in range(40) if gate(k)] == [*range(10, 20), *range(30, 40)]
 
     stats = TimingStats(period_s=1e-3)
     for k in range(40):                                  # on blocks: 20 us more work, 15 of it telemetry
@@ -136,6 +124,11 @@ def test_bench_hil_compares_the_on_and_off_blocks_of_one_run():
     stats.work_s[:] = [400e-6 if (k // 10) % 2 else 300e-6 for k in range(40)]
     c = compare_blocks(stats, 10)
     assert not c["within_budget"] and "more than 10%" in format_comparison(c)
+    # the first periods of each block left out: the worker's tail of an on block lands there
+    stats.work_s[:] = [(400e-6 if (k // 10) % 2 else 300e-6) if k % 10 >= 3 else 900e-6
+                       for k in range(40)]
+    c = compare_blocks(stats, 10, settle=3)
+    assert c["work_mean_ratio"] == pytest.approx(400 / 300) and c["on_cycles"] == 14
 
 
 def test_bench_hil_paired_ratio_cancels_a_drift_of_the_load():
@@ -156,9 +149,9 @@ def test_bench_hil_paired_ratio_cancels_a_drift_of_the_load():
 
 
 def test_bench_hil_refuses_a_run_shorter_than_two_blocks(capsys):
-    assert cli.main(["bench-hil", "--duration-s", "0.5", "--block-s", "0.5"]) == 2
+    assert cli.main(["bench-hil", "--duration-s", "1.5", "--block-s", "1"]) == 2
     assert "two blocks" in capsys.readouterr().err
-    assert cli.main(["bench-hil", "--block-s", "0"]) == 2
+    assert cli.main(["bench-hil", "--block-s", "0.2"]) == 2     # not longer than what is left out
     assert "--block-s" in capsys.readouterr().err
 
 

@@ -351,6 +351,19 @@ def test_a_real_time_loop_never_waits_a_full_ring_drops_periods_and_counts_them(
     assert len(data[f"{layout.TIMING}/compute"].tick) == 1024
 
 
+def test_push_never_raises_into_the_loop_when_the_worker_is_gone(tmp_path):
+    m = Measurement(q_rad=0.0, dq_rad_s=0.0, ddq_rad_s2=0.0, p1_pa=5e6, p2_pa=3e6, ps_pa=1e7)
+    tel = Telemetry(TelemetryConfig(rrd_path=tmp_path / RRD_NAME), name="worker killed")
+    os.kill(tel._proc.pid, signal.SIGKILL)
+    tel._proc.wait(10)
+    for k in range(200):                                  # first timing keys, CAN counters
+        tel.push(SensorSample(k * 1e-3, m), ValveCommand(1.0), None, {"compute_s": 1e-4},
+                 {"frames_received": k} if k % 50 == 0 else None, k)
+    tel.event(0.1, "after the worker died")
+    tel.close()
+    assert any("worker is gone" in e for e in tel.errors)
+
+
 def test_ring_reader_takes_rows_in_order_and_stops_at_one_not_yet_numbered():
     from hil.telemetry import _RING_COLS, _RING_HEADER, _RING_INDEX, _RING_ROW, RingReader, _open_ring
 
@@ -385,17 +398,19 @@ def test_timing_of_other_key_sets_and_non_numbers_is_kept(tmp_path):
     path = tmp_path / RRD_NAME
     m = Measurement(q_rad=0.0, dq_rad_s=0.0, ddq_rad_s2=0.0, p1_pa=5e6, p2_pa=3e6, ps_pa=1e7)
     with Telemetry(TelemetryConfig(rrd_path=path), name="timing") as tel:
-        for k in range(300):
+        for k in range(310):
             if k < 100:
                 timing = {"compute_s": 1e-4, "jitter_s": 2e-6}       # the ring's slots
             elif k < 200:
                 timing = {"read_s": 3e-6}                          # another set: piped
-            else:
+            elif k < 300:
                 timing = {"compute_s": "slow", "jitter_s": 1e-6}   # not a number: piped
+            else:
+                timing = {"read_s": 10 ** 400}                     # beyond a double: piped
             tel.push(SensorSample(k * 1e-3, m), ValveCommand(1.0), None, timing, None, k)
     assert tel.errors == []
     data = read_rrd(path)
-    assert list(data[layout.CONTROL].tick) == list(range(300))
+    assert list(data[layout.CONTROL].tick) == list(range(310))     # no period lost
     assert list(data[f"{layout.TIMING}/read"].tick) == list(range(100, 200))
     np.testing.assert_allclose(data[f"{layout.TIMING}/read"].values, 3.0)        # us
     assert list(data[f"{layout.TIMING}/jitter"].tick) == [*range(100), *range(200, 300)]
