@@ -13,10 +13,10 @@ Telemetry on against off (``--telemetry both``, the default): in the same run, t
 (``telemetry.rrd`` written by the worker process, as in every ``hil run``) is on in every
 other block of ``--block-s`` (1 s) and off in the blocks between: in an off block the
 loop builds no timing dict, reads no frame counts and pushes nothing. The work and
-compute per period of each on block are compared with those of the off blocks beside it
-(:func:`paired_ratio`), leaving out the first :data:`SETTLE_S` (0.25 s) of every block (the
-worker takes a block's last rows up to 0.1 s later), as on/off ratios of the mean and the
-median. Alternating within one run pairs the two under the same load: two separate runs
+compute per period of each on block are compared with those of the off blocks beside it,
+leaving out the first :data:`SETTLE_S` (0.25 s) of every block (the worker takes a
+block's last rows up to 0.1 s later), and the median over the on blocks is taken
+(:func:`paired_ratio`), for the mean and the median per period. Alternating within one run pairs the two under the same load: two separate runs
 on this shared 2-core machine differed by 10-15 % with telemetry the same, and within a
 run the load drifts by as much over a few seconds. The mean carries what telemetry adds
 on the loop's side (the timing dict, each push, the CAN counters piped every 0.1 s) and
@@ -213,13 +213,12 @@ def format_figures(f: dict) -> str:
     ])
 
 
-def paired_ratio(ticks: np.ndarray, values: np.ndarray, block: int, statistic=np.mean,
-                 settle: int = 0) -> float:
-    """On/off ratio of ``statistic`` of ``values`` by blocks of ``block`` ticks (odd: on):
-    each on block against the mean of the off blocks either side, which cancels a drift
-    of the machine's load; the ratios are averaged. The first ``settle`` ticks of each
-    block are left out, and so are blocks with fewer than half their other periods (the
-    last one, say).
+def block_ratios(ticks: np.ndarray, values: np.ndarray, block: int, statistic=np.mean,
+                 settle: int = 0) -> list[float]:
+    """On/off ratios of ``statistic`` of ``values`` by blocks of ``block`` ticks (odd: on),
+    one per on block: against the mean of the off blocks either side, which cancels a
+    drift of the machine's load. The first ``settle`` ticks of each block are left out,
+    and so are blocks with fewer than half their other periods (the last one, say).
 
     Raises:
         ConfigError: not one on block next to an off block.
@@ -238,7 +237,19 @@ def paired_ratio(ticks: np.ndarray, values: np.ndarray, block: int, statistic=np
     if not ratios:
         raise ConfigError("no on block next to an off block: --duration-s must cover at least "
                           "two blocks of --block-s")
-    return float(np.mean(ratios))
+    return ratios
+
+
+def paired_ratio(ticks: np.ndarray, values: np.ndarray, block: int, statistic=np.mean,
+                 settle: int = 0) -> float:
+    """The median of :func:`block_ratios`: a load spike of the host in one block (this
+    shared VM has them: a sensor stall of 85 ms once) does not decide the verdict; a cost
+    of telemetry's shows in every block.
+
+    Raises:
+        ConfigError: not one on block next to an off block.
+    """
+    return float(np.median(block_ratios(ticks, values, block, statistic, settle)))
 
 
 def compare_blocks(stats, block: int, settle: int = 0) -> dict:
@@ -274,6 +285,7 @@ def compare_blocks(stats, block: int, settle: int = 0) -> dict:
         out[f"{kind}_compute_p50_us"] = float(np.median(compute[computed]) * 1e6)
         out[f"{kind}_record_mean_us"] = float(record[computed].mean() * 1e6)
         out[f"{kind}_overrun_rate"] = float(np.mean(late[cycles] + work[cycles] > period))
+    out["work_mean_ratios"] = block_ratios(cycle_ticks, work, block, settle=settle)
     out["work_mean_ratio"] = paired_ratio(cycle_ticks, work, block, settle=settle)
     out["work_p50_ratio"] = paired_ratio(cycle_ticks, work, block, np.median, settle)
     out["compute_mean_ratio"] = paired_ratio(compute_ticks, compute, block, settle=settle)
@@ -287,11 +299,12 @@ def format_comparison(c: dict) -> str:
     return "\n".join([
         f"telemetry on/off, alternate blocks of {c['block_periods']} periods in this run, the "
         f"first {c['settle_periods']} of each left out ({c['on_cycles']} cycles on, "
-        f"{c['off_cycles']} off); ratio = each on block against the off blocks beside it, "
-        f"averaged; budget {c['budget']:.2f} on the mean work:",
+        f"{c['off_cycles']} off); ratio = the median over the on blocks of each against the "
+        f"off blocks beside it; budget {c['budget']:.2f} on the mean work:",
         f"  work/period       mean {c['work_mean_ratio']:.3f}  p50 {c['work_p50_ratio']:.3f}   "
         f"(pooled: mean {c['on_work_mean_us']:.0f} / {c['off_work_mean_us']:.0f} us, p50 "
         f"{c['on_work_p50_us']:.0f} / {c['off_work_p50_us']:.0f} us)",
+        "  mean work, each on block: " + " ".join(f"{r:.3f}" for r in c["work_mean_ratios"]),
         f"  compute/period    mean {c['compute_mean_ratio']:.3f}  p50 {c['compute_p50_ratio']:.3f}   "
         f"(pooled: mean {c['on_compute_mean_us']:.0f} / {c['off_compute_mean_us']:.0f} us, p50 "
         f"{c['on_compute_p50_us']:.0f} / {c['off_compute_p50_us']:.0f} us)",
