@@ -17,9 +17,10 @@ and on a fault sends the safe command in the same period, then every period.
 
 Statistics (:class:`TimingStats`): period jitter (actual start - deadline), compute time
 (read + step + write), the recording and telemetry after it, the loop's whole work per
-period (compute, recording, telemetry, housekeeping), sensor-to-command latency (command send time - receive timestamp of
-the freshest encoder frame, both ``time.time()``), overruns (a cycle that ends after the
-next deadline) and skipped periods; the deadline-miss rate counts both.
+period (compute, recording, telemetry, housekeeping), sensor-to-command latency (command
+send time - receive timestamp of the freshest encoder frame, both ``time.time()``),
+overruns (a cycle that ends after the next deadline) and skipped periods; the
+deadline-miss rate counts both.
 
 Lockstep (:func:`run_lockstep_supervised`) reuses :func:`hil.loop.run_lockstep` unchanged
 (only the link differs from the offline run) behind a supervising link wrapper.
@@ -381,7 +382,10 @@ class RealtimeLoop:
 
         discard = getattr(link, "discard_backlog", None)
         if discard is not None:
-            discard()                        # frames queued while the node started are stale
+            try:
+                discard()                    # frames queued while the node started are stale
+            except ArcHilError:
+                pass                         # the first read meets the failure, supervised
         with gc_paused(self.manage_gc):
             start = now()
             k = 0
