@@ -1490,8 +1490,6 @@ def _worker_main() -> int:
     next_batch = time.monotonic() + worker.interval_s
     while True:
         if reader.wait(next_batch - time.monotonic()):
-            # the index first, then the pipe: what a row needs (timing keys, truth) was
-            # piped before the row was written
             closing = False
             for message in reader.read():
                 closing = worker.message(message) or closing
@@ -1505,6 +1503,8 @@ def _worker_main() -> int:
                 return 0
         now = time.monotonic()
         if now >= next_batch:
+            # the index first, then the pipe: what a row needs (its timing keys, the truth)
+            # was piped before the row was written
             written = worker.ring.written
             for message in reader.read() if reader.wait(0.0) else ():
                 if worker.message(message):
