@@ -572,18 +572,14 @@ class _EntityWriter:
         self.scalars(layout.Q_D, t_ns, ticks, q_d * deg, index)
         self.scalars(layout.E, t_ns, ticks, (q - q_d) * deg, index)
 
-    def send_table(self, table: np.ndarray, timing: list[tuple] | None = None,
-                   can: list[tuple] | None = None, *, tracking: bool = True,
+    def send_table(self, table: np.ndarray, *, tracking: bool = True,
                    saturation: bool = True) -> None:
-        """One batch of rows (layout ``_R_*``), its timing (groups of :func:`_keyed`) and CAN
-        samples ((t, tick, mapping)).
+        """One batch of rows (layout ``_R_*``); their timing and the CAN samples are sent by
+        :meth:`send_timing` and :meth:`send_can`.
 
         ``tracking=False`` leaves out q, q_d, e (sent by :meth:`send_tracking` at another
         rate); ``saturation=False`` the saturation events (found by :meth:`saturation`).
         """
-        self.send_timing(timing)
-        if can:
-            self.send_can(can)
         if len(table) == 0:
             return
         t, ticks = table[:, _R_T], table[:, _R_TICK].astype(np.int64)
@@ -1314,9 +1310,9 @@ class _Worker:
         if len(table):
             if every > 1:
                 part("saturation", lambda: w.saturation(table))
-                part("rows", lambda: w.send_table(table[keep], None, None, saturation=False))
+                part("rows", lambda: w.send_table(table[keep], saturation=False))
             else:
-                part("rows", lambda: w.send_table(table, None, None))   # may add saturation events
+                part("rows", lambda: w.send_table(table))   # may add saturation events
         if final:
             part("finish", self.finish)
         events, self.events = self.events, []
@@ -1488,14 +1484,18 @@ def _worker_main() -> int:
         return 1
     reply(("ready", None))
     next_batch = time.monotonic() + worker.interval_s
+    def take_messages() -> bool:
+        """Handle what the pipe brought; whether "close" was among it."""
+        closing = False
+        for message in reader.read():
+            closing = worker.message(message) or closing
+        worker.errors.extend(reader.errors)
+        reader.errors.clear()
+        return closing
+
     while True:
         if reader.wait(next_batch - time.monotonic()):
-            closing = False
-            for message in reader.read():
-                closing = worker.message(message) or closing
-            worker.errors.extend(reader.errors)
-            reader.errors.clear()
-            if closing:
+            if take_messages():
                 reply(("closed", worker.close()))
                 return 0
             if reader.eof:                          # the run's process is gone
@@ -1506,10 +1506,9 @@ def _worker_main() -> int:
             # the index first, then the pipe: what a row needs (its timing keys, the truth)
             # was piped before the row was written
             written = worker.ring.written
-            for message in reader.read() if reader.wait(0.0) else ():
-                if worker.message(message):
-                    reply(("closed", worker.close()))
-                    return 0
+            if reader.wait(0.0) and take_messages():
+                reply(("closed", worker.close()))
+                return 0
             worker.batch(worker.ring.take(written), final=False)
             behind = worker.ring.written - worker.ring.taken
             # a loop faster than real time: take the next batch at once

@@ -286,7 +286,7 @@ def compare_blocks(stats, block: int, settle: int = 0) -> dict:
         out[f"{kind}_record_mean_us"] = float(record[computed].mean() * 1e6)
         out[f"{kind}_overrun_rate"] = float(np.mean(late[cycles] + work[cycles] > period))
     out["work_mean_ratios"] = block_ratios(cycle_ticks, work, block, settle=settle)
-    out["work_mean_ratio"] = paired_ratio(cycle_ticks, work, block, settle=settle)
+    out["work_mean_ratio"] = float(np.median(out["work_mean_ratios"]))   # as paired_ratio
     out["work_p50_ratio"] = paired_ratio(cycle_ticks, work, block, np.median, settle)
     out["compute_mean_ratio"] = paired_ratio(compute_ticks, compute, block, settle=settle)
     out["compute_p50_ratio"] = paired_ratio(compute_ticks, compute, block, np.median, settle)

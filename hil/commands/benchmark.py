@@ -83,7 +83,7 @@ def measure_telemetry(scenario, seconds: float, block: int = 250) -> dict[str, f
     """
     import tempfile
 
-    from hil.telemetry import Telemetry, TelemetryConfig
+    from hil.telemetry import TelemetryConfig, open_telemetry
 
     case = scenario.cases[0]
     period = scenario.timing.control_period_s
@@ -98,9 +98,7 @@ def measure_telemetry(scenario, seconds: float, block: int = 250) -> dict[str, f
     telemetry_ns: list[int] = []
     with tempfile.TemporaryDirectory() as tmp:
         rrd = Path(tmp) / "bench.rrd"
-        tel = Telemetry(TelemetryConfig(rrd_path=rrd), name="benchmark", arm=scenario.arm,
-                        area_ratio=scenario.cylinder.area2_m2 / scenario.cylinder.area1_m2,
-                        theta_bounds=(scenario.arc.theta_min, scenario.arc.theta_max))
+        tel = open_telemetry(TelemetryConfig(rrd_path=rrd), name="benchmark", scenario=scenario)
         with tel:
             push = tel.push
             for k in range(2 * n):
