@@ -99,36 +99,38 @@ def adaptation_figure(o: RunOutcome, true_theta: tuple[float, ...], path: Path, 
     return _save(fig, path)
 
 
-def friction_figure(o: RunOutcome, path: Path, title: str) -> Path:
-    """Figure 7: z_hat1 and z_hat2 against the true bristle state z."""
+def _series_figure(o: RunOutcome, series: list[tuple[str, dict]], ylabel: str, path: Path,
+                   title: str) -> Path:
+    """One axes of recording columns against time: (column, matplotlib keywords) each."""
     rec = o.recording
     t = rec["t_s"]
     fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(t, rec["z_true_rad"], "k-", lw=1.2, label="true z")
-    ax.plot(t, rec["z_hat1"], color="tab:red", lw=0.8, label="$\\hat z_1$")
-    ax.plot(t, rec["z_hat2"], color="tab:blue", lw=0.8, ls="--", label="$\\hat z_2$")
+    for column, style in series:
+        ax.plot(t, rec[column], **style)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("friction state (rad)")
+    ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.legend()
     ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def friction_figure(o: RunOutcome, path: Path, title: str) -> Path:
+    """Figure 7: z_hat1 and z_hat2 against the true bristle state z."""
+    return _series_figure(o, [
+        ("z_true_rad", {"color": "k", "ls": "-", "lw": 1.2, "label": "true z"}),
+        ("z_hat1", {"color": "tab:red", "lw": 0.8, "label": "$\\hat z_1$"}),
+        ("z_hat2", {"color": "tab:blue", "lw": 0.8, "ls": "--", "label": "$\\hat z_2$"}),
+    ], "friction state (rad)", path, title)
 
 
 def control_figure(o: RunOutcome, path: Path, title: str) -> Path:
     """Figure 8: the control input u and its model-compensation and robust parts."""
-    rec = o.recording
-    t = rec["t_s"]
-    fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(t, rec["u_v"], color="k", lw=1, label="u")
-    ax.plot(t, rec["u_a"], color="tab:orange", lw=0.8, ls="--", label="$u_a$")
-    ax.plot(t, rec["u_s"], color="tab:purple", lw=0.8, ls=":", label="$u_s$")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("control input (V)")
-    ax.set_title(title)
-    ax.legend()
-    ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return _series_figure(o, [
+        ("u_v", {"color": "k", "lw": 1, "label": "u"}),
+        ("u_a", {"color": "tab:orange", "lw": 0.8, "ls": "--", "label": "$u_a$"}),
+        ("u_s", {"color": "tab:purple", "lw": 0.8, "ls": ":", "label": "$u_s$"}),
+    ], "control input (V)", path, title)
 
 
 def sweep_figure(sweep: list[RunOutcome], path: Path) -> Path:
