@@ -19,6 +19,11 @@ class SensorTimeoutError(ArcHilError):
     """A sensor frame (or a lockstep answer) did not arrive within its timeout."""
 
 
+class DeviceFault(ArcHilError):
+    """A rig device reported or showed a fault mid-run: an EMCY, its heartbeat missing past
+    the consumer time, or its NMT state no longer OPERATIONAL."""
+
+
 class StopRequested(ArcHilError):
     """A stop was requested (SIGTERM, operator) while a link waited for the plant."""
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from controller.errors import ArcHilError, MeasurementError
 from controller.registry import Controller
 from controller.types import ValveCommand
-from hil.errors import ProtocolError, SensorTimeoutError, StopRequested, TransportError
+from hil.errors import DeviceFault, ProtocolError, SensorTimeoutError, StopRequested, TransportError
 from hil.loops.clock import gc_paused
 from hil.loops.link import PlantLink, SensorSample
 from hil.loops.recording import Recorder, law_input
@@ -194,6 +194,8 @@ def run_lockstep_supervised(controller: Controller, link, supervisor: Supervisor
             fault = (FaultReason.VALVE_FAULT, str(exc))
         except MeasurementError as exc:
             fault = (FaultReason.MEASUREMENT_ERROR, str(exc))
+        except DeviceFault as exc:
+            fault = (FaultReason.DEVICE_FAULT, str(exc))
         except (TransportError, ProtocolError) as exc:
             fault = (FaultReason.TRANSPORT_ERROR, str(exc))
     wall = monotonic() - start
@@ -204,7 +206,7 @@ def run_lockstep_supervised(controller: Controller, link, supervisor: Supervisor
     else:
         supervisor.stop(t_now, "inactive: stopped" if stopped else "inactive: run finished")
         try:
-            link.write_safe()
+            getattr(link, "write_stop", link.write_safe)()     # CANopen: HOLD; native: the safe command
         except ArcHilError:
             pass
     try:

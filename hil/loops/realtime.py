@@ -43,7 +43,7 @@ from typing import Protocol
 from controller.errors import ArcHilError, MeasurementError
 from controller.registry import Controller
 from controller.types import ValveCommand
-from hil.errors import ProtocolError, SensorTimeoutError, TransportError
+from hil.errors import DeviceFault, ProtocolError, SensorTimeoutError, TransportError
 from hil.loops.clock import Clock, LoopClock, gc_paused
 from hil.loops.link import SensorSample
 from hil.loops.recording import Recorder, law_input
@@ -244,6 +244,10 @@ class RealtimeLoop:
                                         f"no fresh sensor frames within the start-up timeout "
                                         f"{self.startup_timeout_s:g} s ({exc})")
                         sample = None
+                    except DeviceFault as exc:
+                        read_s.append(now() - t0)
+                        enter_fault(t_loop, FaultReason.DEVICE_FAULT, str(exc))
+                        sample = None
                     except (TransportError, ProtocolError) as exc:
                         read_s.append(now() - t0)
                         enter_fault(t_loop, FaultReason.TRANSPORT_ERROR, str(exc))
@@ -328,9 +332,13 @@ class RealtimeLoop:
             end_loop = now()
 
         t_end = k * period
+        faulted = sup.state is State.FAULT
         sup.stop(t_end, "inactive: stopped" if stopped else "inactive: run finished")
         try:
-            link.write_safe()                        # leave the valve disabled
+            if faulted:
+                link.write_safe()                    # leave the valve disabled
+            else:                                    # CANopen: HOLD, then the master's stop
+                getattr(link, "write_stop", link.write_safe)()
             link.send_heartbeat("stopping", int(t_end * 1e3))
         except ArcHilError:
             safe_failures += 1

@@ -44,6 +44,8 @@ class FaultReason(enum.StrEnum):
     """The controller raised MeasurementError (non-finite or unphysical measurement)."""
     TRANSPORT_ERROR = "transport_error"
     """The bus failed, or the lockstep protocol lost step with the emulator."""
+    DEVICE_FAULT = "device_fault"
+    """A rig device sent an EMCY, its heartbeat stopped, or it left OPERATIONAL (CANopen)."""
 
 
 class SupervisorError(ArcHilError):

@@ -15,6 +15,8 @@ import uuid
 import can
 
 from hil.can.busconfig import safe_shutdown
+from hil.can.canopen.links import rig_can_filters
+from hil.can.canopen.rig import load_rig
 from hil.can.native.links import controller_can_filters
 from hil.errors import TransportError
 from hil.node.options import NodeOptions, node_scenario
@@ -34,13 +36,23 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
     stop = stop_event if stop_event is not None else threading.Event()
     scenario = node_scenario(options)
     channel = f"hil-demo-{uuid.uuid4().hex[:8]}"
-    emulator_bus = can.Bus(interface="virtual", channel=channel, can_filters=receive_filters())
-    controller_bus = can.Bus(interface="virtual", channel=channel, can_filters=controller_can_filters())
+    period_s = options.period_s if options.mode == "lockstep" else None
+    if options.rig is not None:
+        from plant_emulator.rig import RigEmulatorNode
+
+        rig = load_rig(options.rig)
+        emulator_bus = can.Bus(interface="virtual", channel=channel)
+        controller_bus = can.Bus(interface="virtual", channel=channel, can_filters=rig_can_filters(rig))
+        node = RigEmulatorNode(emulator_bus, scenario, rig, mode=options.mode,
+                               period_s=period_s if options.mode == "lockstep" else 1.0 / options.rate_hz,
+                               rpdo_timeout_s=command_timeout_s)
+    else:
+        emulator_bus = can.Bus(interface="virtual", channel=channel, can_filters=receive_filters())
+        controller_bus = can.Bus(interface="virtual", channel=channel, can_filters=controller_can_filters())
+        node = EmulatorNode(emulator_bus, scenario, mode=options.mode, period_s=period_s,
+                            sensor_rate_hz=options.rate_hz, command_timeout_s=command_timeout_s)
     emulator_stop = threading.Event()
     errors: list[BaseException] = []
-    node = EmulatorNode(emulator_bus, scenario, mode=options.mode,
-                        period_s=options.period_s if options.mode == "lockstep" else None,
-                        sensor_rate_hz=options.rate_hz, command_timeout_s=command_timeout_s)
 
     def serve() -> None:
         try:
@@ -72,5 +84,7 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
     if errors:
         raise TransportError(f"the emulator thread failed: {errors[0]}") from errors[0]
     result.metrics["emulator"] = emulator_stats
+    if options.rig is not None:
+        result.metrics["demo"]["rig"] = str(options.rig)
     result.rundir.write_metrics(result.metrics)
     return result

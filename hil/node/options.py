@@ -52,6 +52,8 @@ class NodeOptions:
     """Telemetry: host a Rerun gRPC server on 127.0.0.1 at this port."""
     telemetry_every: int = 1
     """Telemetry: log every N-th period."""
+    rig: Path | None = None
+    """The rig file (CANopen device profiles); None: the project's native DBC protocol."""
 
     def check(self) -> None:
         """Raises ConfigError on an unusable option."""
@@ -112,6 +114,9 @@ def add_node_arguments(parser: argparse.ArgumentParser, defaults: NodeOptions = 
                              "or from a python-can Notifier thread")
     parser.add_argument("--spin-s", type=float, default=d.spin_s,
                         help=f"real time: busy-wait this last part of each period (default {d.spin_s:g})")
+    parser.add_argument("--rig", type=Path, default=d.rig, metavar="FILE",
+                        help="speak CANopen to the devices of this rig file (hil/rigs/emulated.toml "
+                             "is the emulator's); default: the native DBC protocol")
     add_telemetry_arguments(parser)
 
 
@@ -123,4 +128,5 @@ def options_from_args(args: argparse.Namespace) -> NodeOptions:
                        startup_timeout_s=args.startup_timeout_s, scenario=args.scenario, out=args.out,
                        rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
                        no_rrd=args.no_rrd, viewer=args.viewer, connect=args.connect,
-                       serve_grpc=args.serve_grpc, telemetry_every=args.telemetry_every)
+                       serve_grpc=args.serve_grpc, telemetry_every=args.telemetry_every,
+                       rig=getattr(args, "rig", None))

@@ -37,6 +37,9 @@ from controller.registry import CONTROLLERS, make_controller
 from controller.trajectory import PaperTrajectory, check_in_workspace
 from hil.can.busconfig import open_bus, safe_shutdown
 from hil.can.canlog import CanLog
+from hil.can.canopen.links import CanopenLockstepLink, CanopenRealtimeLink, enabled_tpdos, rig_can_filters
+from hil.can.canopen.master import RigMaster
+from hil.can.canopen.rig import RigFile, load_rig
 from hil.can.native.links import controller_can_filters
 from hil.can.native.lockstep_link import LockstepCanLink
 from hil.can.native.realtime_link import RealtimeCanLink
@@ -86,6 +89,8 @@ class PreparedNode:
     supervisor: Supervisor
     telemetry_gate: Callable[[int], bool] | None = None
     """Real time: telemetry only in the periods this returns True for (RealtimeLoop)."""
+    rig: RigFile | None = None
+    """The rig file (CANopen), None for the native protocol."""
 
 
 def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | None = None,
@@ -108,6 +113,11 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
     trajectory = PaperTrajectory(case.trajectory)
     check_in_workspace(trajectory, options.duration_s, scenario.arm, scenario.cylinder)
     controller = make_controller(options.controller, scenario, trajectory)
+    rig = None
+    if options.rig is not None:
+        rig = load_rig(options.rig)
+        rig.check_channels(scenario.sensors.channels)
+        rig.sync_period_s(node_period_s(options, scenario))
     rundir = RunDirectory.create(options.out, options.controller, options.mode)
     telemetry = telemetry_from_args(
         options, rundir.path, rundir.path.name, scenario=scenario,
@@ -121,7 +131,14 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
 
     return PreparedNode(options=options, scenario=scenario, case=case, controller=controller,
                         rundir=rundir, recorder=Recorder(), telemetry=telemetry,
-                        supervisor=Supervisor(on_event=on_event))
+                        supervisor=Supervisor(on_event=on_event), rig=rig)
+
+
+def node_period_s(options: NodeOptions, scenario: Scenario) -> float:
+    """The control period of a run: lockstep the scenario's (or ``--period-s``), real time 1 / rate."""
+    if options.mode == "lockstep":
+        return options.period_s or scenario.timing.control_period_s
+    return 1.0 / options.rate_hz
 
 
 def run_controller_node(bus: can.BusABC, options: NodeOptions, *,
@@ -168,11 +185,16 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
         if telemetry is not None:
             closing.callback(telemetry.close)
         timing_stats = None
+        period = node_period_s(options, scenario)
+        master = None
+        if prepared.rig is not None:
+            master, link = _bring_up_rig(bus, prepared, log, period, stop, emit, info)
+            closing.callback(master.close)
         if options.mode == "lockstep":
-            period = options.period_s or scenario.timing.control_period_s
-            link = LockstepCanLink(bus, period, options.lockstep_timeout_s, log=log,
-                                   startup_timeout_s=options.startup_timeout_s, stop_event=stop,
-                                   sensor_set=frames)
+            if master is None:
+                link = LockstepCanLink(bus, period, options.lockstep_timeout_s, log=log,
+                                       startup_timeout_s=options.startup_timeout_s, stop_event=stop,
+                                       sensor_set=frames)
             with link:
                 n_steps = int(round(options.duration_s / period)) + 1
                 result = run_lockstep_supervised(controller, link, supervisor, n_steps, recorder,
@@ -183,13 +205,15 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
                            f"{result.ticks_per_wall_s:.0f} ticks/s "
                            f"({result.ticks_per_wall_s * period:.2f}x real time); tick wall p50 "
                            f"{timing['tick_wall_p50_s'] * 1e6:.0f} us, p99 "
-                           f"{timing['tick_wall_p99_s'] * 1e6:.0f} us; resends {link.resends}, "
-                           f"stale ticks {link.stale_ticks}, incomplete sets {link.incomplete_sets}")
+                           f"{timing['tick_wall_p99_s'] * 1e6:.0f} us; " + (
+                               f"resends {link.resends}, stale ticks {link.stale_ticks}, "
+                               f"incomplete sets {link.incomplete_sets}" if master is None else
+                               f"CANopen: one SYNC per tick, {link.pdos_received} PDOs received"))
             stopped = result.stopped
         else:
-            period = 1.0 / options.rate_hz
-            link = RealtimeCanLink(bus, options.sensor_timeout_s, log=log, drain=options.drain,
-                                   sensor_set=frames)
+            if master is None:
+                link = RealtimeCanLink(bus, options.sensor_timeout_s, log=log, drain=options.drain,
+                                       sensor_set=frames)
             with link:
                 loop = RealtimeLoop(controller, link, supervisor, period,
                                     clock=LoopClock(spin_s=options.spin_s), recorder=recorder,
@@ -212,6 +236,11 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
                 f"period) {link.repeated_samples}; drain {options.drain}; "
                 f"SCHED_FIFO {priority if priority else 'off'}")
             stopped = stop.is_set()
+        if master is not None:
+            problems = master.shutdown()
+            info["rig"]["stop"] = problems or "valve DISABLED, nodes STOPPED"
+            for problem in problems:
+                emit(f"hil run: rig stop: {problem}")
         log_frames = log.frames
     wall_s = time.perf_counter() - wall_start
 
@@ -254,6 +283,41 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
     emit(summary)
     return NodeResult(rundir=rundir, metrics=metrics, summary=summary, state=supervisor.state,
                       timing_stats=timing_stats)
+
+
+def _bring_up_rig(bus: can.BusABC, prepared: PreparedNode, log: CanLog, period_s: float,
+                  stop: threading.Event, emit: Callable[[str], None], info: dict[str, Any]):
+    """The CANopen master's bring-up and the run's CANopen link (lockstep or real time).
+
+    Raises:
+        BringUpError: a node missing, of the wrong identity, refusing its configuration, or
+            a valve that does not reach ACTIVE (the CAN log holds the whole exchange).
+    """
+    options, rig = prepared.options, prepared.rig
+    channels = prepared.scenario.sensors.channels
+    needed = [(node.name, pdo.number) for node, pdo in enabled_tpdos(rig, channels)]
+    master = RigMaster(bus, rig, log=log, enabled_tpdos=needed, emit=emit)
+    try:
+        up = master.bring_up()
+    except BaseException:
+        master.close()
+        raise
+    info["rig"] = {"file": str(rig.path), "name": rig.name, "booted": up.booted,
+                   "missing_optional": up.missing_optional, "identities": up.identities,
+                   "pdos": up.pdos, "bring_up_s": up.wall_s, "sync_period_s": period_s,
+                   "sync_source": "loop" if options.mode == "lockstep" else rig.master.sync_source}
+    emit(f"hil run: rig {rig.name} up in {up.wall_s:.2f} s ({', '.join(up.booted)})")
+    common = dict(nodes=master.present, hold_setpoint_counts=up.hold_setpoint_counts, log=log)
+    if options.mode == "lockstep":
+        link = CanopenLockstepLink(bus, rig, master.network, channels, period_s,
+                                   options.lockstep_timeout_s, stop_event=stop, **common)
+    else:
+        from_loop = rig.master.sync_source == "loop"
+        link = CanopenRealtimeLink(bus, rig, master.network, channels, options.sensor_timeout_s,
+                                   sync_from_loop=from_loop, **common)
+        if not from_loop:
+            master.start_sync(period_s)
+    return master, link
 
 
 def _nominal_bitrate(bus: can.BusABC) -> float | None:
@@ -313,7 +377,11 @@ def run_on_bus(bus_config: dict[str, Any], options: NodeOptions, *,
     options.check()
     bus = None
     try:
-        bus = open_bus(bus_config, can_filters=controller_can_filters())
+        if options.rig is not None:
+            rig = load_rig(options.rig)
+            bus = open_bus({**rig.bus, **bus_config}, can_filters=rig_can_filters(rig))
+        else:
+            bus = open_bus(bus_config, can_filters=controller_can_filters())
         return run_controller_node(bus, options, stop_event=stop_event, emit=emit)
     finally:
         safe_shutdown(bus)
