@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "hil.commands.busload",
     "hil.commands.run", "hil.commands.demo", "hil.commands.bench_hil",
     "hil.commands.review",
+    "hil.commands.rig",
 )
 
 

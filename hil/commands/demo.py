@@ -5,6 +5,11 @@ python-can's ``virtual`` interface (a private channel), on the paper's Case 1 wi
 eps = 1e-5 m (backlash), ARCBF. Lockstep by default: the result reproduces the offline
 run. The run directory (``can.blf``, ``metrics.json``, ``summary.txt``) is written under
 ``--out`` and the summary printed.
+
+``--rig [FILE]`` runs the same pair over CANopen instead: the emulator as the rig file's
+devices (default ``hil/rigs/emulated.toml``), the controller as their master (NMT boot,
+identity, PDO mapping, the valve walked to ACTIVE, one SYNC per period); the run
+directory holds the same ``metrics.json``, ``can.blf`` and telemetry.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import argparse
 import threading
 from pathlib import Path
 
+from hil.can.canopen.rig import shipped_rig_path
 from hil.node.demo import run_demo
 from hil.node.options import MODES, NodeOptions
 from hil.node.run import stop_on_signals
@@ -28,6 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--duration-s", type=float, default=20.0,
                         help="controller time to run (default 20, the whole Case 1)")
     parser.add_argument("--mode", choices=MODES, default="lockstep", help="timing mode (default lockstep)")
+    parser.add_argument("--rig", nargs="?", type=Path, const=shipped_rig_path(), default=None, metavar="FILE",
+                        help="speak CANopen: the emulator plays this rig file's devices "
+                             "(default, without FILE: the shipped emulated.toml)")
+    parser.add_argument("--scenario", type=Path, default=None,
+                        help="scenario TOML file (default: the shipped paper scenario)")
     add_telemetry_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -36,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     options = NodeOptions(mode=args.mode, duration_s=args.duration_s, out=args.out,
                           rt_priority=None, startup_timeout_s=5.0, no_rrd=args.no_rrd,
                           viewer=args.viewer, connect=args.connect, serve_grpc=args.serve_grpc,
-                          telemetry_every=args.telemetry_every)
+                          telemetry_every=args.telemetry_every, rig=args.rig, scenario=args.scenario)
     stop = threading.Event()
     with stop_on_signals(stop):
         result = run_demo(options, stop_event=stop, emit=lambda text: print(text, flush=True))

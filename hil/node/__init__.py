@@ -6,8 +6,9 @@ a bus in lockstep or real time, :mod:`.rundir` is the run directory it writes, a
 :mod:`.demo` runs the plant-emulator node beside it in one process.
 
 This is where the parts meet, so it may import every library package of ``hil`` and the
-emulator's node; nothing below it imports it.
+emulator's nodes (native and CANopen); nothing below it imports it.
 
-Imports allowed: controller, hil.errors, hil.can, hil.loops, hil.telemetry, plant_emulator.node
+Imports allowed: controller, hil.errors, hil.can, hil.loops, hil.telemetry, plant_emulator.node,
+    plant_emulator.rig
 Imports forbidden: canopen
 """

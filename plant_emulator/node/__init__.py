@@ -4,7 +4,8 @@
 heartbeat, the CAN log, statistics); :mod:`.timing` its two timing modes (lockstep, real
 time); :mod:`.valve` the emulated valve's electronics (state, latched fault, recovery
 policy); :mod:`.frames` what it puts on the bus (the plant measured into sensor frames,
-clipped to their ranges, and its status); :mod:`.cli` the ``plant-emulator`` command line.
+clipped to their ranges, and its status); :mod:`.cli` the ``plant-emulator`` command line,
+which with ``--rig`` runs the CANopen devices of :mod:`plant_emulator.rig` instead.
 
 It speaks :mod:`hil.can.native` and opens buses with :mod:`hil.can.busconfig`; it knows
 no controller law, loop or telemetry.
@@ -12,7 +13,7 @@ no controller law, loop or telemetry.
 Imports allowed: controller.errors, controller.params, hil.errors, hil.can.busconfig,
     hil.can.native.protocol, hil.can.native.receiver, hil.can.native.heartbeat,
     hil.can.native.sensor_set,
-    plant_emulator.plant, plant_emulator.sensors
+    plant_emulator.plant, plant_emulator.sensors, hil.can.canopen.rig, plant_emulator.rig
 Imports forbidden: rerun, canopen
 """
 

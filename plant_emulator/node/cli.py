@@ -11,6 +11,13 @@ Examples::
     python -m can_remote -i virtual -H 127.0.0.1 -p 54701    # a hub for two processes
     plant-emulator --mode realtime -i remote -c ws://127.0.0.1:54701/ --log emu.blf
     plant-emulator --mode lockstep -i socketcan -c vcan0 --eps 2e-5 --valve-mode deadzone
+    plant-emulator --rig hil/rigs/emulated.toml -i remote -c ws://127.0.0.1:54701/   # CANopen devices
+
+With ``--rig FILE`` the emulator is the rig file's CANopen devices instead
+(:mod:`plant_emulator.rig`: a CiA 408 valve, a CiA 406 encoder, CiA 404 transducers, each
+a ``canopen.LocalNode`` from its EDS); lockstep is then one period per SYNC, and
+``--command-timeout-s`` is the valve's RPDO watchdog. The bus defaults to the rig file's
+``[bus]``; ``-i``/``-c`` override it.
 """
 
 from __future__ import annotations
@@ -65,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log", type=Path, metavar="PATH",
                         help="CAN log of every frame sent and received (.blf, .asc, .log, ...)")
     parser.add_argument("--duration-s", type=float, help="stop after this much plant time")
+    parser.add_argument("--rig", type=Path, metavar="FILE",
+                        help="be the CANopen devices of this rig file (hil/rigs/emulated.toml) "
+                             "instead of the native protocol's emulator node")
     add_bus_arguments(parser)
     return parser
 
@@ -103,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         scenario = scenario_from_args(args)
         config = bus_config_from_args(args)
+        if args.rig is not None:
+            return _run_rig(args, scenario, config, stop)
         bus = open_bus(config, can_filters=receive_filters())
         with EmulatorNode(bus, scenario, mode=args.mode, period_s=args.period_s,
                           sensor_rate_hz=args.sensor_rate_hz,
@@ -125,6 +137,29 @@ def main(argv: list[str] | None = None) -> int:
         safe_shutdown(bus)
         for signum, handler in previous.items():
             signal.signal(signum, handler)
+
+
+def _run_rig(args: argparse.Namespace, scenario: Scenario, config: dict, stop: threading.Event) -> int:
+    """``--rig``: the rig file's CANopen devices on the rig's bus (``-i``/``-c`` override it)."""
+    from hil.can.canopen.rig import load_rig
+    from plant_emulator.rig import RigEmulatorNode
+
+    rig = load_rig(args.rig)
+    bus = open_bus({**rig.bus, **config})
+    try:
+        with RigEmulatorNode(bus, scenario, rig, mode=args.mode, period_s=args.period_s,
+                             rpdo_timeout_s=args.command_timeout_s, log_path=args.log) as node:
+            print(f"{PROG}: CANopen rig {rig.name}, {node.mode}, period {node.period_s * 1e3:g} ms, "
+                  f"nodes " + ", ".join(f"{n.name} {n.node_id}" for n in rig.nodes)
+                  + f", bus {bus.channel_info}" + (f", log {args.log}" if args.log else "")
+                  + "; SIGINT/SIGTERM to stop", flush=True)
+            stats = node.run(stop, duration_s=args.duration_s)
+        print(f"{PROG}: stopped: {stats['syncs']} SYNCs, plant t {stats['plant_time_s']:.4f} s, "
+              f"frames sent {stats['frames_sent']}, received {stats['frames_received']}, valve "
+              f"{stats['devices'].get('valve', {}).get('valve_state', '-')}", flush=True)
+        return 0
+    finally:
+        safe_shutdown(bus)
 
 
 def format_stats(stats: dict) -> str:

@@ -140,14 +140,15 @@ class RigMaster:
 
     # ------------------------------------------------------------------ service mode
 
-    def _start_service(self) -> None:
+    def start_service(self) -> None:
+        """A python-can Notifier feeds python-canopen (SDO, heartbeats) and the log."""
         if self._notifier is None:
             listeners = [MessageListener(self.network)]
             if self.log is not None:
                 listeners.insert(0, self.log)
             self._notifier = can.Notifier(self.bus, listeners, timeout=0.05)
 
-    def _stop_service(self) -> None:
+    def stop_service(self) -> None:
         if self._notifier is not None:
             notifier, self._notifier = self._notifier, None
             notifier.stop(timeout=1.0)
@@ -235,7 +236,7 @@ class RigMaster:
             TransportError: the bus failed.
         """
         start = self._monotonic()
-        self._start_service()
+        self.start_service()
         try:
             self.boot()
             for config in self.present:
@@ -245,7 +246,7 @@ class RigMaster:
             self.start_nodes()
             self.activate_valve()
         finally:
-            self._stop_service()
+            self.stop_service()
         self.result.wall_s = self._monotonic() - start
         return self.result
 
@@ -257,6 +258,8 @@ class RigMaster:
                   f"{master.boot_timeout_s:g} s for {len(self.rig.nodes)} boot-up messages")
         self.network.nmt.send_command(0x82)
         silent = self._wait_heartbeats(self.rig.nodes, NMT_BOOTUP, master.boot_timeout_s)
+        self.present = [n for n in self.rig.nodes if n not in silent]
+        self.result.booted = [n.name for n in self.present]
         missing = [n for n in silent if n.mandatory]
         if missing:
             raise NodeMissingError(
@@ -265,8 +268,6 @@ class RigMaster:
         self.result.missing_optional = [n.name for n in silent]
         for n in silent:
             self.emit(f"rig {self.rig.name}: optional {n.label} did not boot; left out")
-        self.present = [n for n in self.rig.nodes if n not in silent]
-        self.result.booted = [n.name for n in self.present]
 
     def check_identity(self, config: NodeConfig) -> None:
         """Device type and identity against the rig file (step 2)."""
@@ -413,7 +414,7 @@ class RigMaster:
         problems met (the stop goes on past each: it must leave the rig safe)."""
         problems = []
         self.stop_sync()
-        self._start_service()
+        self.start_service()
         try:
             valve = self.rig.valve
             if valve in self.present:
@@ -426,9 +427,9 @@ class RigMaster:
             except ArcHilError as exc:
                 problems.append(str(exc))
         finally:
-            self._stop_service()
+            self.stop_service()
         return problems
 
     def close(self) -> None:
         self.stop_sync()
-        self._stop_service()
+        self.stop_service()
