@@ -121,7 +121,7 @@ class RigEmulatorNode:
         self._closed = False
         self._stop = threading.Event()
         self._running = threading.Lock()
-        self._measure()
+        self._truth_sample()
 
     # ------------------------------------------------------------------ running
 
@@ -205,6 +205,16 @@ class RigEmulatorNode:
         self.close()
 
     # ------------------------------------------------------------------ plant and SYNC
+
+    def _truth_sample(self) -> None:
+        """Before the first SYNC: the plant's state itself (an SDO read of a process value, as
+        ``hil rig check`` makes, gets it), so the sensor model's random draws stay those of the
+        offline run, one per SYNC."""
+        q, dq, p1, p2, _z = self.plant.state
+        s = self.sample
+        s["q"], s["dq"], s["ddq"] = q, dq, self.plant.acceleration()
+        s["p1"], s["p2"], s["ps"] = p1, p2, self.scenario.supply.supply_pressure_pa
+        s["x_v"] = self.plant.spool_position_m
 
     def _measure(self) -> None:
         m = self.sensors.measure(self.plant)

@@ -414,6 +414,7 @@ class RigMaster:
         problems met (the stop goes on past each: it must leave the rig safe)."""
         problems = []
         self.stop_sync()
+        self.network.log = self.log          # the link, closed now, had its sends queued
         self.start_service()
         try:
             valve = self.rig.valve

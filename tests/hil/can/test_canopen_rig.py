@@ -10,6 +10,7 @@ import pytest
 
 from controller.errors import ConfigError
 from hil.can.canopen.rig import RigError, RigFile, load_rig, shipped_rig_path
+from tools import write_eds
 
 RIGS_DIR = Path(__file__).resolve().parents[3] / "hil" / "rigs"
 EDS_DIR = RIGS_DIR / "eds"
@@ -148,12 +149,12 @@ def test_a_node_key_overrides_the_defaults(tmp_path):
         "valve": 0.5, "encoder": 0.9, "p1": 0.5, "p2": 0.5, "ps": 0.5}
 
 
-def test_a_default_fills_a_required_node_key(tmp_path):
-    """A required key (vendor_id) given only in [defaults] is every node's."""
-    text = _edit(_shipped_text(), "vendor_id = 0x00A5C0DE", "vendor_id = 0x00A5C0DE\nmandatory = false")
+def test_a_default_reaches_the_nodes_that_do_not_override_it(tmp_path):
+    """[defaults] mandatory = false with the valve overriding it: the encoder (next in the file)
+    keeps the default, and a node the loop reads cannot be optional, so it is refused by name."""
+    text = _edit(_shipped_text(), "mandatory = true\n", "mandatory = false\n")
     text = _in_node(text, "valve", 'role = "valve"\n', 'role = "valve"\nmandatory = true\n')
-    # every node whose TPDOs the loop reads must be mandatory: only the valve overrides it
-    _refused(tmp_path, text, "node 'valve'", "mandatory")
+    _refused(tmp_path, text, "node 'encoder'", "mandatory")
 
 
 # ------------------------------------------------------------------ refused: keys
@@ -265,7 +266,7 @@ def test_rpdo_transmission_type_reserved_is_refused(tmp_path, ttype):
 
 def test_rpdo_mapping_a_read_only_object_is_refused(tmp_path):
     """A receive PDO writes its objects: the read-only status word cannot be one."""
-    text = _in_node(_shipped_text(), "valve", "{ index = 0x6040, subindex = 0 },                           # control word",
+    text = _in_node(_shipped_text(), "valve", "{ index = 0x6040, subindex = 0 },",
                     "{ index = 0x6041, subindex = 0 },")
     _refused(tmp_path, text, "node 'valve' rpdo #1 mapping #1", "0x6041", "read-only")
 
@@ -291,10 +292,16 @@ def test_pdo_number_the_eds_lacks_is_refused(tmp_path):
 
 
 def test_pdo_beyond_the_connection_set_needs_a_cob_id(tmp_path):
-    """Without a cob_id only PDOs 1-4 have a default COB-ID."""
-    text = _in_node(_shipped_text(), "encoder", "number = 2\n", "number = 5\n")
-    # the EDS has no TPDO 5 either: the refusal names the number
-    _refused(tmp_path, text, "node 'encoder' tpdo #2 number", "5")
+    """Only PDOs 1-4 have a default COB-ID: a TPDO5 (its EDS has one) needs its cob_id."""
+    device = write_eds.transducer("real32")
+    device.objects += write_eds.pdo_objects("tpdo", 5, [write_eds.entry(0x6130, 1, 32)])
+    eds = tmp_path / "transducer-tpdo5.eds"
+    eds.write_bytes(write_eds.render(device).encode("ascii"))
+    text = _in_node(_shipped_text(), "p2", "number = 1\n", "number = 5\n")
+    text = _in_node(text, "p2", f"{EDS_DIR.as_posix()}/arcbf-transducer-cia404-real32.eds", eds.as_posix())
+    _refused(tmp_path, text, "node 'p2' tpdo #1", "PDO 5", "cob_id")
+    rig = _load(tmp_path, _in_node(text, "p2", "number = 5\n", "number = 5\n  cob_id = 0x384\n"))
+    assert [(p.number, p.cob_id) for p in rig.node("p2").tpdos] == [(5, 0x384)]
 
 
 # ------------------------------------------------------------------ refused: the rig as a whole
@@ -320,10 +327,52 @@ def test_cob_id_clash_between_nodes_is_refused(tmp_path):
 
 @pytest.mark.xfail(strict=True, reason="rig.py _check_rig skips a COB-ID clash between two PDOs of "
                                        "the same node (seen[cob_id] != label)")
-def test_cob_id_clash_within_one_node_is_refused(tmp_path):
-    """The encoder's TPDO2 on its own TPDO1's COB-ID (0x182) is a clash too."""
-    text = _in_node(_shipped_text(), "encoder", "number = 2\n", "number = 2\n  cob_id = 0x182\n")
-    _refused(tmp_path, text, "COB-ID 0x182")
+@pytest.mark.parametrize("node, anchor, cob_id", [
+    ("encoder", "number = 2\n", 0x182),                 # its TPDO2 on its own TPDO1's COB-ID
+    ("valve", "transmission_type = 255\n", 0x181),      # its RPDO1 on its own TPDO1's COB-ID
+])
+def test_cob_id_clash_within_one_node_is_refused(tmp_path, node, anchor, cob_id):
+    """Two PDOs of one node on one COB-ID are a clash too."""
+    text = _in_node(_shipped_text(), node, anchor, f"{anchor}  cob_id = {cob_id:#x}\n")
+    _refused(tmp_path, text, f"COB-ID {cob_id:#x}")
+
+
+@pytest.mark.xfail(strict=True, reason="rig.py _check_rig checks PDO COB-IDs only against other PDOs, "
+                                       "not against SYNC, EMCY, SDO, heartbeat and NMT COB-IDs")
+@pytest.mark.parametrize("cob_id", [0x080, 0x081, 0x581, 0x601, 0x701, 0x77F])
+def test_cob_id_of_another_canopen_service_is_refused(tmp_path, cob_id):
+    """A PDO on SYNC's (0x80), a node's EMCY, SDO or heartbeat COB-ID, or the master's
+    heartbeat (0x77F), would clash with that service on the bus."""
+    text = _in_node(_shipped_text(), "encoder", "number = 2\n", f"number = 2\n  cob_id = {cob_id:#x}\n")
+    _refused(tmp_path, text, f"{cob_id:#x}")
+
+
+def test_repeated_pdo_number_is_refused(tmp_path):
+    """A node's TPDO numbers are distinct."""
+    text = _in_node(_shipped_text(), "encoder", "number = 2\n", "number = 1\n")
+    _refused(tmp_path, text, "node 'encoder'", r"tpdo numbers repeat: \[1, 1\]")
+
+
+def test_zero_scale_is_refused(tmp_path):
+    """A scale of 0 would make every value 0 (and to_raw divide by it)."""
+    text = _in_node(_shipped_text(), "p1", "scale = 1.0e5", "scale = 0")
+    _refused(tmp_path, text, "node 'p1' tpdo #1 mapping #1 scale")
+
+
+def test_startup_sdo_to_a_read_only_object_is_refused(tmp_path):
+    """A startup SDO writes its object: 0x6311 sub 1 (reference value) is read-only."""
+    text = _edit(_shipped_text(), "{ index = 0x6314, subindex = 0, value = 0 }",
+                 "{ index = 0x6311, subindex = 1, value = 0 }")
+    _refused(tmp_path, text, "node 'valve' startup_sdo #3", "read-only")
+
+
+@pytest.mark.xfail(strict=True, reason="rig.py _startup_sdo checks an integer value's type but not "
+                                       "its range: 1000 for the INTEGER8 0x6042 loads")
+def test_startup_sdo_value_outside_its_type_is_refused(tmp_path):
+    """0x6042 is INTEGER8: a value of 1000 cannot be written (refused on load, not at bring-up)."""
+    text = _edit(_shipped_text(), "{ index = 0x6042, subindex = 0, value = 1 }",
+                 "{ index = 0x6042, subindex = 0, value = 1000 }")
+    _refused(tmp_path, text, "node 'valve' startup_sdo #1")
 
 
 def test_missing_required_role_is_refused(tmp_path):
