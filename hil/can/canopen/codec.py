@@ -156,6 +156,8 @@ class PdoCodec:
         Raises:
             ProtocolError: a value is not finite where an integer is mapped.
         """
+        if len(values) != len(self._limits):
+            raise ProtocolError(f"{self.name}: {len(values)} values for a mapping of {len(self._limits)} objects")
         out = []
         for value, limits in zip(values, self._limits):
             if limits is None:

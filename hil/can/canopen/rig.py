@@ -41,7 +41,7 @@ import canopen
 from canopen.objectdictionary import ObjectDictionary
 
 from controller.errors import ConfigError
-from hil.can.canopen.codec import PdoCodec, PdoMappingError, find_variable
+from hil.can.canopen.codec import STRUCT_CODES, MappedVariable, PdoCodec, PdoMappingError, find_variable
 from hil.can.canopen.profiles import (
     COMMAND_CHANNELS,
     OBJECT_CHANNELS,
@@ -468,10 +468,21 @@ def _startup_sdo(raw: Mapping[str, Any], od: ObjectDictionary, where: str) -> St
     value = raw["value"]
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise RigError(f"{where} value: must be a number, got {value!r}")
-    if var.data_type not in (canopen.objectdictionary.REAL32, canopen.objectdictionary.REAL64) \
-            and not isinstance(value, int):
-        raise RigError(f"{where} value: {var.name} is an integer object, got {value!r}")
+    if var.data_type not in (canopen.objectdictionary.REAL32, canopen.objectdictionary.REAL64):
+        if not isinstance(value, int):
+            raise RigError(f"{where} value: {var.name} is an integer object, got {value!r}")
+        limits = _integer_limits(var)
+        if limits is not None and not limits[0] <= value <= limits[1]:
+            raise RigError(f"{where} value: {value} is outside {var.name}'s range {limits[0]}..{limits[1]}")
     return StartupSdo(index, subindex, value)
+
+
+def _integer_limits(var) -> tuple[int, int] | None:
+    """(min, max) of an integer object's data type, None if the codec does not know its type."""
+    code = STRUCT_CODES.get(var.data_type)
+    if code is None:
+        return None
+    return MappedVariable(var.index, var.subindex, var.name, var.data_type, code).limits
 
 
 def _check_rig(nodes: Sequence[NodeConfig], master: MasterConfig, where: str) -> None:
@@ -490,12 +501,18 @@ def _check_rig(nodes: Sequence[NodeConfig], master: MasterConfig, where: str) ->
     missing = [r for r in REQUIRED_ROLES if r not in roles]
     if missing:
         raise RigError(f"{where}: no node with role {missing} (a rig needs {list(REQUIRED_ROLES)})")
-    cob_ids = [(p.cob_id, n.label) for n in nodes for p in (*n.tpdos, *n.rpdos)]
-    seen: dict[int, str] = {}
-    for cob_id, label in cob_ids:
-        if cob_id in seen and seen[cob_id] != label:
-            raise RigError(f"{where}: COB-ID {cob_id:#x} is used by {seen[cob_id]} and {label}")
-        seen[cob_id] = label
+    # the COB-IDs CANopen's other services use on this bus (CiA 301 predefined connection set)
+    seen: dict[int, str] = {0x000: "NMT", 0x080: "SYNC", 0x700 + master.node_id: "the master's heartbeat"}
+    for n in nodes:
+        seen.update({0x080 + n.node_id: f"{n.label}'s EMCY", 0x580 + n.node_id: f"{n.label}'s SDO answers",
+                     0x600 + n.node_id: f"{n.label}'s SDO requests",
+                     0x700 + n.node_id: f"{n.label}'s heartbeat"})
+    for n in nodes:
+        for p in (*n.tpdos, *n.rpdos):
+            label = f"{n.label} {p.label}"
+            if p.cob_id in seen:
+                raise RigError(f"{where}: COB-ID {p.cob_id:#x} of {label} is already {seen[p.cob_id]}'s")
+            seen[p.cob_id] = label
     required = {"valve": ("control_word", "u_v", "status_word"), "encoder": ("q",),
                 "p1": ("p1",), "p2": ("p2",), "ps": ("ps",)}
     for node in nodes:

@@ -148,8 +148,6 @@ def test_non_finite_real_is_sent_as_is(encoder_od):
     assert math.isnan(rate) and acc == -math.inf
 
 
-@pytest.mark.xfail(strict=True, reason="codec.py PdoCodec.encode zips values with the mapping: extra "
-                                       "values are dropped silently, too few raise struct.error")
 @pytest.mark.parametrize("values", [(1,), (1, 2, 3)])
 def test_wrong_number_of_values_raises_protocol_error(valve_rpdo, values):
     """encode wants one value per mapped object."""

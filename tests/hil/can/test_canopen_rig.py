@@ -325,8 +325,6 @@ def test_cob_id_clash_between_nodes_is_refused(tmp_path):
     _refused(tmp_path, text, "COB-ID 0x183", r"encoder \(node 2\)", r"p1 \(node 3\)")
 
 
-@pytest.mark.xfail(strict=True, reason="rig.py _check_rig skips a COB-ID clash between two PDOs of "
-                                       "the same node (seen[cob_id] != label)")
 @pytest.mark.parametrize("node, anchor, cob_id", [
     ("encoder", "number = 2\n", 0x182),                 # its TPDO2 on its own TPDO1's COB-ID
     ("valve", "transmission_type = 255\n", 0x181),      # its RPDO1 on its own TPDO1's COB-ID
@@ -337,8 +335,6 @@ def test_cob_id_clash_within_one_node_is_refused(tmp_path, node, anchor, cob_id)
     _refused(tmp_path, text, f"COB-ID {cob_id:#x}")
 
 
-@pytest.mark.xfail(strict=True, reason="rig.py _check_rig checks PDO COB-IDs only against other PDOs, "
-                                       "not against SYNC, EMCY, SDO, heartbeat and NMT COB-IDs")
 @pytest.mark.parametrize("cob_id", [0x080, 0x081, 0x581, 0x601, 0x701, 0x77F])
 def test_cob_id_of_another_canopen_service_is_refused(tmp_path, cob_id):
     """A PDO on SYNC's (0x80), a node's EMCY, SDO or heartbeat COB-ID, or the master's
@@ -366,8 +362,6 @@ def test_startup_sdo_to_a_read_only_object_is_refused(tmp_path):
     _refused(tmp_path, text, "node 'valve' startup_sdo #3", "read-only")
 
 
-@pytest.mark.xfail(strict=True, reason="rig.py _startup_sdo checks an integer value's type but not "
-                                       "its range: 1000 for the INTEGER8 0x6042 loads")
 def test_startup_sdo_value_outside_its_type_is_refused(tmp_path):
     """0x6042 is INTEGER8: a value of 1000 cannot be written (refused on load, not at bring-up)."""
     text = _edit(_shipped_text(), "{ index = 0x6042, subindex = 0, value = 1 }",
