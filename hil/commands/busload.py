@@ -7,7 +7,9 @@ import sys
 from pathlib import Path
 
 from controller.errors import ConfigError
-from controller.params import load_scenario
+from controller.params import load_paper_scenario, load_scenario
+from hil.can.canopen import busload as canopen_busload
+from hil.can.canopen.rig import load_rig
 from hil.can.frame_timing import BusConfig
 from hil.can.native import busload
 from hil.can.native.sensor_set import sensor_set
@@ -37,6 +39,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="bus load budget, %% (default 60)")
     parser.add_argument("--scenario", type=Path, default=None,
                         help="the frames of this scenario's sensor set (default: the paper's ideal set)")
+    parser.add_argument("--rig", type=Path, default=None, metavar="FILE",
+                        help="the CANopen frame set of this rig file (SYNC, PDOs, heartbeats) instead "
+                             "of the native protocol's")
     parser.set_defaults(func=run)
 
 
@@ -47,6 +52,13 @@ def run(args: argparse.Namespace) -> int:
         if not 0 < limit <= 1:
             raise ConfigError(f"--limit-percent must be in (0, 100], got {args.limit_percent}")
         bus = BusConfig(nominal_bitrate_bps=args.bitrate, fd=args.fd, data_bitrate_bps=args.data_bitrate)
+        if args.rig is not None:
+            scenario = load_scenario(args.scenario) if args.scenario is not None else load_paper_scenario()
+            rig = load_rig(args.rig)
+            rig.check_channels(scenario.sensors.channels)
+            text, fits = canopen_busload.report(rig, scenario.sensors.channels, args.rate_hz, bus, limit=limit)
+            print(text)
+            return 0 if fits else 1
         frames = None
         if args.scenario is not None:
             scenario = load_scenario(args.scenario)

@@ -18,6 +18,6 @@
 * :mod:`.busload`: the CANopen frame set's worst-case bus load.
 
 Imports allowed: controller.types, controller.errors, hil.errors, hil.can.busconfig,
-    hil.can.frame_timing, hil.loops.link
+    hil.can.frame_timing, hil.can.native.busload, hil.loops.link
 Imports forbidden: cantools, rerun
 """

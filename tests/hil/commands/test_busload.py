@@ -6,6 +6,7 @@ import argparse
 
 import pytest
 
+from controller.params import paper_scenario_path
 from hil.can.native import busload
 from hil.cli import main as hil_main
 from hil.commands import busload as busload_command
@@ -43,3 +44,28 @@ def test_register_adds_a_busload_subcommand(capsys: pytest.CaptureFixture[str]) 
     args = parser.parse_args(["busload", "--rate-hz", "1000", "--bitrate", "1000000", "--lockstep"])
     assert args.func(args) == 0
     assert "LockstepTick" in capsys.readouterr().out
+
+
+def test_busload_rig_counts_sync_pdos_and_heartbeats(capsys):
+    """``hil busload --rig``: one SYNC, the TPDOs the sensor set needs and the valve's RPDO per
+    period, heartbeats at their own rate; the paper's set at 1 kHz does not fit 60 % of 1 Mbit/s."""
+    from hil.can.canopen.rig import shipped_rig_path
+    status = hil_main(["busload", "--rig", str(shipped_rig_path()), "--rate-hz", "500"])
+    out = capsys.readouterr().out
+    assert status == 0
+    assert "SYNC                  0x80     0              55" in out
+    assert "encoder TPDO2        0x282     8             135" in out       # rate and acceleration
+    assert out.count("heartbeat") == 6
+    # 500 Hz: 55 + 6 * 95 + 135 bits per period, 6 heartbeats of 65 bits at 10 Hz
+    total = (500 * (55 + 6 * 95 + 135) + 60 * 65) / 1e6 * 100          # % of 1 Mbit/s
+    assert out.splitlines()[-4].split() == ["total", f"{total:.2f}"]
+    status = hil_main(["busload", "--rig", str(shipped_rig_path()), "--rate-hz", "1000"])
+    assert status == 1 and "highest control rate within 60 %: 784 Hz" in capsys.readouterr().out
+
+
+def test_busload_rig_with_the_rig_scenario_leaves_rate_and_acceleration_out(capsys):
+    from hil.can.canopen.rig import shipped_rig_path
+    status = hil_main(["busload", "--rig", str(shipped_rig_path()), "--scenario",
+                       str(paper_scenario_path().with_name("rig.toml")), "--rate-hz", "900"])
+    out = capsys.readouterr().out
+    assert status == 0 and "TPDO2" not in out
