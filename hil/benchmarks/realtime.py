@@ -47,6 +47,7 @@ from controller.errors import ConfigError
 from hil.benchmarks.offline import TELEMETRY_BUDGET
 from hil.can.busconfig import open_bus, safe_shutdown
 from hil.can.hub import child_env, remote_hub, set_fifo, stop_process
+from hil.can.canopen.links import rig_can_filters
 from hil.can.native.links import controller_can_filters
 from hil.node.options import NodeOptions
 from hil.node.run import prepare_controller_node, run_controller_node
@@ -73,6 +74,8 @@ def emulator_command(url: str, options: NodeOptions, command_timeout_s: float) -
            "--sensor-rate-hz", repr(options.rate_hz), "--command-timeout-s", repr(command_timeout_s)]
     if options.scenario is not None:
         cmd += ["--scenario", str(options.scenario)]
+    if options.rig is not None:
+        cmd += ["--rig", str(options.rig), "--period-s", repr(1.0 / options.rate_hz)]
     return cmd
 
 
@@ -105,8 +108,9 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
                                        stderr=subprocess.STDOUT, env=child_env())
                 try:
                     peers_fifo = bool(peer_rt_priority) and set_fifo(emu.pid, peer_rt_priority)
-                    bus = open_bus({"interface": "remote", "channel": url},
-                                   can_filters=controller_can_filters())
+                    filters = (controller_can_filters() if prepared.rig is None
+                               else rig_can_filters(prepared.rig))
+                    bus = open_bus({"interface": "remote", "channel": url}, can_filters=filters)
                     try:
                         result = run_controller_node(
                             bus, options, stop_event=stop_event, emit=emit, prepared=prepared,
@@ -151,6 +155,7 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
         "rt_priority": m.get("rt_priority"), "peer_rt_priority": m["bench"]["peer_rt_priority"],
         "drain": options.drain, "run_directory": str(result.rundir.path),
         "telemetry": "off" if options.no_rrd else ("alternating" if block else "on"),
+        "protocol": "native" if options.rig is None else "canopen",
     }
     if block is not None and result.timing_stats is not None:
         settle = int(round(SETTLE_S * options.rate_hz))
@@ -165,7 +170,8 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
 
 def format_figures(f: dict) -> str:
     return "\n".join([
-        f"bench-hil: {f['rate_hz']:g} Hz over the two-process hub, {f['cycles']} cycles "
+        f"bench-hil: {f['rate_hz']:g} Hz over the two-process hub, {f.get('protocol', 'native')} protocol, "
+        f"{f['cycles']} cycles "
         f"(loop SCHED_FIFO {f['rt_priority'] or 'off'}, hub/emulator SCHED_FIFO "
         f"{f['peer_rt_priority'] or 'off'}, drain {f['drain']}), outcome {f['outcome']}",
         f"  deadline misses   {f['deadline_miss_rate']:8.3%}  ({f['deadline_misses']}: {f['overruns']} overruns, "
@@ -184,6 +190,41 @@ def format_figures(f: dict) -> str:
         f"  samples without a new encoder frame: {f['repeated_sample_fraction']:.1%}; "
         f"tracking RMS {f['rms_deg']:.3g} deg, max {f['max_abs_deg']:.3g} deg",
         f"  run directory {f['run_directory']}",
+    ])
+
+
+#: ``hil bench-hil --rig``: the most CANopen's compute per period may be of the native
+#: protocol's in the run beside it (the issue's aim).
+CANOPEN_COMPUTE_BUDGET = 1.3
+#: Deadline misses a run may have (the issue's aim).
+DEADLINE_MISS_BUDGET = 0.005
+
+
+def compare_protocols(native: dict, canopen: dict, pdo_cost: dict) -> dict:
+    """CANopen's run against the native run beside it: the compute ratios (mean and p50) and
+    the deadline misses, against the aims; plus the PDO decode/encode cost per period."""
+    mean = canopen["compute_mean_us"] / native["compute_mean_us"]
+    p50 = canopen["compute_p50_us"] / native["compute_p50_us"]
+    return {"compute_mean_ratio": mean, "compute_p50_ratio": p50,
+            "canopen_deadline_miss_rate": canopen["deadline_miss_rate"],
+            "native_deadline_miss_rate": native["deadline_miss_rate"],
+            "within_budget": bool(mean <= CANOPEN_COMPUTE_BUDGET
+                                  and canopen["deadline_miss_rate"] < DEADLINE_MISS_BUDGET
+                                  and canopen["outcome"] == "completed"),
+            "pdo_cost": pdo_cost}
+
+
+def format_protocols(c: dict) -> str:
+    cost = c["pdo_cost"]
+    return "\n".join([
+        f"CANopen against native, runs side by side: compute per period mean {c['compute_mean_ratio']:.2f}x, "
+        f"p50 {c['compute_p50_ratio']:.2f}x   aim <= {CANOPEN_COMPUTE_BUDGET:g}x",
+        f"  deadline misses CANopen {c['canopen_deadline_miss_rate']:.3%}, native "
+        f"{c['native_deadline_miss_rate']:.3%}   aim < {DEADLINE_MISS_BUDGET:.1%}",
+        f"  PDOs per period ({cost['tpdos_per_period']} TPDOs decoded to SI, the valve RPDO encoded): "
+        f"python-canopen's PdoMap {cost['canopen_per_period_s'] * 1e6:.1f} us, this toolkit's one-step "
+        f"codec {cost['codec_per_period_s'] * 1e6:.1f} us ({cost['ratio']:.1f}x less)",
+        f"  verdict: {'within the aims' if c['within_budget'] else 'an aim is MISSED'}",
     ])
 
 

@@ -10,6 +10,9 @@ import threading
 from pathlib import Path
 
 from controller.errors import ConfigError
+from controller.params import load_paper_scenario
+from hil.can.canopen import pdo_cost
+from hil.can.canopen.rig import load_rig, shipped_rig_path
 from hil.benchmarks import realtime as realtime_bench
 from hil.can.native.realtime_link import DRAIN_MODES
 from hil.node.options import NodeOptions
@@ -38,10 +41,42 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         f"the first {realtime_bench.SETTLE_S:g} s of each is left out)")
     p.add_argument("--out", type=Path, default=Path("runs"), help="root of run directories")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    p.add_argument("--rig", nargs="?", type=Path, const=shipped_rig_path(), default=None, metavar="FILE",
+                   help="CANopen: run the native protocol, then this rig file's CANopen pair (default "
+                        "the emulated rig), telemetry off in both, and compare their compute per "
+                        "period; also time the PDO decode/encode against python-canopen's")
     p.set_defaults(func=run)
 
 
+def run_rig(args: argparse.Namespace) -> int:
+    """``--rig``: the native run, then the CANopen run beside it, and the comparison."""
+    figures = {}
+    for protocol, rig in (("native", None), ("canopen", args.rig)):
+        options = NodeOptions(mode="realtime", duration_s=args.duration_s, rate_hz=args.rate_hz,
+                              sensor_timeout_s=args.sensor_timeout_s, out=args.out,
+                              rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
+                              startup_timeout_s=10.0, no_rrd=True, rig=rig)
+        options.check()
+        stop = threading.Event()
+        with stop_on_signals(stop):
+            figures[protocol] = realtime_bench.bench(
+                options, peer_rt_priority=args.peer_rt_priority or None,
+                command_timeout_s=args.command_timeout_s, stop_event=stop, emit=lambda text: None)
+        print(realtime_bench.format_figures(figures[protocol]), flush=True)
+        if stop.is_set():
+            return 1
+    rig = load_rig(args.rig)
+    cost = pdo_cost.measure(rig, load_paper_scenario().sensors.channels)
+    comparison = realtime_bench.compare_protocols(figures["native"], figures["canopen"], cost)
+    print(realtime_bench.format_protocols(comparison), flush=True)
+    if args.json:
+        args.json.write_text(json.dumps({**figures, "comparison": comparison}, indent=2) + "\n")
+    return 0 if comparison["within_budget"] else 1
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.rig is not None:
+        return run_rig(args)
     if not (math.isfinite(args.block_s) and args.block_s > realtime_bench.SETTLE_S):
         raise ConfigError(f"--block-s must be longer than the {realtime_bench.SETTLE_S:g} s left out of "
                           f"each block, got {args.block_s}")
