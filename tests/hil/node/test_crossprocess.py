@@ -237,3 +237,66 @@ def test_the_hub_dying_faults_the_controller_and_the_log_stays_readable(tmp_path
     assert metrics["outcome"] == "fault"
     assert metrics["supervisor"]["fault_reason"] in ("transport_error", "sensor_timeout")
     assert len(_read_log(rundir / "can.blf")) == metrics["can_log"]["frames"] > 0
+
+
+# ------------------------------------------------------------------------------ CANopen
+
+
+def _rig_emulator(url: str, mode: str, *extra: str) -> subprocess.Popen:
+    from hil.can.canopen.rig import shipped_rig_path
+    cmd = [sys.executable, "-m", "plant_emulator", "--rig", str(shipped_rig_path()), "--mode", mode,
+           "-i", "remote", "-c", url, "--eps", "1e-5", "--valve-mode", "backlash", *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=python_env())
+
+
+def test_canopen_lockstep_over_the_hub_reproduces_the_offline_run(paper, tmp_path):
+    """``plant-emulator --rig`` in its own process, the CANopen master here, over the hub:
+    RMS within 1 % of the offline run (the paper scenario, 3 s)."""
+    from hil.can.canopen.links import rig_can_filters
+    from hil.can.canopen.rig import load_rig, shipped_rig_path
+    offline = run_offline(paper.with_valve(1e-5, "backlash"), paper.case("case1"), "ARCBF", 3.0)
+    rig = load_rig(shipped_rig_path())
+    with remote_hub(tmp_path / "hub.log") as url:
+        emu = _rig_emulator(url, "lockstep", "--command-timeout-s", "2")
+        bus = None
+        try:
+            bus = open_bus({"interface": "remote", "channel": url}, can_filters=rig_can_filters(rig))
+            result = run_controller_node(bus, NodeOptions(mode="lockstep", duration_s=3.0, out=tmp_path,
+                                                          rig=shipped_rig_path(), no_rrd=True),
+                                         emit=lambda text: None)
+        finally:
+            safe_shutdown(bus)
+            stop_process(emu)
+    m = result.metrics
+    print(f"CANopen lockstep over the hub: {m['timing']['ticks_per_wall_s']:.0f} ticks/s, "
+          f"RMS {m['rms_deg']:.6g} deg (offline {offline.metrics['rms_deg']:.6g})")
+    assert m["outcome"] == "completed" and m["samples_recorded"] == 6001
+    assert m["rms_deg"] == pytest.approx(offline.metrics["rms_deg"], rel=0.01)
+    assert m["rig"]["stop"] == "valve DISABLED, nodes STOPPED"
+    assert len(_read_log(result.rundir.can_log_path)) == m["can_log"]["frames"]
+
+
+def test_canopen_realtime_over_the_hub_tracks_with_sync_from_the_producer(paper, tmp_path):
+    """Real time at 1 kHz over the hub with python-canopen's SYNC producer (send_periodic,
+    which python-can-remote runs in the hub): it completes and tracks."""
+    from hil.can.canopen.links import rig_can_filters
+    from hil.can.canopen.rig import load_rig, shipped_rig_path
+    rig = load_rig(shipped_rig_path())
+    with remote_hub(tmp_path / "hub.log") as url:
+        emu = _rig_emulator(url, "realtime", "--period-s", "0.001")
+        bus = None
+        try:
+            bus = open_bus({"interface": "remote", "channel": url}, can_filters=rig_can_filters(rig))
+            result = run_controller_node(bus, NodeOptions(mode="realtime", duration_s=2.0, out=tmp_path,
+                                                          rig=shipped_rig_path(), no_rrd=True,
+                                                          rt_priority=None), emit=lambda text: None)
+        finally:
+            safe_shutdown(bus)
+            stop_process(emu)
+    m = result.metrics
+    print(f"CANopen real time over the hub: RMS {m['rms_deg']:.3g} deg, misses "
+          f"{m['timing']['deadline_miss_rate']:.3%}")
+    assert m["outcome"] == "completed"
+    assert m["rms_deg"] < REALTIME_RMS_BOUND_DEG
+    assert m["rig"]["sync_source"] == "producer"
+    assert m["link"]["pdos_received"] > 0.9 * 2000 * 6
