@@ -123,6 +123,11 @@ class SupervisedLink:
     def close(self) -> None:
         self.link.close()
 
+    @property
+    def stats(self):
+        """The wrapped link's ``stats`` (its CAN counters, for telemetry), None if it has none."""
+        return getattr(self.link, "stats", None)
+
 
 @dataclass
 class LockstepResult:

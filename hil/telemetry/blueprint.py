@@ -99,7 +99,11 @@ def run_blueprint() -> rrb.Blueprint:
                 rrb.TimeSeriesView(name="Rejected by reason",
                                    contents=[f"{CAN}/rejected_by_reason/**"]),
                 rrb.TimeSeriesView(name="Bus load (%)", contents=[f"{CAN}/bus_load"]),
-                grid_columns=3, name="CAN"),
+                # CANopen runs only: the valve's CiA 408 status word (0xF ACTIVE) and each
+                # node's NMT state (5 OPERATIONAL), as the controller last received them
+                rrb.TimeSeriesView(name="CANopen: valve status word, NMT states",
+                                   contents=[f"{CAN}/valve/status_word", f"{CAN}/nmt_states/**"]),
+                grid_columns=4, name="CAN"),
             name="Estimates, timing, CAN",
         ),
         row_shares=[1.0, 1.0, 1.2],

@@ -376,3 +376,104 @@ def test_error_frames_reach_the_controller_link_and_the_emulator_node_as_counts(
         assert counts.error_frames == 1
         assert counts.total_rejected == 1 and dict(counts.unknown_ids) == {}
         link.close()
+
+
+# --------------------------------------------------------------------------- CANopen on socketcan
+
+
+def _slow_machine_rig(tmp_path: Path) -> Path:
+    """The emulated rig with its timeouts widened for the VM (Python ~40x slower there): SDO
+    answers within 5 s, boot-ups within 120 s, heartbeats checked against 10 s."""
+    import shutil
+
+    from hil.can.canopen.rig import shipped_rig_path
+    rig = shipped_rig_path()
+    shutil.copytree(rig.parent / "eds", tmp_path / "eds", dirs_exist_ok=True)
+    text = rig.read_text()
+    for old, new in (("boot_timeout_s = 5.0", "boot_timeout_s = 120.0"), ("sdo_timeout_s = 0.3", "sdo_timeout_s = 5.0"),
+                     ("heartbeat_timeout_s = 0.35", "heartbeat_timeout_s = 10.0")):
+        assert old in text
+        text = text.replace(old, new)
+    path = tmp_path / "vm-rig.toml"
+    path.write_text(text)
+    return path
+
+
+def test_canopen_lockstep_pair_on_vcan0_matches_the_offline_run(tmp_path: Path) -> None:
+    """``plant-emulator --rig`` and ``hil run --rig`` as two processes on vcan0 in lockstep
+    (one SYNC per period): bring-up over socketcan, then 0.25 s of Case 1 within 1 % of the
+    offline run, and the stop (valve DISABLED, NMT stop)."""
+    out = results_root(tmp_path, "canopen-lockstep")
+    rig = _slow_machine_rig(out)
+    duration = 0.25
+    scenario = load_paper_scenario().with_valve(1e-5, "backlash")
+    emulator = Child(python_module(
+        "plant_emulator", "--rig", str(rig), "--mode", "lockstep", "-i", "socketcan", "-c", CHANNEL,
+        "--eps", "1e-5", "--valve-mode", "backlash", "--log", str(out / "emu.blf"),
+        "--command-timeout-s", "30"))
+    controller = None
+    try:
+        emulator.wait_for_line("plant-emulator: CANopen rig", timeout_s=300)
+        controller = Child(python_module(
+            "hil.cli", "run", "--rig", str(rig), "--mode", "lockstep", "-i", "socketcan", "-c", CHANNEL,
+            "--duration-s", f"{duration:g}", "--out", str(out / "run"), "--lockstep-timeout-s", "30",
+            "--no-rrd"))
+        status = controller.wait(timeout_s=1200)
+        print(controller.output)
+        assert status == 0, controller.output
+    finally:
+        if controller is not None:
+            controller.kill()
+        emulator.terminate()
+    offline = run_offline(scenario, scenario.case("case1"), "ARCBF", duration)
+    (metrics_path,) = glob.glob(str(out / "run" / "*" / "metrics.json"))
+    metrics = json.loads(Path(metrics_path).read_text())
+    print(f"CANopen lockstep on {CHANNEL}: {metrics['timing']['ticks_per_wall_s']:.1f} ticks/s, RMS "
+          f"{metrics['rms_deg']:.6g} deg vs offline {offline.metrics['rms_deg']:.6g} deg")
+    assert metrics["outcome"] == "completed"
+    assert metrics["rig"]["booted"] == ["valve", "encoder", "p1", "p2", "ps"]
+    assert metrics["rig"]["stop"] == "valve DISABLED, nodes STOPPED"
+    assert metrics["rms_deg"] == pytest.approx(offline.metrics["rms_deg"], rel=0.01)
+
+
+def test_canopen_sync_from_the_kernels_broadcast_manager_is_answered_by_the_devices(tmp_path: Path) -> None:
+    """python-canopen's SYNC producer on socketcan is a broadcast-manager task (the kernel
+    sends SYNC); the emulated devices, brought up by the master, answer each with their
+    synchronous TPDOs."""
+    import threading
+
+    from hil.can.canopen.links import rig_can_filters
+    from hil.can.canopen.master import RigMaster
+    from hil.can.canopen.rig import load_rig
+    from plant_emulator.rig import RigEmulatorNode
+
+    rig = load_rig(_slow_machine_rig(results_root(tmp_path, "canopen-sync")))
+    emulator_bus, master_bus = socketcan_bus(), open_bus(SOCKETCAN, can_filters=rig_can_filters(rig))
+    listener = socketcan_bus()
+    node = RigEmulatorNode(emulator_bus, load_paper_scenario(), rig, mode="realtime", period_s=0.01,
+                           rpdo_timeout_s=30.0)
+    stop = threading.Event()
+    thread = threading.Thread(target=node.run, args=(stop,), daemon=True)
+    thread.start()
+    master = RigMaster(master_bus, rig)
+    try:
+        master.bring_up()
+        while listener.recv(0.0) is not None:
+            pass
+        master.start_sync(0.05)                                   # 20 Hz: the VM keeps up
+        task = master.network.sync._task._task
+        assert isinstance(task, CyclicSendTask), type(task)      # the kernel's broadcast manager
+        frames = _recv_until(listener, lambda f: False, 2.0)
+        master.stop_sync()
+    finally:
+        stop.set()
+        thread.join(10.0)
+        node.close()
+        master.close()
+        for bus in (emulator_bus, master_bus, listener):
+            bus.shutdown()
+    syncs = [f for f in frames if f.arbitration_id == 0x080]
+    encoder = [f for f in frames if f.arbitration_id == 0x182]
+    print(f"SYNC from the broadcast manager: {len(syncs)} in 2 s, encoder TPDO1 {len(encoder)}")
+    assert 30 <= len(syncs) <= 50
+    assert len(encoder) >= len(syncs) - 2

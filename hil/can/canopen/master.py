@@ -353,7 +353,8 @@ class RigMaster:
         self._clear_heartbeats()
         for config in self.present:
             self.nodes[config.name].nmt.send_command(0x01)
-        timeout = max(3.0 * max(n.heartbeat_period_s for n in self.present), 0.5)
+        timeout = max(3.0 * max(n.heartbeat_period_s for n in self.present), 0.5,
+                      min(self.rig.master.boot_timeout_s, 5.0))
         late = self._wait_heartbeats(self.present, NMT_OPERATIONAL, timeout)
         if late:
             raise NodeMissingError("; ".join(
@@ -371,7 +372,7 @@ class RigMaster:
     def _walk(self, state: str) -> None:
         valve = self.rig.valve
         self.write(valve, 0x6040, 0, CONTROL_WORDS[state], f"control word ({state})", check=False)
-        deadline = self._monotonic() + 1.0
+        deadline = self._monotonic() + max(1.0, 5.0 * self.rig.master.sdo_timeout_s)
         while (now := self.valve_state()) != state:
             if self._monotonic() > deadline:
                 raise ValveStateError(f"{valve.label}: control word {CONTROL_WORDS[state]:#06x} asks for "

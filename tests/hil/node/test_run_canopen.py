@@ -19,6 +19,7 @@ import uuid
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from controller.params import load_scenario, paper_scenario_path
@@ -30,6 +31,7 @@ from hil.loops.supervisor import State
 from hil.node.demo import run_demo
 from hil.node.options import NodeOptions
 from hil.node.run import run_controller_node
+from hil.telemetry.rrd import read_rrd
 from plant_emulator.rig import RigEmulatorNode
 
 RIG = shipped_rig_path()
@@ -147,15 +149,22 @@ def test_demo_rig_matches_the_native_demo(tmp_path):
     """``hil demo --rig`` and ``hil demo``, same scenario and case, 3 s: RMS within 2 %, the same
     run directory files; the valve's status word and spool show in the link's counters."""
     native = run_demo(NodeOptions(mode="lockstep", duration_s=3.0, out=tmp_path / "native",
-                                  rt_priority=None, no_rrd=True), emit=lambda text: None)
+                                  rt_priority=None), emit=lambda text: None)
     rig = run_demo(NodeOptions(mode="lockstep", duration_s=3.0, out=tmp_path / "rig",
-                               rt_priority=None, no_rrd=True, rig=RIG), emit=lambda text: None)
+                               rt_priority=None, rig=RIG), emit=lambda text: None)
     print(f"demo RMS: native {native.metrics['rms_deg']:.6g} deg, CANopen {rig.metrics['rms_deg']:.6g} deg")
     assert rig.metrics["outcome"] == native.metrics["outcome"] == "completed"
     assert rig.metrics["rms_deg"] == pytest.approx(native.metrics["rms_deg"], rel=0.02)
     assert {p.name for p in rig.rundir.path.iterdir()} == {p.name for p in native.rundir.path.iterdir()}
     assert rig.metrics["link"]["valve"]["status_word"] == 0x000F            # ACTIVE, last seen
     assert rig.metrics["emulator"]["protocol"] == "canopen"
+    # the valve's status word, its spool actual value and the nodes' NMT states in Rerun
+    entities = read_rrd(rig.rundir.path / "telemetry.rrd")
+    status = entities["/can/valve/status_word"]
+    assert len(status.time_s) >= 25 and set(np.asarray(status.values).ravel()) == {15.0}
+    assert set(np.asarray(entities["/can/nmt_states/encoder"].values).ravel()) == {5.0}
+    spool = np.asarray(entities["/valve/spool"].values)
+    assert spool.shape[0] >= 2000 and np.isfinite(spool).all() and np.abs(spool).max() > 1e-5
 
 
 @pytest.mark.slow
