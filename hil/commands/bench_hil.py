@@ -11,9 +11,9 @@ from pathlib import Path
 
 from controller.errors import ConfigError
 from controller.params import load_paper_scenario
+from hil.benchmarks import realtime as realtime_bench
 from hil.can.canopen import pdo_cost
 from hil.can.canopen.rig import load_rig, shipped_rig_path
-from hil.benchmarks import realtime as realtime_bench
 from hil.can.native.realtime_link import DRAIN_MODES
 from hil.node.options import NodeOptions
 from hil.node.run import stop_on_signals

@@ -19,7 +19,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hil.can.busconfig import add_bus_arguments, bus_config_from_args, open_bus, safe_shutdown
+from hil.can.busconfig import (
+    add_bus_arguments,
+    bus_config_from_args,
+    open_bus,
+    safe_shutdown,
+)
 from hil.can.canlog import CanLog
 from hil.can.canopen.check import check_rig
 from hil.can.canopen.links import rig_can_filters

@@ -5,6 +5,12 @@ period (``--period-s`` to change it; the emulator must use the same); the run re
 the offline result of the same scenario. Real time (``--mode realtime``): the loop runs at
 ``--rate-hz`` against absolute deadlines (see :mod:`hil.loops.realtime`).
 
+With ``--rig FILE`` the node speaks CANopen to the rig file's devices instead of the native
+protocol: it is their master (NMT boot, identity and device type checked, PDO mappings and
+startup SDOs written and read back, the CiA 408 valve walked to ACTIVE, SYNC at the control
+period; see :mod:`hil.can.canopen.master`), and the bus defaults to the file's ``[bus]``.
+A bring-up failure is one line naming the node and the cause (exit status 2).
+
 Every frame goes to ``can.blf`` in the run directory ``<out>/<timestamp>-<controller>-<mode>/``;
 at the end the tracking metrics and the timing statistics are printed and written there
 (``metrics.json``, ``summary.txt``). SIGTERM and SIGINT stop the loop after the current

@@ -8,7 +8,10 @@ control period per LockstepTick (:func:`hil.loops.lockstep.run_lockstep_supervis
 result of the same scenario; in real time, against absolute deadlines
 (:class:`hil.loops.realtime.RealtimeLoop` over a
 :class:`~hil.can.native.realtime_link.RealtimeCanLink`). :func:`run_on_bus` opens the bus
-first, as ``hil run`` does.
+first, as ``hil run`` does. With a rig file (``options.rig``) the node is the CANopen
+master of the rig's devices: :class:`~hil.can.canopen.master.RigMaster` brings them up,
+the CANopen links (:mod:`hil.can.canopen.links`) run the same loops, and the master stops
+the rig after them.
 
 Every frame goes to ``can.blf`` in the run directory ``<out>/<timestamp>-<controller>-<mode>/``;
 at the end the tracking metrics and the timing statistics are written there
@@ -37,7 +40,12 @@ from controller.registry import CONTROLLERS, make_controller
 from controller.trajectory import PaperTrajectory, check_in_workspace
 from hil.can.busconfig import open_bus, safe_shutdown
 from hil.can.canlog import CanLog
-from hil.can.canopen.links import CanopenLockstepLink, CanopenRealtimeLink, enabled_tpdos, rig_can_filters
+from hil.can.canopen.links import (
+    CanopenLockstepLink,
+    CanopenRealtimeLink,
+    enabled_tpdos,
+    rig_can_filters,
+)
 from hil.can.canopen.master import RigMaster
 from hil.can.canopen.rig import RigFile, load_rig
 from hil.can.native.links import controller_can_filters

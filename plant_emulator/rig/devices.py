@@ -75,7 +75,7 @@ NMT_START, NMT_STOP, NMT_ENTER_PRE_OPERATIONAL, NMT_RESET_NODE, NMT_RESET_COMMUN
 class _Pdo:
     """One PDO as the device runs it (compiled when the device enters OPERATIONAL)."""
 
-    __slots__ = ("number", "cob_id", "transmission_type", "codec", "entries", "syncs")
+    __slots__ = ("cob_id", "codec", "entries", "number", "syncs", "transmission_type")
 
     def __init__(self, number: int, cob_id: int, transmission_type: int, codec: PdoCodec,
                  entries: tuple[tuple[int, int], ...]) -> None:

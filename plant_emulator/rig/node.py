@@ -25,7 +25,6 @@ sent or received goes to ``log_path`` (python-can's writer by suffix).
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections.abc import Callable, Mapping

@@ -14,8 +14,19 @@ from collections.abc import Iterable
 from controller.errors import ConfigError
 from hil.can.canopen.links import SYNC_COB_ID, enabled_tpdos
 from hil.can.canopen.rig import RigFile
-from hil.can.frame_timing import BusConfig, classic_frame_bits, fd_frame_bits, format_bitrate, frame_time_s
-from hil.can.native.busload import DEFAULT_LOAD_LIMIT, BusLoadTable, FrameLoad, format_table
+from hil.can.frame_timing import (
+    BusConfig,
+    classic_frame_bits,
+    fd_frame_bits,
+    format_bitrate,
+    frame_time_s,
+)
+from hil.can.native.busload import (
+    DEFAULT_LOAD_LIMIT,
+    BusLoadTable,
+    FrameLoad,
+    format_table,
+)
 
 
 def frame_set(rig: RigFile, channels: Iterable[str], control_rate_hz: float) -> list[tuple[str, int, int, float]]:

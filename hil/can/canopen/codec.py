@@ -167,7 +167,7 @@ class PdoCodec:
                 raise ProtocolError(f"{self.name}: {value!r} cannot be sent as an integer")
             n = round(value)
             lo, hi = limits
-            out.append(lo if n < lo else hi if n > hi else n)
+            out.append(lo if n < lo else min(n, hi))
         return self._pack(*out)
 
     def __repr__(self) -> str:

@@ -48,14 +48,19 @@ from hil.can.canopen.network import LoggedNetwork
 from hil.can.canopen.profiles import (
     CONTROL_WORDS,
     CW_RESET,
-    FULL_STROKE_COUNTS,
     NMT_OPERATIONAL,
     emcy_meaning,
     nmt_state_name,
     valve_state,
 )
 from hil.can.canopen.rig import NodeConfig, PdoConfig, RigFile
-from hil.errors import DeviceFault, ProtocolError, SensorTimeoutError, StopRequested, TransportError
+from hil.errors import (
+    DeviceFault,
+    ProtocolError,
+    SensorTimeoutError,
+    StopRequested,
+    TransportError,
+)
 from hil.loops.link import SensorSample
 
 SYNC_COB_ID = 0x080
@@ -101,7 +106,7 @@ class CanopenValveStatus:
 
 
 class _Tpdo:
-    __slots__ = ("node", "pdo", "codec", "slots", "label", "values", "rx_s", "seq")
+    __slots__ = ("codec", "label", "node", "pdo", "rx_s", "seq", "slots", "values")
 
     def __init__(self, node: NodeConfig, pdo: PdoConfig) -> None:
         self.node, self.pdo, self.codec = node, pdo, pdo.codec

@@ -39,7 +39,7 @@ from typing import Any
 import can
 import canopen
 from canopen.network import MessageListener
-from canopen.objectdictionary import ODRecord, ODArray
+from canopen.objectdictionary import ODArray, ODRecord
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from controller.errors import ArcHilError

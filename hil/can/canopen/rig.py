@@ -41,7 +41,13 @@ import canopen
 from canopen.objectdictionary import ObjectDictionary
 
 from controller.errors import ConfigError
-from hil.can.canopen.codec import STRUCT_CODES, MappedVariable, PdoCodec, PdoMappingError, find_variable
+from hil.can.canopen.codec import (
+    STRUCT_CODES,
+    MappedVariable,
+    PdoCodec,
+    PdoMappingError,
+    find_variable,
+)
 from hil.can.canopen.profiles import (
     COMMAND_CHANNELS,
     OBJECT_CHANNELS,
@@ -61,7 +67,7 @@ class RigError(ConfigError):
 #: broadcast manager on socketcan) or the loop, one SYNC per period.
 SYNC_SOURCES = ("producer", "loop")
 #: Transmission types of a receive PDO: synchronous (applied at the next SYNC) or event driven.
-RPDO_TRANSMISSION_TYPES = (*range(0, 241), 254, 255)
+RPDO_TRANSMISSION_TYPES = (*range(241), 254, 255)
 
 
 def shipped_rig_path(name: str = "emulated") -> Path:

@@ -9,8 +9,8 @@ import can
 import pytest
 
 from controller.params import load_paper_scenario
-from hil.cli import main as hil_main
 from hil.can.canopen.rig import load_rig, shipped_rig_path
+from hil.cli import main as hil_main
 from plant_emulator.rig import RigEmulatorNode
 
 

@@ -11,11 +11,11 @@ CAN log holds every frame a sniffer on the same bus saw go to or from it.
 from __future__ import annotations
 
 import json
-from collections import Counter
 import shutil
 import threading
 import time
 import uuid
+from collections import Counter
 from pathlib import Path
 
 import can
