@@ -87,8 +87,9 @@ class Pair:
         return self.sniffed
 
 
-def _options(tmp_path: Path, duration_s: float, rig: Path = RIG, **kw) -> NodeOptions:
-    return NodeOptions(mode="lockstep", duration_s=duration_s, out=tmp_path, rt_priority=None,
+def _options(tmp_path: Path, duration_s: float, rig: Path = RIG, mode: str = "lockstep",
+             **kw) -> NodeOptions:
+    return NodeOptions(mode=mode, duration_s=duration_s, out=tmp_path, rt_priority=None,
                        rig=rig, no_rrd=True, **kw)
 
 
@@ -326,3 +327,25 @@ def test_hil_run_rig_without_devices_fails_at_boot_with_a_clear_line(tmp_path, c
     err = capsys.readouterr().err
     assert status == 2
     assert "valve (node 1): no boot-up message within 0.2 s of the NMT reset" in err
+
+
+def test_realtime_supervision_latches_fault_on_heartbeat_loss(paper, tmp_path):
+    """The real-time loop over CANopen (SYNC from python-canopen's producer) maps a node's
+    lost heartbeat to FAULT device_fault, and the safe command goes out."""
+    pair = Pair(paper, mode="realtime", period_s=0.001)
+    try:
+        def mute() -> None:
+            pair.node.devices["encoder"].heartbeat_muted = True
+        pair.at_plant_time(0.5, mute)
+        result = _run(pair, _options(tmp_path, 3.0, mode="realtime", rate_hz=1000.0,
+                                     sensor_timeout_s=0.2))
+        time.sleep(0.05)
+    finally:
+        pair.close()
+    m = result.metrics
+    assert m["outcome"] == "fault" and m["supervisor"]["fault_reason"] == "device_fault"
+    assert any("encoder (node 2): no heartbeat for" in e["message"] for e in m["supervisor"]["events"])
+    frames = _read_blf(result.rundir.can_log_path)
+    assert any(f.arbitration_id == VALVE_RPDO and int.from_bytes(f.data[:2], "little") == CW_DISABLED
+               for f in frames)
+    assert m["rig"]["sync_source"] == "producer"
