@@ -336,6 +336,19 @@ class HydraulicArmPlant:
         return self.derivatives(self.t, self.state, self.u)[1]
 
     @property
+    def supply_pressure_pa(self) -> float:
+        """The supply pressure Ps the valve sees now [Pa] (the scenario's, unless a fault
+        injection lowered it: a supply collapse)."""
+        return self._ps
+
+    @supply_pressure_pa.setter
+    def supply_pressure_pa(self, value: float) -> None:
+        if not (math.isfinite(value) and value > self._pr):
+            raise ValueError(f"supply pressure {value!r} Pa must be finite and above the return "
+                             f"pressure {self._pr:g} Pa")
+        self._ps = float(value)
+
+    @property
     def spool_position_m(self) -> float:
         """Actual spool position x_v [m] (a CiA 408 valve reports it as 0x6301, spool actual value).
 

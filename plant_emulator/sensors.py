@@ -119,7 +119,7 @@ class SensorModel:
         """Sample the plant now (see the module docstring for each channel)."""
         p, rng = self.params, self._rng
         q, dq, p1, p2, _z = plant.state
-        ps = plant.scenario.supply.supply_pressure_pa
+        ps = plant.supply_pressure_pa
         if self._needs_history:
             if plant.history is None or plant.history_window_s < self._history_s:
                 plant.require_history(self._history_s)

@@ -7,12 +7,13 @@ A loop talks to "the plant side" only through the :class:`~.link.PlantLink` seam
 lockstep over a bus, supervised); :mod:`.realtime` runs against absolute deadlines with
 :mod:`.clock` and keeps :mod:`.timing` statistics. :mod:`.supervisor` is the state
 machine (inactive, active, fault) that decides whether commands go out;
+:mod:`.plausibility` refuses samples that cannot be physical;
 :mod:`.recording` keeps one row per period and :mod:`.metrics` turns it into the
 tracking metrics. Telemetry is reached through the :class:`~.telemetry_sink.TelemetrySink`
 seam only: a loop never imports Rerun or a bus.
 
 Imports allowed: controller.errors, controller.types, controller.params, controller.registry,
-    controller.trajectory, controller.arc, controller.pid, hil.errors, plant_emulator.plant,
+    controller.trajectory, controller.model, controller.arc, controller.pid, hil.errors, plant_emulator.plant,
     plant_emulator.sensors
 Imports forbidden: can, cantools, canopen, rerun
 """

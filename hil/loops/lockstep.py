@@ -17,9 +17,16 @@ from dataclasses import dataclass
 from controller.errors import ArcHilError, MeasurementError
 from controller.registry import Controller
 from controller.types import ValveCommand
-from hil.errors import DeviceFault, ProtocolError, SensorTimeoutError, StopRequested, TransportError
+from hil.errors import (
+    DeviceFault,
+    ProtocolError,
+    SensorTimeoutError,
+    StopRequested,
+    TransportError,
+)
 from hil.loops.clock import gc_paused
 from hil.loops.link import PlantLink, SensorSample
+from hil.loops.plausibility import ImplausibleSample, PlausibilityMonitor
 from hil.loops.recording import Recorder, law_input
 from hil.loops.supervisor import FaultReason, State, Supervisor, SupervisorError
 from hil.loops.telemetry_sink import TelemetrySink
@@ -105,12 +112,16 @@ class SupervisedLink:
         SupervisorError: from :meth:`write` when the supervisor is not ACTIVE.
     """
 
-    def __init__(self, link, supervisor: Supervisor) -> None:
+    def __init__(self, link, supervisor: Supervisor, plausibility: PlausibilityMonitor | None = None) -> None:
         self.link = link
         self.supervisor = supervisor
+        self.plausibility = plausibility
 
     def read(self) -> SensorSample:
+        """The link's sample, checked for plausibility (ImplausibleSample) before it is used."""
         sample = self.link.read()
+        if self.plausibility is not None:
+            self.plausibility.check(sample.t_s, sample.measurement)
         if self.supervisor.state is State.INACTIVE:
             self.supervisor.activate(sample.t_s)
         return sample
@@ -155,7 +166,8 @@ def run_lockstep_supervised(controller: Controller, link, supervisor: Supervisor
                             stop_event: threading.Event | None = None,
                             heartbeat_period_s: float = 0.1, fault_hold_s: float = 0.2,
                             monotonic: Callable[[], float] = time.monotonic,
-                            telemetry: TelemetrySink | None = None) -> LockstepResult:
+                            telemetry: TelemetrySink | None = None,
+                            plausibility: PlausibilityMonitor | None = None) -> LockstepResult:
     """``n_steps`` lockstep periods with :func:`run_lockstep` and supervision.
 
     ``link`` is a :class:`hil.can.native.lockstep_link.LockstepCanLink` (or anything with
@@ -164,9 +176,11 @@ def run_lockstep_supervised(controller: Controller, link, supervisor: Supervisor
     sensor timeout, a valve fault, a MeasurementError or a bus/protocol failure puts the
     supervisor in FAULT; the safe command is then sent at once and repeated every 10 ms for
     ``fault_hold_s`` (answering whatever the emulator waits for), and the run ends.
-    A stop (``stop_event``, e.g. SIGTERM) ends the run after the current period.
+    A stop (``stop_event``, e.g. SIGTERM) ends the run after the current period. With
+    ``plausibility``, a sample that cannot be physical faults the run with its reason
+    (:mod:`hil.loops.plausibility`) before the controller sees it.
     """
-    supervised = SupervisedLink(link, supervisor)
+    supervised = SupervisedLink(link, supervisor, plausibility)
     tick_wall: list[float] = []
     start = monotonic()
     last = [start, start]            # [last tick end, last heartbeat]
@@ -201,6 +215,8 @@ def run_lockstep_supervised(controller: Controller, link, supervisor: Supervisor
             fault = (FaultReason.MEASUREMENT_ERROR, str(exc))
         except DeviceFault as exc:
             fault = (FaultReason.DEVICE_FAULT, str(exc))
+        except ImplausibleSample as exc:
+            fault = (FaultReason(exc.reason), str(exc))
         except (TransportError, ProtocolError) as exc:
             fault = (FaultReason.TRANSPORT_ERROR, str(exc))
     wall = monotonic() - start

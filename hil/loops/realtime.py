@@ -46,6 +46,7 @@ from controller.types import ValveCommand
 from hil.errors import DeviceFault, ProtocolError, SensorTimeoutError, TransportError
 from hil.loops.clock import Clock, LoopClock, gc_paused
 from hil.loops.link import SensorSample
+from hil.loops.plausibility import ImplausibleSample, PlausibilityMonitor
 from hil.loops.recording import Recorder, law_input
 from hil.loops.supervisor import FaultReason, State, Supervisor
 from hil.loops.telemetry_sink import TelemetrySink
@@ -129,9 +130,11 @@ class RealtimeLoop:
                  heartbeat_period_s: float = 0.1, startup_timeout_s: float = 2.0,
                  reset_valve_fault_at_start: bool = True, fault_hold_s: float | None = 1.0,
                  manage_gc: bool = True, telemetry: TelemetrySink | None = None,
-                 telemetry_gate: Callable[[int], bool] | None = None) -> None:
+                 telemetry_gate: Callable[[int], bool] | None = None,
+                 plausibility: PlausibilityMonitor | None = None) -> None:
         if not period_s > 0.0:
             raise ValueError("period_s must be > 0")
+        self.plausibility = plausibility
         self.controller = controller
         self.link = link
         self.supervisor = supervisor
@@ -153,6 +156,7 @@ class RealtimeLoop:
         rec = self.recorder
         telemetry = self.telemetry
         gate = self.telemetry_gate
+        plausibility = self.plausibility
         can_every = max(1, int(round(TELEMETRY_CAN_PERIOD_S / period)))
         stats = TimingStats(period_s=period)
         n_active = int(round(duration_s / period))
@@ -278,7 +282,12 @@ class RealtimeLoop:
                                 t_sample0 = sample.t_s
                             t_ctrl = max(t_ctrl, sample.t_s - t_sample0)
                             try:
+                                if plausibility is not None:
+                                    plausibility.check(t_ctrl, sample.measurement)
                                 command = ctrl.step(t_ctrl, sample.measurement)
+                            except ImplausibleSample as exc:
+                                step_s.append(now() - t1)
+                                enter_fault(t_loop, FaultReason(exc.reason), str(exc))
                             except MeasurementError as exc:
                                 step_s.append(now() - t1)
                                 enter_fault(t_loop, FaultReason.MEASUREMENT_ERROR, str(exc))

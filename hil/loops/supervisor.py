@@ -46,6 +46,16 @@ class FaultReason(enum.StrEnum):
     """The bus failed, or the lockstep protocol lost step with the emulator."""
     DEVICE_FAULT = "device_fault"
     """A rig device sent an EMCY, its heartbeat stopped, or it left OPERATIONAL (CANopen)."""
+    ANGLE_STEP = "angle_step"
+    """q moved more in one period than the valve can move the arm (:mod:`.plausibility`)."""
+    PRESSURE_RANGE = "pressure_range"
+    """P1, P2 or Ps outside what the supply allows."""
+    SUPPLY_COLLAPSE = "supply_collapse"
+    """Ps fell below 70 % of the scenario's supply pressure."""
+    FROZEN_CHANNEL = "frozen_channel"
+    """A noisy channel repeated one value longer than its noise makes likely."""
+    TRACKING_LIMIT = "tracking_limit"
+    """|q - q_d| beyond the limit: the arm does not follow."""
 
 
 class SupervisorError(ArcHilError):

@@ -54,6 +54,8 @@ class NodeOptions:
     """Telemetry: log every N-th period."""
     rig: Path | None = None
     """The rig file (CANopen device profiles); None: the project's native DBC protocol."""
+    plausibility: bool = True
+    """Refuse samples that cannot be physical (:mod:`hil.loops.plausibility`); False: off."""
 
     def check(self) -> None:
         """Raises ConfigError on an unusable option."""
@@ -117,6 +119,9 @@ def add_node_arguments(parser: argparse.ArgumentParser, defaults: NodeOptions = 
     parser.add_argument("--rig", type=Path, default=d.rig, metavar="FILE",
                         help="speak CANopen to the devices of this rig file (hil/rigs/emulated.toml "
                              "is the emulator's); default: the native DBC protocol")
+    parser.add_argument("--no-plausibility", action="store_true",
+                        help="do not check samples for plausibility (angle steps, pressure range, "
+                             "frozen channels, supply collapse, tracking limit)")
     add_telemetry_arguments(parser)
 
 
@@ -129,4 +134,5 @@ def options_from_args(args: argparse.Namespace) -> NodeOptions:
                        rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
                        no_rrd=args.no_rrd, viewer=args.viewer, connect=args.connect,
                        serve_grpc=args.serve_grpc, telemetry_every=args.telemetry_every,
-                       rig=getattr(args, "rig", None))
+                       rig=getattr(args, "rig", None),
+                       plausibility=not getattr(args, "no_plausibility", False))

@@ -55,6 +55,7 @@ from hil.can.native.sensor_set import sensor_set
 from hil.loops.clock import LoopClock, realtime_priority
 from hil.loops.lockstep import run_lockstep_supervised
 from hil.loops.metrics import tracking_metrics
+from hil.loops.plausibility import PlausibilityMonitor, limits_for
 from hil.loops.realtime import RealtimeLoop
 from hil.loops.recording import Recorder
 from hil.loops.supervisor import State, Supervisor
@@ -99,6 +100,8 @@ class PreparedNode:
     """Real time: telemetry only in the periods this returns True for (RealtimeLoop)."""
     rig: RigFile | None = None
     """The rig file (CANopen), None for the native protocol."""
+    plausibility: PlausibilityMonitor | None = None
+    """Checks each sample before the controller sees it (None: ``--no-plausibility``)."""
 
 
 def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | None = None,
@@ -139,7 +142,10 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
 
     return PreparedNode(options=options, scenario=scenario, case=case, controller=controller,
                         rundir=rundir, recorder=Recorder(), telemetry=telemetry,
-                        supervisor=Supervisor(on_event=on_event), rig=rig)
+                        supervisor=Supervisor(on_event=on_event), rig=rig,
+                        plausibility=(PlausibilityMonitor(limits_for(scenario, node_period_s(options, scenario)),
+                                                          reference=lambda t: trajectory(t).q)
+                                      if options.plausibility else None))
 
 
 def node_period_s(options: NodeOptions, scenario: Scenario) -> float:
@@ -206,7 +212,8 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
             with link:
                 n_steps = int(round(options.duration_s / period)) + 1
                 result = run_lockstep_supervised(controller, link, supervisor, n_steps, recorder,
-                                                 stop_event=stop, telemetry=telemetry)
+                                                 stop_event=stop, telemetry=telemetry,
+                                                 plausibility=prepared.plausibility)
             timing = result.summary()
             timing["period_s"] = period
             timing_text = (f"lockstep: {result.steps} ticks in {result.wall_s:.2f} s wall = "
@@ -226,7 +233,8 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
                 loop = RealtimeLoop(controller, link, supervisor, period,
                                     clock=LoopClock(spin_s=options.spin_s), recorder=recorder,
                                     startup_timeout_s=options.startup_timeout_s,
-                                    telemetry=telemetry, telemetry_gate=prepared.telemetry_gate)
+                                    telemetry=telemetry, telemetry_gate=prepared.telemetry_gate,
+                                    plausibility=prepared.plausibility)
                 with realtime_priority(options.rt_priority) as priority:
                     rt = loop.run(options.duration_s, stop_event=stop)
             timing_stats = rt.stats

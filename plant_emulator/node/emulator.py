@@ -106,8 +106,9 @@ from hil.can.busconfig import TRANSPORT_ERRORS
 from hil.can.native import protocol
 from hil.can.native.heartbeat import HeartbeatSender
 from hil.can.native.receiver import Decoded, FrameReceiver
-from hil.can.native.sensor_set import sensor_set
+from hil.can.native.sensor_set import MESSAGE_CHANNELS, sensor_set
 from hil.errors import TransportError
+from plant_emulator.faults import FaultInjector, FaultSchedule
 from plant_emulator.node.frames import EmulatorFrames
 from plant_emulator.node.timing import TIMING_MODES
 from plant_emulator.node.valve import EmulatedValve
@@ -154,6 +155,7 @@ class EmulatorNode:
         fault_recovery: str = "fault_reset",
         heartbeat_period_s: float = HEARTBEAT_PERIOD_S,
         clock: Callable[[], float] = time.perf_counter,
+        faults: FaultSchedule | None = None,
     ) -> None:
         self._log: can.io.generic.MessageWriter | None = None
         self._closed = False
@@ -185,8 +187,16 @@ class EmulatorNode:
         self.plant = HydraulicArmPlant(scenario)
         self.sensors = SensorModel(scenario.sensors)
         self.receiver = FrameReceiver(node="EMULATOR")
-        self.frames = EmulatorFrames(self.plant, self.sensors,
-                                     sensor_set(scenario.sensors.channels, scenario.spool.enabled))
+        frames = sensor_set(scenario.sensors.channels, scenario.spool.enabled)
+        self.injector = FaultInjector(
+            faults or (), {name: [ch for _sig, ch in MESSAGE_CHANNELS[name]] for name in frames.messages})
+        self.faults = faults
+        self._nominal_ps = scenario.supply.supply_pressure_pa
+        self._stuck_u: float | None = None
+        #: (tick, plant time, state) at every change of the valve's state (for ``hil faults``).
+        self.valve_events: list[tuple[int, float, str]] = []
+        self._valve_state_seen = "disabled"
+        self.frames = EmulatorFrames(self.plant, self.sensors, frames, self.injector)
         self._timing = timing_cls(self)
         self.mode = timing_cls.name
         self.spin_s = timing_cls.spin_s
@@ -198,8 +208,8 @@ class EmulatorNode:
         self._counters = {key: 0 for key in (
             "commands_taken", "stale_commands", "command_timeouts", "frames_received",
             "sample_sets_sent", "republishes", "missed_sensor_deadlines", "controller_heartbeats",
-            "log_frames")}
-        self._sent = {name: 0 for name in protocol.message_names()}
+            "log_frames", "silenced_sets", "extra_frames")}
+        self._sent = {name: 0 for name in (*protocol.message_names(), "extra")}
         self._started = False
         self._last_command_wall: float | None = None
         self._heartbeat = HeartbeatSender(
@@ -228,7 +238,20 @@ class EmulatorNode:
 
     @property
     def u_v(self) -> float:
-        """The valve input the plant is driven with now [V]."""
+        """The valve input the plant is driven with now [V] (a stuck spool: the input it
+        stuck at); with a fault schedule this also sets the supply pressure of now."""
+        injector = self.injector
+        if not injector:
+            return self.valve.u_v
+        t = self.plant.t
+        ps = injector.supply_pressure_pa(t, self._nominal_ps)
+        if ps != self.plant.supply_pressure_pa:
+            self.plant.supply_pressure_pa = ps
+        if injector.spool_stuck(t):
+            if self._stuck_u is None:
+                self._stuck_u = self.valve.u_v
+            return self._stuck_u
+        self._stuck_u = None
         return self.valve.u_v
 
     # ------------------------------------------------------------------ running
@@ -364,6 +387,10 @@ class EmulatorNode:
             "sensor_saturations_total": sum(self.frames.saturations.values()),
             "pressure_clamps": self.plant.counters.pressure_clamps,
             "log_frames": c["log_frames"],
+            "faults_injected": dict(self.injector.counts),
+            "silenced_sets": c["silenced_sets"],
+            "extra_frames": c["extra_frames"],
+            "valve_events": list(self.valve_events),
         }
 
     # ------------------------------------------------------------------ internals
@@ -408,13 +435,24 @@ class EmulatorNode:
         self.last_command_tick = int(frame["tick"])
         before = self.valve.state
         self.valve.command(frame.label("mode"), bool(frame["enable"]), float(frame["command_v"]))
+        self._note_valve()
         self._timing.after_command(now, self.valve.state != before)
 
     def _due(self, now: float) -> None:
+        injector = self.injector
+        if injector:
+            code = injector.valve_fault(self.plant.t)
+            if code is not None:
+                self.valve.trip(code)
+                self._note_valve()
+                self.send_status()
+            if injector.killed(self.plant.t):
+                return                          # a dead process: no watchdog, no heartbeat
         if now >= self._watchdog_deadline():
             self._counters["command_timeouts"] += 1
             self._timing.hold_until(now)  # the old input held until the timeout
             self.valve.trip("command_timeout")
+            self._note_valve()
             self.send_status()
         self._timing.due(now)
         self._heartbeat.set_state(self.valve.node_state, now)
@@ -441,6 +479,18 @@ class EmulatorNode:
         Raises:
             TransportError: the bus refused a frame. ProtocolError: a value does not encode.
         """
+        injector = self.injector
+        if injector:
+            t = self.plant.t
+            if injector.silent(t):
+                self._counters["silenced_sets"] += 1
+                return
+            delay = injector.delay_s(t)
+            if delay > 0.0:
+                time.sleep(delay)
+            for kind, can_id, n in injector.extra_frames(t):
+                for _ in range(n):
+                    self._send_extra(kind, can_id)
         now = time.time()
         for name, msg in self.frames.sensor_frames(now):
             self._send(msg, name)
@@ -450,12 +500,30 @@ class EmulatorNode:
             self._send(self.frames.lockstep_tick(self.tick, now), "LockstepTick")
         self._counters["sample_sets_sent"] += 1
 
+    def _note_valve(self) -> None:
+        state = self.valve.state
+        if state != self._valve_state_seen:
+            self._valve_state_seen = state
+            self.valve_events.append((self.tick, self.plant.t, state))
+
+    def _send_extra(self, kind: str, can_id: int) -> None:
+        """A fault's extra frame: a CAN error frame, or a babbling node's frame on ``can_id``."""
+        if kind == "error":
+            msg = can.Message(arbitration_id=0x004, is_error_frame=True, data=bytes(8), is_extended_id=False)
+        else:
+            msg = can.Message(arbitration_id=can_id, data=bytes((self._counters["extra_frames"] + i) & 0xFF
+                                                                for i in range(8)), is_extended_id=False)
+        self._counters["extra_frames"] += 1
+        self._send(msg, "extra")
+
     def send_status(self) -> None:
         """Send ValveStatus now.
 
         Raises:
             TransportError: the bus refused it.
         """
+        if self.injector and self.injector.silent(self.plant.t):
+            return
         self._send(self.frames.valve_status(self.valve, self.last_command_tick, time.time()),
                    "ValveStatus")
 

@@ -17,6 +17,7 @@ import can
 
 from hil.can.native import protocol
 from hil.can.native.sensor_set import SensorSet
+from plant_emulator.faults import FaultInjector
 from plant_emulator.node.valve import EmulatedValve
 from plant_emulator.plant import HydraulicArmPlant
 from plant_emulator.sensors import SensorModel
@@ -57,8 +58,9 @@ class EmulatorFrames:
     """
 
     def __init__(self, plant: HydraulicArmPlant, sensors: SensorModel,
-                 sensor_set: SensorSet | None = None) -> None:
+                 sensor_set: SensorSet | None = None, injector: FaultInjector | None = None) -> None:
         self.plant, self.sensors = plant, sensors
+        self.injector = injector if injector else None
         self.sensor_set = sensor_set if sensor_set is not None else SensorSet()
         self._bounds = sensor_bounds(self.sensor_set)
         self._counter = {name: protocol.AliveCounter() for name in protocol.message_names()}
@@ -73,6 +75,8 @@ class EmulatorFrames:
                     "p2": m.p2_pa, "ps": m.ps_pa}
         if self.sensor_set.spool:
             channels["x_v"] = self.plant.spool_position_m
+        if self.injector is not None:
+            self.injector.measurement(self.plant.t, channels)     # faults on purpose, before the clip
         sample: dict[str, dict[str, float]] = {}
         for message, signal, channel, lo, hi in self._bounds:
             value = channels[channel]
@@ -95,8 +99,21 @@ class EmulatorFrames:
             ProtocolError: a value does not encode (e.g. NaN).
         """
         c = self._counter
+        injector = self.injector
         for name, values in self._sample.items():
-            yield name, protocol.encode(name, values, c[name].next(), timestamp_s=timestamp_s)
+            action = None if injector is None else injector.frame_action(self.plant.t, name)
+            if action == "drop":
+                continue
+            if action == "repeated_counter":
+                counter = (c[name].value - 1) % protocol.COUNTER_MODULUS     # the last one again
+            else:
+                if action == "skipped_counter":
+                    c[name].next()
+                counter = c[name].next()
+            msg = protocol.encode(name, values, counter, timestamp_s=timestamp_s)
+            if action == "bad_crc":
+                msg.data[0] ^= 0xFF                                        # byte 0 is the E2E CRC
+            yield name, msg
 
     def lockstep_tick(self, tick: int, timestamp_s: float) -> can.Message:
         """LockstepTick(tick): the sample set of period ``tick`` is out."""

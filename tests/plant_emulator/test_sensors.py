@@ -204,6 +204,7 @@ class _StepPlant:
 
     def __init__(self, scenario, h):
         self.scenario, self.h = scenario, h
+        self.supply_pressure_pa = scenario.supply.supply_pressure_pa
         self.history = deque(maxlen=100000)
         self.history_count = self.history_epoch = 0
         self.history_window_s = 1.0
