@@ -47,9 +47,12 @@ KINDS: Mapping[str, tuple[tuple[str, ...], Mapping[str, Any]]] = {
     "spike": (("channel", "value"), {}),                  # value + spike (one sample unless duration_s)
     "out_of_range": (("channel", "value"), {}),           # the value replaced by an impossible one
     # frames
-    "bad_crc": ((), {"message": "ArmEncoder"}),           # the message's frames with a corrupt CRC
-    "repeated_counter": ((), {"message": "ArmEncoder"}),  # alive counter not advanced
-    "skipped_counter": ((), {"message": "ArmEncoder"}),   # alive counter advanced twice
+    # (count: that many frames, then the fault is spent; 0: every frame while it is active.
+    #  A lockstep emulator re-sends a waiting sample set while plant time stands still, so a
+    #  single bad frame is count = 1, not a short duration.)
+    "bad_crc": ((), {"message": "ArmEncoder", "count": 0}),           # frames with a corrupt CRC
+    "repeated_counter": ((), {"message": "ArmEncoder", "count": 0}),  # alive counter not advanced
+    "skipped_counter": ((), {"message": "ArmEncoder", "count": 0}),   # alive counter advanced twice
     "delay": (("delay_s",), {}),                          # every sample set sent delay_s late (wall)
     "jitter": (("max_s",), {"seed": 0}),                  # each sample set late by U(0, max_s) (wall)
     "error_frames": ((), {"per_period": 1}),              # CAN error frames besides the traffic
@@ -60,7 +63,13 @@ KINDS: Mapping[str, tuple[tuple[str, ...], Mapping[str, Any]]] = {
     "valve_fault": ((), {"fault_code": "overpressure"}),  # the valve reports a latched fault
     "stuck_spool": ((), {}),                              # the spool stays where it is
     "supply_loss": ((), {"pressure_pa": 2.0e6}),          # the supply collapses to pressure_pa
+    # CANopen devices (plant-emulator --rig): the node by its rig-file name
+    "heartbeat_loss": (("node",), {}),                    # the node's heartbeat stops (it still works)
+    "emcy": (("node",), {"code": 0x5000}),                # the node sends an EMCY once
+    "nmt_preop": (("node",), {}),                         # the node drops to PRE-OPERATIONAL
 }
+#: The kinds only the CANopen emulator plays.
+CANOPEN_KINDS = ("heartbeat_loss", "emcy", "nmt_preop")
 #: Frame kinds and the messages they may name (the native protocol's sensor frames).
 FRAME_KINDS = ("bad_crc", "repeated_counter", "skipped_counter")
 
@@ -188,16 +197,23 @@ def _fault(raw: Mapping[str, Any], where: str) -> Fault:
     for key in ("delay_s", "max_s", "pressure_pa"):
         if key in params:
             params[key] = _number(params[key], f"{where} {key}", positive=True)
-    for key in ("per_period", "seed"):
+    for key in ("per_period", "seed", "count"):
         if key in params:
             value = params[key]
             if isinstance(value, bool) or not isinstance(value, int) or value < 0 or (
                     key == "per_period" and value == 0):
-                raise FaultScheduleError(f"{where} {key}: must be a whole number > 0, got {value!r}")
+                raise FaultScheduleError(f"{where} {key}: must be a whole number >= 0 (per_period > 0), "
+                                         f"got {value!r}")
     if "can_id" in params:
         cid = params["can_id"]
         if isinstance(cid, bool) or not isinstance(cid, int) or not 0 <= cid <= 0x7FF:
             raise FaultScheduleError(f"{where} can_id: must be an 11-bit identifier, got {cid!r}")
+    if "node" in params and not isinstance(params["node"], str):
+        raise FaultScheduleError(f"{where} node: must be a rig file's node name, got {params['node']!r}")
+    if "code" in params:
+        code = params["code"]
+        if isinstance(code, bool) or not isinstance(code, int) or not 0 < code <= 0xFFFF:
+            raise FaultScheduleError(f"{where} code: must be an EMCY error code 0x0001..0xFFFF, got {code!r}")
     if "message" in params and not isinstance(params["message"], str):
         raise FaultScheduleError(f"{where} message: must be a message name, got {params['message']!r}")
     if "fault_code" in params and not isinstance(params["fault_code"], str):
@@ -220,6 +236,7 @@ class FaultInjector:
         self.message_channels = {k: tuple(v) for k, v in (message_channels or {}).items()}
         self._frozen: dict[int, float] = {}
         self._spiked: set[int] = set()
+        self._frames_hit: dict[int, int] = {}
         self._rngs = {i: random.Random(f.params.get("seed", 0)) for i, f in enumerate(self.faults)}
         self.counts: dict[str, int] = {}
         self.started: dict[int, float] = {}
@@ -274,6 +291,10 @@ class FaultInjector:
                     self._count(i, f, t)
                     return "drop"
             elif f["message"] == message:
+                count = f.params.get("count", 0)
+                if count and self._frames_hit.get(i, 0) >= count:
+                    continue
+                self._frames_hit[i] = self._frames_hit.get(i, 0) + 1
                 self._count(i, f, t)
                 return f.kind
         return None
@@ -325,6 +346,20 @@ class FaultInjector:
             self._count(i, f, t)
             return True
         return False
+
+    def device_faults(self, t: float) -> list[tuple[str, str, Mapping[str, Any], bool]]:
+        """The CANopen device faults of now: (kind, node, params, first time)."""
+        out = []
+        for i, f in self._active(t, *CANOPEN_KINDS):
+            first = i not in self.started
+            self._count(i, f, t, 1 if first else 0)
+            out.append((f.kind, f["node"], f.params, first))
+        return out
+
+    def ended_device_faults(self, t: float) -> list[tuple[str, str]]:
+        """(kind, node) of the CANopen device faults that acted and are over at ``t``."""
+        return [(f.kind, f["node"]) for i, f in enumerate(self.faults)
+                if f.kind in CANOPEN_KINDS and i in self.started and t >= f.end_s]
 
     def supply_pressure_pa(self, t: float, nominal_pa: float) -> float:
         for i, f in self._active(t, "supply_loss"):

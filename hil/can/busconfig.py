@@ -13,7 +13,9 @@ Only the command line builds a bus; everything else takes a ``can.BusABC``.
 from __future__ import annotations
 
 import argparse
+import errno
 import ipaddress
+import time
 import urllib.parse
 from typing import Any
 
@@ -132,3 +134,39 @@ def safe_shutdown(bus: can.BusABC | None) -> None:
     except Exception:  # python-can-remote 0.3.0 raises from shutdown when the hub died
         # Mark it shut down anyway, so BusABC.__del__ does not try (and print) again.
         bus._is_shutdown = True
+
+
+#: A full transmit queue (socketcan's ENOBUFS) is retried this many times, this far apart,
+#: before the send counts as failed: a transient burst (another node hogging the bus) rides
+#: through, a queue that stays full does not.
+SEND_RETRIES = 5
+SEND_RETRY_WAIT_S = 1e-4
+
+
+def transmit_queue_full(exc: BaseException) -> bool:
+    """The send failed because the transmit queue is full (ENOBUFS), not because the bus is gone."""
+    code = getattr(exc, "error_code", None)
+    if code is None and isinstance(exc, OSError):
+        code = exc.errno
+    if code is None and isinstance(exc.__cause__, OSError):
+        code = exc.__cause__.errno
+    return code == errno.ENOBUFS
+
+
+def send_retrying(bus: can.BusABC, msg: can.Message, *, retries: int = SEND_RETRIES,
+                  wait_s: float = SEND_RETRY_WAIT_S) -> int:
+    """``bus.send(msg)``, retried while the transmit queue is full; returns the retries used.
+
+    Raises:
+        whatever ``bus.send`` raises: at once for any other error, after ``retries`` retries
+        for a full queue.
+    """
+    for attempt in range(retries + 1):
+        try:
+            bus.send(msg)
+            return attempt
+        except TRANSPORT_ERRORS as exc:
+            if attempt == retries or not transmit_queue_full(exc):
+                raise
+            time.sleep(wait_s)
+    return retries

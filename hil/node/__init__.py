@@ -9,6 +9,6 @@ This is where the parts meet, so it may import every library package of ``hil`` 
 emulator's nodes (native and CANopen); nothing below it imports it.
 
 Imports allowed: controller, hil.errors, hil.can, hil.loops, hil.telemetry, plant_emulator.node,
-    plant_emulator.rig
+    plant_emulator.rig, plant_emulator.faults
 Imports forbidden: canopen
 """

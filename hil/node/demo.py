@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import uuid
+from collections.abc import Callable
 
 import can
 
@@ -18,23 +19,34 @@ from hil.can.busconfig import safe_shutdown
 from hil.can.canopen.links import rig_can_filters
 from hil.can.canopen.rig import load_rig
 from hil.can.native.links import controller_can_filters
+from controller.params import Scenario
 from hil.errors import TransportError
 from hil.node.options import NodeOptions, node_scenario
+from plant_emulator.faults import FaultSchedule
 from hil.node.run import NodeResult, prepare_controller_node, run_controller_node
 
 
 def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
-             command_timeout_s: float = 0.5, emit=print) -> NodeResult:
+             command_timeout_s: float = 0.5, emit=print, faults: FaultSchedule | None = None,
+             scenario: Scenario | None = None,
+             wrap_controller_bus: Callable[[can.BusABC], can.BusABC] | None = None,
+             on_emulator: Callable[[object], None] | None = None) -> NodeResult:
     """Emulator thread + controller over a private ``virtual`` channel; returns the NodeResult.
 
     ``command_timeout_s`` is the emulator's valve watchdog (wall time): in one process the
     controller shares the interpreter with the emulator, so a little more than the 0.1 s
     default keeps a scheduling hiccup from tripping it.
+
+    ``faults`` is the emulator's fault schedule (:mod:`plant_emulator.faults`); ``scenario``
+    replaces the options' scenario file on both sides; ``wrap_controller_bus`` puts a proxy
+    between the controller and its bus (``hil faults``: a controller killed, a full transmit
+    queue); ``on_emulator`` is called with the emulator node before it starts.
     """
     from plant_emulator.node import EmulatorNode, receive_filters
 
     stop = stop_event if stop_event is not None else threading.Event()
-    scenario = node_scenario(options)
+    scenario = node_scenario(options) if scenario is None else scenario.with_valve(options.eps_m,
+                                                                                   options.valve_mode)
     channel = f"hil-demo-{uuid.uuid4().hex[:8]}"
     period_s = options.period_s if options.mode == "lockstep" else None
     if options.rig is not None:
@@ -45,12 +57,17 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
         controller_bus = can.Bus(interface="virtual", channel=channel, can_filters=rig_can_filters(rig))
         node = RigEmulatorNode(emulator_bus, scenario, rig, mode=options.mode,
                                period_s=period_s if options.mode == "lockstep" else 1.0 / options.rate_hz,
-                               rpdo_timeout_s=command_timeout_s)
+                               rpdo_timeout_s=command_timeout_s, faults=faults)
     else:
         emulator_bus = can.Bus(interface="virtual", channel=channel, can_filters=receive_filters())
         controller_bus = can.Bus(interface="virtual", channel=channel, can_filters=controller_can_filters())
         node = EmulatorNode(emulator_bus, scenario, mode=options.mode, period_s=period_s,
-                            sensor_rate_hz=options.rate_hz, command_timeout_s=command_timeout_s)
+                            sensor_rate_hz=options.rate_hz, command_timeout_s=command_timeout_s,
+                            faults=faults)
+    if on_emulator is not None:
+        on_emulator(node)
+    if wrap_controller_bus is not None:
+        controller_bus = wrap_controller_bus(controller_bus)
     emulator_stop = threading.Event()
     errors: list[BaseException] = []
 
@@ -62,7 +79,7 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
 
     # The node first (its telemetry worker takes a second or two to start), then the plant.
     try:
-        prepared = prepare_controller_node(options, emit=emit)
+        prepared = prepare_controller_node(options, emit=emit, scenario=scenario)
     except BaseException:
         safe_shutdown(controller_bus)
         safe_shutdown(emulator_bus)

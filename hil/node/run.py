@@ -105,11 +105,13 @@ class PreparedNode:
 
 
 def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | None = None,
-                            emit: Callable[[str], None] = print) -> PreparedNode:
+                            emit: Callable[[str], None] = print,
+                            scenario: Scenario | None = None) -> PreparedNode:
     """Build a controller node's parts before its bus is opened: the scenario, the controller,
     the run directory and the telemetry (whose worker process takes a second or two to start).
 
-    ``can_bitrate_bps`` is the bus's nominal bit rate (telemetry's bus-load estimate).
+    ``can_bitrate_bps`` is the bus's nominal bit rate (telemetry's bus-load estimate);
+    ``scenario``, if given, is used instead of the options' scenario file (with the options' valve).
 
     Raises:
         ConfigError: bad options, scenario or case; the run directory cannot be written.
@@ -117,7 +119,8 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
         TelemetryError: a telemetry sink cannot be opened.
     """
     options.check()
-    scenario = node_scenario(options)
+    scenario = node_scenario(options) if scenario is None else scenario.with_valve(options.eps_m,
+                                                                                   options.valve_mode)
     case = scenario.case(options.case)
     if options.controller not in CONTROLLERS:
         raise ConfigError(f"unknown controller {options.controller!r}; choose one of {sorted(CONTROLLERS)}")

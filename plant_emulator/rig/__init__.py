@@ -9,7 +9,8 @@ answers each SYNC with the synchronous transmit PDOs, and advances the plant one
 per SYNC (lockstep) or with the wall clock (real time).
 
 Imports allowed: controller.errors, controller.params, controller.types, hil.errors,
-    hil.can.busconfig, hil.can.canopen, plant_emulator.plant, plant_emulator.sensors
+    hil.can.busconfig, hil.can.canopen, plant_emulator.plant, plant_emulator.sensors,
+    plant_emulator.faults
 Imports forbidden: rerun, cantools
 """
 

@@ -157,6 +157,11 @@ class EmulatedDevice:
             self._stop_pdos()
             self.nmt_state = NMT_PRE_OPERATIONAL
 
+    def enter_pre_operational(self) -> None:
+        """As an NMT enter-pre-operational command would (a third party's, or a fault's)."""
+        self._stop_pdos()
+        self.nmt_state = NMT_PRE_OPERATIONAL
+
     def poll(self, now: float) -> None:
         """Send the heartbeat when it is due (0x1017 > 0 and not muted)."""
         if self.heartbeat_period_s > 0.0 and now >= self._next_heartbeat:

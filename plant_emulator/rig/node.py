@@ -39,6 +39,7 @@ from hil.can.busconfig import TRANSPORT_ERRORS
 from hil.can.canopen.network import LoggedNetwork
 from hil.can.canopen.rig import RigFile
 from hil.errors import TransportError
+from plant_emulator.faults import FaultInjector, FaultSchedule
 from plant_emulator.plant import HydraulicArmPlant
 from plant_emulator.rig.devices import EmulatedDevice, EmulatedValve, make_device
 from plant_emulator.sensors import SensorModel
@@ -71,7 +72,8 @@ class RigEmulatorNode:
                  period_s: float | None = None, rpdo_timeout_s: float = 0.1,
                  log_path: str | Path | None = None, absent: tuple[str, ...] = (),
                  product_codes: Mapping[str, int] | None = None,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+                 clock: Callable[[], float] = time.perf_counter,
+                 faults: FaultSchedule | None = None) -> None:
         if mode not in MODES:
             raise ConfigError(f"unknown emulator mode {mode!r}; modes are {list(MODES)}")
         self.period_s = scenario.timing.control_period_s if period_s is None else float(period_s)
@@ -79,7 +81,9 @@ class RigEmulatorNode:
             if not (value > 0.0):
                 raise ConfigError(f"emulator {name} must be > 0, got {value!r}")
         names = {n.name for n in rig.nodes}
-        unknown = sorted((set(absent) | set(product_codes or {})) - names)
+        self.injector = FaultInjector(faults or ())
+        fault_nodes = {f["node"] for f in self.injector.faults if "node" in f.params}
+        unknown = sorted((set(absent) | set(product_codes or {}) | fault_nodes) - names)
         if unknown:
             raise ConfigError(f"rig {rig.name!r} has no node(s) {unknown}; its nodes are {sorted(names)}")
         self.bus, self.scenario, self.rig, self.mode = bus, scenario, rig, mode
@@ -156,6 +160,8 @@ class RigEmulatorNode:
                 self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
         if self.mode == "realtime":
             self._hold_until(now)
+        if self.injector:
+            self._device_faults()
         if self.valve is not None:
             self.valve.watchdog(now, self.rpdo_timeout_s)
         for device in self.devices.values():
@@ -221,6 +227,25 @@ class RigEmulatorNode:
         s["q"], s["dq"], s["ddq"] = m.q_rad, m.dq_rad_s, m.ddq_rad_s2
         s["p1"], s["p2"], s["ps"] = m.p1_pa, m.p2_pa, m.ps_pa
         s["x_v"] = self.plant.spool_position_m
+        if self.injector:
+            self.injector.measurement(self.plant.t, s)
+
+    def _device_faults(self) -> None:
+        """The schedule's CANopen device faults (heartbeat loss, EMCY, drop to PRE-OPERATIONAL)."""
+        t = self.plant.t
+        for kind, name, params, first in self.injector.device_faults(t):
+            device = self.devices.get(name)
+            if device is None:
+                continue
+            if kind == "heartbeat_loss":
+                device.heartbeat_muted = True
+            elif kind == "emcy" and first:
+                device.send_emcy(params["code"])
+            elif kind == "nmt_preop" and first:
+                device.enter_pre_operational()
+        for kind, name in self.injector.ended_device_faults(t):
+            if kind == "heartbeat_loss" and name in self.devices:
+                self.devices[name].heartbeat_muted = False
 
     @property
     def u_v(self) -> float:
@@ -255,4 +280,5 @@ class RigEmulatorNode:
                 "ticks": self.tick, "plant_time_s": self.plant.t, **self.counts,
                 "frames_sent": self.network.frames_sent,
                 "pressure_clamps": self.plant.counters.pressure_clamps,
+                "faults_injected": dict(self.injector.counts),
                 "devices": {name: d.stats() for name, d in self.devices.items()}}

@@ -16,7 +16,7 @@ from collections.abc import Callable
 import can
 import canopen
 
-from hil.can.busconfig import TRANSPORT_ERRORS
+from hil.can.busconfig import TRANSPORT_ERRORS, send_retrying
 from hil.errors import TransportError
 
 
@@ -48,6 +48,7 @@ class LoggedNetwork(canopen.Network):
         self.log = log
         self.clock = clock
         self.frames_sent = 0
+        self.send_retries = 0
         self.last_send_s = float("nan")
 
     def send_message(self, can_id: int, data, remote: bool = False) -> None:
@@ -62,7 +63,7 @@ class LoggedNetwork(canopen.Network):
         msg.is_rx = False
         with self.send_lock:
             try:
-                self.bus.send(msg)
+                self.send_retries += send_retrying(self.bus, msg)
             except TRANSPORT_ERRORS + (ValueError,) as exc:
                 raise TransportError(f"sending {msg.arbitration_id:#x} on the CAN bus failed: {exc}") from exc
             self.frames_sent += 1

@@ -41,7 +41,7 @@ from typing import Protocol
 
 import can
 
-from hil.can.busconfig import TRANSPORT_ERRORS
+from hil.can.busconfig import TRANSPORT_ERRORS, send_retrying, transmit_queue_full
 from hil.can.native import protocol
 from hil.can.native.heartbeat import HeartbeatSender
 from hil.can.native.protocol import AliveCounter
@@ -121,6 +121,8 @@ class CanLinkBase:
         self.emulator_heartbeat: Decoded | None = None
         self.frames_received = 0
         self.frames_sent = 0
+        self.send_retries = 0
+        """Sends retried because the transmit queue was full (ENOBUFS), ridden through."""
         self.last_send_s = math.nan
         """Wall time (``clock``) the last frame was sent."""
         self._pending_log: list[can.Message] = []
@@ -167,9 +169,10 @@ class CanLinkBase:
         msg.timestamp = now
         msg.is_rx = False
         try:
-            self.bus.send(msg)
+            self.send_retries += send_retrying(self.bus, msg)
         except BUS_ERRORS as exc:
-            raise TransportError(f"sending {msg.arbitration_id:#x} on the CAN bus failed: {exc}") from exc
+            full = " (the transmit queue stayed full)" if transmit_queue_full(exc) else ""
+            raise TransportError(f"sending {msg.arbitration_id:#x} on the CAN bus failed{full}: {exc}") from exc
         self.frames_sent += 1
         self.last_send_s = now
         if self.log is not None:
@@ -307,4 +310,5 @@ class CanLinkBase:
             "unknown_ids": {f"{k:#x}": v for k, v in counts.unknown_ids.items()},
             "total_rejected": counts.total_rejected,
             "heartbeat": self._heartbeat.mode,
+            "send_retries": self.send_retries,
         }
