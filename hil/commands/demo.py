@@ -20,6 +20,7 @@ from pathlib import Path
 
 from hil.can.canopen.rig import shipped_rig_path
 from hil.node.demo import run_demo
+from plant_emulator.faults import load_fault_schedule
 from hil.node.options import MODES, NodeOptions
 from hil.node.run import stop_on_signals
 from hil.telemetry import add_telemetry_arguments
@@ -37,6 +38,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--rig", nargs="?", type=Path, const=shipped_rig_path(), default=None, metavar="FILE",
                         help="speak CANopen: the emulator plays this rig file's devices "
                              "(default, without FILE: the shipped emulated.toml)")
+    parser.add_argument("--faults", type=Path, default=None, metavar="FILE",
+                        help="the emulator injects this fault schedule (plant_emulator/faults.py)")
     parser.add_argument("--scenario", type=Path, default=None,
                         help="scenario TOML file (default: the shipped paper scenario)")
     add_telemetry_arguments(parser)
@@ -50,5 +53,6 @@ def run(args: argparse.Namespace) -> int:
                           telemetry_every=args.telemetry_every, rig=args.rig, scenario=args.scenario)
     stop = threading.Event()
     with stop_on_signals(stop):
-        result = run_demo(options, stop_event=stop, emit=lambda text: print(text, flush=True))
+        result = run_demo(options, stop_event=stop, emit=lambda text: print(text, flush=True),
+                          faults=load_fault_schedule(args.faults) if args.faults else None)
     return result.exit_status

@@ -37,6 +37,7 @@ from hil.can.busconfig import (
     open_bus,
     safe_shutdown,
 )
+from plant_emulator.faults import load_fault_schedule
 from plant_emulator.node import (
     FAULT_RECOVERY_POLICIES,
     TIMING_MODES,
@@ -72,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log", type=Path, metavar="PATH",
                         help="CAN log of every frame sent and received (.blf, .asc, .log, ...)")
     parser.add_argument("--duration-s", type=float, help="stop after this much plant time")
+    parser.add_argument("--faults", type=Path, metavar="FILE",
+                        help="inject the faults of this schedule (TOML [[fault]] entries: start_s, "
+                             "duration_s, kind, parameters; see plant_emulator/faults.py)")
     parser.add_argument("--rig", type=Path, metavar="FILE",
                         help="be the CANopen devices of this rig file (hil/rigs/emulated.toml) "
                              "instead of the native protocol's emulator node")
@@ -113,13 +117,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         scenario = scenario_from_args(args)
         config = bus_config_from_args(args)
+        faults = load_fault_schedule(args.faults) if args.faults is not None else None
         if args.rig is not None:
-            return _run_rig(args, scenario, config, stop)
+            return _run_rig(args, scenario, config, stop, faults)
         bus = open_bus(config, can_filters=receive_filters())
         with EmulatorNode(bus, scenario, mode=args.mode, period_s=args.period_s,
                           sensor_rate_hz=args.sensor_rate_hz,
                           command_timeout_s=args.command_timeout_s, republish_s=args.republish_s,
-                          log_path=args.log, fault_recovery=args.fault_recovery) as node:
+                          log_path=args.log, fault_recovery=args.fault_recovery, faults=faults) as node:
             valve = scenario.valve
             print(f"{PROG}: {node.mode}, period {node.period_s * 1e3:g} ms, "
                   f"{valve.mode} valve eps {valve.eps_m:g} m, scenario {scenario.name}, "
@@ -139,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(signum, handler)
 
 
-def _run_rig(args: argparse.Namespace, scenario: Scenario, config: dict, stop: threading.Event) -> int:
+def _run_rig(args: argparse.Namespace, scenario: Scenario, config: dict, stop: threading.Event,
+             faults=None) -> int:
     """``--rig``: the rig file's CANopen devices on the rig's bus (``-i``/``-c`` override it)."""
     from hil.can.canopen.rig import load_rig
     from plant_emulator.rig import RigEmulatorNode
@@ -148,7 +154,8 @@ def _run_rig(args: argparse.Namespace, scenario: Scenario, config: dict, stop: t
     bus = open_bus({**rig.bus, **config})
     try:
         with RigEmulatorNode(bus, scenario, rig, mode=args.mode, period_s=args.period_s,
-                             rpdo_timeout_s=args.command_timeout_s, log_path=args.log) as node:
+                             rpdo_timeout_s=args.command_timeout_s, log_path=args.log,
+                             faults=faults) as node:
             print(f"{PROG}: CANopen rig {rig.name}, {node.mode}, period {node.period_s * 1e3:g} ms, "
                   f"nodes " + ", ".join(f"{n.name} {n.node_id}" for n in rig.nodes)
                   + f", bus {bus.channel_info}" + (f", log {args.log}" if args.log else "")

@@ -1,0 +1,50 @@
+"""``hil faults``: the whole fault-injection matrix (hil/node/fault_matrix.py), on every CI run.
+
+Each row is a short lockstep run in this process (about a minute in all, telemetry on):
+every fault kind is detected by its reason with the safe command in the same period, or
+ridden through and counted, and every row's CAN log and telemetry file are complete.
+"""
+
+from __future__ import annotations
+
+import json
+
+from hil import cli
+from hil.node.fault_matrix import ROWS
+
+
+def test_every_row_of_the_fault_matrix_is_as_it_should_be(tmp_path, capsys):
+    status = cli.main(["faults", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    print(out)
+    rows = json.loads((tmp_path / "faults.json").read_text())
+    bad = [(r["name"], r["problems"]) for r in rows if not r["ok"]]
+    assert status == 0 and not bad, bad
+    assert len(rows) == len(ROWS) >= 16
+    assert len({r["name"].split(",")[0] for r in rows}) >= 16          # kinds, not just rows
+    by_name = {r["name"]: r for r in rows}
+    # detected rows: the safe command answered the very period of the detection
+    for r in rows:
+        if r["expect"] == "detect" and r["name"] != "ENOBUFS, persistent":
+            assert r["safe_in_same_period"] is True, r["name"]
+        assert r["can_log_complete"] and r["telemetry_complete"] is not False, r["name"]
+    assert by_name["spike q"]["reason"] == "angle_step" and by_name["spike q"]["latency_periods"] == 0
+    assert by_name["bad CRC, single"]["counted"] >= 1 and by_name["bad CRC, single"]["exit_status"] == 0
+    assert by_name["ENOBUFS, transient"]["counted"] == 3
+    assert by_name["controller killed"]["neutral_after_s"] is not None
+    assert by_name["CANopen: SDO abort at bring-up"]["reason"] == "ConfigurationError"
+    assert "30 of 30 rows as they should be" in (tmp_path / "faults.txt").read_text()
+
+
+def test_hil_faults_exits_1_when_a_row_falls_short(tmp_path, monkeypatch, capsys):
+    """A row whose expectation cannot be met (a single bad CRC expected to be detected) fails the command."""
+    import dataclasses
+
+    from hil.node import fault_matrix
+    wrong = dataclasses.replace(next(r for r in ROWS if r.name == "bad CRC, single"), expect="detect",
+                                reasons=("sensor_timeout",))
+    monkeypatch.setattr(fault_matrix, "ROWS", (wrong,))
+    monkeypatch.setattr("hil.commands.faults.ROWS", (wrong,))
+    status = cli.main(["faults", "--out", str(tmp_path), "--no-rrd"])
+    assert status == 1
+    assert "FAILS: not detected" in capsys.readouterr().out
