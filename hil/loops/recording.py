@@ -1,4 +1,5 @@
-"""A run's time series: one row per control period, columns by name, numpy at the end.
+"""A run's time series: one row per control period, columns by name, numpy at the end (or,
+for a long run, streamed to a sink in chunks).
 
 Besides what the controller measured and did, a row holds what it stepped with (its law's
 input: the estimated dq and ddq on a rig, the measured ones otherwise) and the truth where
@@ -10,6 +11,7 @@ angle where every row has it, on the measured angle otherwise.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -18,6 +20,7 @@ from controller.arc import ArcSignals
 from controller.pid import PidSignals
 from controller.types import Measurement, ValveCommand
 from hil.loops.link import SensorSample
+from hil.loops.metrics import TrackingAccumulator
 
 #: Columns every run records (SI units; e_rad = q - q_d as the paper's e1).
 BASE_COLUMNS = ("t_s", "q_rad", "q_d_rad", "e_rad", "dq_rad_s", "ddq_rad_s2", "p1_pa", "p2_pa",
@@ -40,10 +43,25 @@ def law_input(controller: Any) -> Measurement | None:
 
 
 class Recorder:
-    """Collects one row per loop period; :meth:`finish` returns a :class:`Recording`."""
+    """Collects one row per loop period; :meth:`finish` returns a :class:`Recording`.
 
-    def __init__(self) -> None:
+    With a ``sink`` (a long run: the controller node) the rows go out in chunks of
+    ``chunk_rows`` as numpy arrays (:class:`~hil.node.rundir.RecordingWriter` streams them
+    to ``recording.arrows``) and are not kept: memory stays flat however long the run. The
+    run's tracking metrics are then accumulated chunk by chunk (:attr:`tracking`), and
+    :meth:`finish` returns only the rows not yet sent (none, after it flushed them).
+    """
+
+    def __init__(self, sink: Callable[[np.ndarray], None] | None = None, chunk_rows: int = 100) -> None:
+        if chunk_rows < 1:
+            raise ValueError("chunk_rows must be >= 1")
         self._rows: list[tuple[float, ...]] = []
+        self.sink = sink
+        self.chunk_rows = int(chunk_rows)
+        self.rows = 0
+        """Rows recorded so far (sent and buffered)."""
+        self.last_t_s = math.nan
+        self.tracking = TrackingAccumulator() if sink is not None else None
 
     def record(self, sample: SensorSample, command: ValveCommand, signals: Any,
                law_input: Measurement | None = None) -> None:
@@ -70,8 +88,24 @@ class Recorder:
         self._rows.append((sample.t_s, m.q_rad, q_d, m.q_rad - q_d, m.dq_rad_s, m.ddq_rad_s2,
                            m.p1_pa, m.p2_pa, command.u_v, u_unsat, float(command.saturated),
                            z_true) + arc + rig)
+        self.rows += 1
+        self.last_t_s = sample.t_s
+        if self.sink is not None and len(self._rows) >= self.chunk_rows:
+            self.flush()
+
+    def flush(self) -> int:
+        """Send the buffered rows to the sink (if any); returns how many went."""
+        if self.sink is None or not self._rows:
+            return 0
+        chunk = Recording(np.asarray(self._rows, dtype=float).reshape(-1, len(COLUMNS)))
+        self._rows = []
+        self.tracking.add(chunk["t_s"], chunk.tracking_error_rad())
+        self.sink(chunk.data)
+        return len(chunk)
 
     def finish(self) -> "Recording":
+        """The rows as a Recording (with a sink: flushed first, so empty)."""
+        self.flush()
         data = np.asarray(self._rows, dtype=float).reshape(-1, len(COLUMNS))
         return Recording(data)
 

@@ -15,7 +15,7 @@ the rig after them.
 
 Every frame goes to ``can.blf`` in the run directory ``<out>/<timestamp>-<controller>-<mode>/``;
 at the end the tracking metrics and the timing statistics are written there
-(``metrics.json``, ``summary.txt``, ``recording.npz``) and emitted. A stop (SIGTERM and
+(``metrics.json``, ``summary.txt``; ``recording.arrows`` streamed while it runs) and emitted. A stop (SIGTERM and
 SIGINT under :func:`stop_on_signals`) ends the loop after the current period; the safe
 command goes out and the log is closed, so it stays readable.
 """
@@ -54,14 +54,13 @@ from hil.can.native.realtime_link import RealtimeCanLink
 from hil.can.native.sensor_set import sensor_set
 from hil.loops.clock import LoopClock, realtime_priority
 from hil.loops.lockstep import run_lockstep_supervised
-from hil.loops.metrics import tracking_metrics
 from hil.loops.plausibility import PlausibilityMonitor, limits_for
 from hil.loops.realtime import RealtimeLoop
 from hil.loops.recording import Recorder
 from hil.loops.supervisor import State, Supervisor
 from hil.loops.timing import TimingStats, format_timing
 from hil.node.options import NodeOptions, node_scenario
-from hil.node.rundir import RunDirectory
+from hil.node.rundir import RecordingWriter, RunDirectory
 from hil.telemetry import RRD_NAME, Telemetry, telemetry_from_args
 
 TRACKING_KEYS = ("max_abs_deg", "mean_abs_deg", "rms_deg", "max_last10s_deg", "mean_abs_last10s_deg",
@@ -144,7 +143,8 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
             telemetry.on_supervisor_event(e)
 
     return PreparedNode(options=options, scenario=scenario, case=case, controller=controller,
-                        rundir=rundir, recorder=Recorder(), telemetry=telemetry,
+                        rundir=rundir, recorder=Recorder(sink=RecordingWriter(rundir.recording_path)),
+                        telemetry=telemetry,
                         supervisor=Supervisor(on_event=on_event), rig=rig,
                         plausibility=(PlausibilityMonitor(limits_for(scenario, node_period_s(options, scenario)),
                                                           reference=lambda t: trajectory(t).q)
@@ -182,6 +182,9 @@ def run_controller_node(bus: can.BusABC, options: NodeOptions, *,
     finally:
         if prepared.telemetry is not None:
             prepared.telemetry.close()       # idempotent; here if the run failed before it did
+        if prepared.recorder.sink is not None:
+            prepared.recorder.flush()
+            prepared.recorder.sink.close()   # idempotent
 
 
 def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
@@ -201,6 +204,7 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
     with CanLog(rundir.can_log_path) as log, contextlib.ExitStack() as closing:
         if telemetry is not None:
             closing.callback(telemetry.close)
+        closing.callback(recorder.flush)             # a run cut short keeps what it recorded
         timing_stats = None
         period = node_period_s(options, scenario)
         master = None
@@ -263,10 +267,10 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
         log_frames = log.frames
     wall_s = time.perf_counter() - wall_start
 
-    rec = recorder.finish()
-    if len(rec):
-        tracking = tracking_metrics(rec["t_s"], rec.tracking_error_rad())
-        rundir.write_recording(rec)
+    recorder.finish()                               # the last chunk to recording.arrows
+    recorder.sink.close()
+    if recorder.rows:
+        tracking = recorder.tracking.metrics()
     else:
         tracking = {key: math.nan for key in TRACKING_KEYS}
     link_stats = link.stats()
@@ -276,8 +280,8 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
         "outcome": outcome,
         "controller": options.controller, "mode": options.mode, "case": case.name,
         "eps_m": options.eps_m, "valve_mode": options.valve_mode, "scenario": scenario.name,
-        "duration_s": options.duration_s, "period_s": period, "samples_recorded": len(rec),
-        "controller_time_s": float(rec["t_s"][-1]) if len(rec) else 0.0,
+        "duration_s": options.duration_s, "period_s": period, "samples_recorded": recorder.rows,
+        "controller_time_s": float(recorder.last_t_s) if recorder.rows else 0.0,
         "wall_s": wall_s,
         "tracking": tracking,
         "timing": timing,

@@ -9,7 +9,12 @@ Contents:
   ``mean_abs_deg``, ``rms_deg``, ``max_last10s_deg``, ``rms_last10s_deg``, ...), timing
   statistics, rejection counts, supervisor events, ``wall_s``. NaN is written as null.
 * ``summary.txt``: what the command printed at the end.
-* ``recording.npz``: the per-period recording (the offline loop's columns).
+* ``recording.arrows``: the per-period recording (the offline loop's columns), an Arrow IPC
+  stream written in chunks of 100 periods while the run goes (:class:`RecordingWriter`), so
+  memory stays flat on a long run and a run killed by SIGKILL leaves a file readable up to
+  its last chunk (:func:`read_recording`; pandas, polars and DuckDB read it as well). Arrow
+  IPC rather than Parquet: a Parquet file is unreadable until its footer is written at the
+  end; rather than numpy chunks: one self-describing file with named columns.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 
 from controller.errors import ConfigError
 from hil.loops.recording import COLUMNS, Recording
@@ -28,7 +34,8 @@ from hil.loops.recording import COLUMNS, Recording
 CAN_LOG_NAME = "can.blf"
 METRICS_NAME = "metrics.json"
 SUMMARY_NAME = "summary.txt"
-RECORDING_NAME = "recording.npz"
+RECORDING_NAME = "recording.arrows"
+LEGACY_RECORDING_NAME = "recording.npz"
 
 
 class RunDirectory:
@@ -75,10 +82,85 @@ class RunDirectory:
         path.write_text(text if text.endswith("\n") else text + "\n")
         return path
 
-    def write_recording(self, recording: Recording) -> Path:
-        path = self.path / RECORDING_NAME
-        np.savez_compressed(path, data=recording.data, columns=np.asarray(COLUMNS))
-        return path
+    @property
+    def recording_path(self) -> Path:
+        return self.path / RECORDING_NAME
+
+
+class RecordingWriter:
+    """The recording as an Arrow IPC stream, one record batch per chunk, each written through
+    to the file as it comes (see the module docstring). A Recorder's ``sink``.
+
+    Raises:
+        ConfigError: the file cannot be created.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._schema = pa.schema([(name, pa.float64()) for name in COLUMNS])
+        try:
+            self._file = pa.OSFile(str(self.path), "wb")
+        except OSError as exc:
+            raise ConfigError(f"cannot write the recording {self.path}: {exc}") from exc
+        self._writer = pa.ipc.new_stream(self._file, self._schema)
+        self.rows = 0
+        self.chunks = 0
+
+    def __call__(self, chunk: np.ndarray) -> None:
+        batch = pa.record_batch([pa.array(chunk[:, i]) for i in range(chunk.shape[1])], schema=self._schema)
+        self._writer.write_batch(batch)
+        self._file.flush()
+        self.rows += chunk.shape[0]
+        self.chunks += 1
+
+    def close(self) -> None:
+        """End the stream and close the file; safe to call twice."""
+        if self._writer is not None:
+            writer, self._writer = self._writer, None
+            writer.close()
+            self._file.close()
+
+
+def read_recording(path: str | Path) -> Recording:
+    """A run's recording: ``recording.arrows`` (up to its last complete chunk when the run was
+    killed) or an older run's ``recording.npz``. A directory means its recording file.
+
+    Raises:
+        ConfigError: no such file, or not a recording.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / RECORDING_NAME if (path / RECORDING_NAME).exists() else path / LEGACY_RECORDING_NAME
+    if not path.exists():
+        raise ConfigError(f"no recording at {path}")
+    if path.suffix == ".npz":
+        with np.load(path) as npz:
+            data, columns = npz["data"], [str(c) for c in npz["columns"]]
+    else:
+        batches = []
+        try:
+            with pa.OSFile(str(path), "rb") as fh:
+                reader = pa.ipc.open_stream(fh)
+                columns = reader.schema.names
+                while True:
+                    try:
+                        batches.append(reader.read_next_batch())
+                    except StopIteration:
+                        break
+                    except (pa.ArrowInvalid, OSError):       # a chunk cut by a kill: the rest is lost
+                        break
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise ConfigError(f"{path} is not a recording: {exc}") from exc
+        if batches:
+            data = np.column_stack([np.concatenate([b.column(i).to_numpy() for b in batches])
+                                    for i in range(len(columns))])
+        else:
+            data = np.empty((0, len(columns)))
+    out = np.full((data.shape[0], len(COLUMNS)), np.nan)
+    for i, name in enumerate(columns):
+        if name in COLUMNS:
+            out[:, COLUMNS.index(name)] = data[:, i]
+    return Recording(out)
 
 
 def _json_safe(value: Any) -> Any:

@@ -25,7 +25,7 @@ from hil.loops.supervisor import State
 from hil.node.demo import run_demo
 from hil.node.options import NodeOptions
 from hil.node.run import run_controller_node
-from hil.node.rundir import RunDirectory
+from hil.node.rundir import RunDirectory, read_recording
 
 FOUNDATION_KEYS = ("max_abs_deg", "mean_abs_deg", "rms_deg", "max_last10s_deg", "rms_last10s_deg")
 
@@ -51,7 +51,7 @@ def test_lockstep_over_virtual_reproduces_the_offline_run(paper, tmp_path):
     assert m["emulator"]["valve_state"] == "disabled"        # the end-of-run safe command was taken
 
     files = {p.name for p in result.rundir.path.iterdir()}
-    assert {"can.blf", "metrics.json", "summary.txt", "recording.npz"} <= files
+    assert {"can.blf", "metrics.json", "summary.txt", "recording.arrows"} <= files
     on_disk = json.loads((result.rundir.path / "metrics.json").read_text())
     for key in FOUNDATION_KEYS:
         assert on_disk[key] == pytest.approx(m[key])
@@ -61,8 +61,9 @@ def test_lockstep_over_virtual_reproduces_the_offline_run(paper, tmp_path):
     commands = [f for f in frames if f.arbitration_id == 0x100]
     assert len(commands) >= 10001 and not any(f.is_rx for f in commands)
     assert "rms_deg" in (result.rundir.path / "summary.txt").read_text()
-    rec = np.load(result.rundir.path / "recording.npz")
-    assert rec["data"].shape[0] == 10001
+    rec = read_recording(result.rundir.path)
+    assert len(rec) == 10001
+    assert np.allclose(rec["t_s"], np.arange(10001) * 5e-4)
 
 
 def test_no_emulator_ends_in_fault_with_the_safe_command_logged(tmp_path, capsys):
@@ -219,10 +220,9 @@ def test_lockstep_over_the_bus_with_the_rig_sensor_set_reproduces_offline(tmp_pa
     sent = result.metrics["emulator"]["frames_sent"]
     assert sent["ArmAngle"] == sent["Pressures"] == sent["ValveSpool"] == sent["LockstepTick"] > 1000
     assert sent["ArmEncoder"] == sent["ArmAcceleration"] == 0
-    rec = np.load(result.rundir.path / "recording.npz")
-    cols = list(rec["columns"])
-    e_bus = rec["data"][:, cols.index("e_rad")]
-    assert np.isfinite(rec["data"][:, cols.index("spool_position_m")]).all()    # reported over CAN
+    rec = read_recording(result.rundir.path)
+    e_bus = rec["e_rad"]
+    assert np.isfinite(rec["spool_position_m"]).all()    # reported over CAN
     rig = load_scenario(rig_path).with_valve(1e-5, "backlash")
     e_off = run_offline(rig, rig.case("case1"), "ARCBF", 1.0).recording["e_rad"]
     count = 2 * math.pi / 2 ** 20
