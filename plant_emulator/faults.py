@@ -237,6 +237,7 @@ class FaultInjector:
         self._frozen: dict[int, float] = {}
         self._spiked: set[int] = set()
         self._frames_hit: dict[int, int] = {}
+        self._bus_off_announced: set[int] = set()
         self._rngs = {i: random.Random(f.params.get("seed", 0)) for i, f in enumerate(self.faults)}
         self.counts: dict[str, int] = {}
         self.started: dict[int, float] = {}
@@ -301,9 +302,10 @@ class FaultInjector:
 
     def silent(self, t: float) -> bool:
         """The node sends nothing now (bus off, or the process killed)."""
-        for i, f in self._active(t, "bus_off", "emulator_killed"):
-            self._count(i, f, t)
-            return True
+        for i, f in enumerate(self.faults):
+            if (f.kind == "bus_off" and f.active(t)) or (f.kind == "emulator_killed" and t >= f.start_s):
+                self._count(i, f, t)
+                return True
         return False
 
     def killed(self, t: float) -> bool:
@@ -326,7 +328,8 @@ class FaultInjector:
                 out.append(("babbling", f["can_id"], f["per_period"]))
             elif f.kind == "error_frames":
                 out.append(("error", 0, f["per_period"]))
-            elif i not in self.started:
+            elif i not in self._bus_off_announced:
+                self._bus_off_announced.add(i)
                 out.append(("error", 0, 1))                    # bus off: one error frame at its start
             self._count(i, f, t, 0 if f.kind == "bus_off" else 1)
         return out

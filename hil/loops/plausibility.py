@@ -48,6 +48,9 @@ class ImplausibleSample(ArcHilError):
         super().__init__(message)
         self.reason = reason
 
+    def __reduce__(self):                 # pickles across processes like every project error
+        return (type(self), (self.reason, str(self)))
+
 
 @dataclass(frozen=True)
 class PlausibilityLimits:
@@ -163,8 +166,9 @@ class PlausibilityMonitor:
                 error = q - self.reference(t_s)
                 if abs(error) > lim.tracking_limit_rad:
                     raise ImplausibleSample(
-                        "tracking_limit", f"tracking error {math.degrees(error):+.3f} deg beyond the limit "
-                        f"{math.degrees(lim.tracking_limit_rad):.3g} deg: the arm does not follow")
+                        "tracking_limit", f"tracking error {math.degrees(error):+.3f} deg (q "
+                        f"{math.degrees(q):.4f} deg, q_d {math.degrees(q - error):.4f} deg) beyond the "
+                        f"limit {math.degrees(lim.tracking_limit_rad):.3g} deg: the arm does not follow")
         ps = m.ps_pa
         if math.isfinite(ps) and ps < lim.supply_min_pa:
             raise ImplausibleSample(

@@ -482,15 +482,15 @@ class EmulatorNode:
         injector = self.injector
         if injector:
             t = self.plant.t
+            for kind, can_id, n in injector.extra_frames(t):     # (bus off: its error frame first)
+                for _ in range(n):
+                    self._send_extra(kind, can_id)
             if injector.silent(t):
                 self._counters["silenced_sets"] += 1
                 return
             delay = injector.delay_s(t)
             if delay > 0.0:
                 time.sleep(delay)
-            for kind, can_id, n in injector.extra_frames(t):
-                for _ in range(n):
-                    self._send_extra(kind, can_id)
         now = time.time()
         for name, msg in self.frames.sensor_frames(now):
             self._send(msg, name)
