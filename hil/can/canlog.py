@@ -2,6 +2,9 @@
 
 :class:`CanLog` wraps python-can's writer chosen by suffix (``can.Logger``: ``.blf``,
 ``.asc``, ``.log``, ...), so ``can.LogReader`` and ``python -m can.player`` read the file.
+With ``max_bytes`` it rotates by size (python-can's ``SizedRotatingLogger``): the newest
+frames are always in the named file (``can.blf``), the older ones in numbered parts
+(``can.000.blf``, ``can.001.blf``, ...), which :func:`log_parts` lists in order.
 """
 
 from __future__ import annotations
@@ -27,15 +30,23 @@ class CanLog:
         ConfigError: the file cannot be created.
     """
 
-    def __init__(self, path: str | Path, **writer_kwargs: Any) -> None:
+    def __init__(self, path: str | Path, *, max_bytes: int = 0, **writer_kwargs: Any) -> None:
         self.path = Path(path)
         if self.path.suffix.lower() == ".blf":
             writer_kwargs.setdefault("compression_level", 1)
             writer_kwargs.setdefault("max_container_size", 32 * 1024)
+        self.max_bytes = int(max_bytes)
         try:
-            self._writer: can.io.generic.MessageWriter | None = can.Logger(self.path, **writer_kwargs)
+            if self.max_bytes > 0:
+                logger = can.SizedRotatingLogger(str(self.path), max_bytes=self.max_bytes, **writer_kwargs)
+                logger.namer = self._part_name
+                self._writer: can.io.generic.MessageWriter | None = logger
+            else:
+                self._writer = can.Logger(self.path, **writer_kwargs)
         except (OSError, ValueError) as exc:
             raise ConfigError(f"cannot write the CAN log {self.path}: {exc}") from exc
+        self.parts = 0
+        """Parts rotated out so far (``can.000.blf``, ``can.001.blf``, ...; ``can.blf`` is the newest)."""
         self.frames = 0
         self._blf = self.path.suffix.lower() == ".blf"
         self._channel_ok: dict[object, bool] = {}
@@ -58,6 +69,11 @@ class CanLog:
 
     __call__ = on_message_received
 
+    def _part_name(self, _default: str) -> str:
+        name = self.path.with_name(f"{self.path.stem}.{self.parts:03d}{self.path.suffix}")
+        self.parts += 1
+        return str(name)
+
     @property
     def closed(self) -> bool:
         return self._writer is None
@@ -72,3 +88,10 @@ class CanLog:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def log_parts(path: str | Path) -> list[Path]:
+    """A rotated CAN log's files, oldest first: the numbered parts, then ``path`` itself."""
+    path = Path(path)
+    parts = sorted(path.parent.glob(f"{path.stem}.[0-9][0-9][0-9]{path.suffix}"))
+    return [*parts, path] if path.exists() else parts

@@ -56,6 +56,10 @@ class NodeOptions:
     """The rig file (CANopen device profiles); None: the project's native DBC protocol."""
     plausibility: bool = True
     """Refuse samples that cannot be physical (:mod:`hil.loops.plausibility`); False: off."""
+    can_log_part_mb: float = 100.0
+    """The CAN log rotates into parts of this size (MB)."""
+    disk_budget_mb: float = 20_000.0
+    """The run directory's disk budget (MB): old CAN log parts go first, then the run stops."""
 
     def check(self) -> None:
         """Raises ConfigError on an unusable option."""
@@ -72,6 +76,10 @@ class NodeOptions:
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {value!r}")
         if self.period_s is not None and not (math.isfinite(self.period_s) and self.period_s > 0.0):
             raise ConfigError(f"--period-s must be > 0, got {self.period_s!r}")
+        for name in ("can_log_part_mb", "disk_budget_mb"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {value!r}")
         if self.drain not in DRAIN_MODES:
             raise ConfigError(f"--drain must be one of {DRAIN_MODES}, got {self.drain!r}")
 
@@ -119,6 +127,11 @@ def add_node_arguments(parser: argparse.ArgumentParser, defaults: NodeOptions = 
     parser.add_argument("--rig", type=Path, default=d.rig, metavar="FILE",
                         help="speak CANopen to the devices of this rig file (hil/rigs/emulated.toml "
                              "is the emulator's); default: the native DBC protocol")
+    parser.add_argument("--can-log-part-mb", type=float, default=d.can_log_part_mb, metavar="MB",
+                        help=f"rotate the CAN log into parts of this size (default {d.can_log_part_mb:g} MB)")
+    parser.add_argument("--disk-budget-mb", type=float, default=d.disk_budget_mb, metavar="MB",
+                        help=f"the run directory's disk budget: the oldest CAN log parts are deleted "
+                             f"beyond it, then the run stops (default {d.disk_budget_mb:g} MB)")
     parser.add_argument("--no-plausibility", action="store_true",
                         help="do not check samples for plausibility (angle steps, pressure range, "
                              "frozen channels, supply collapse, tracking limit)")
@@ -135,4 +148,6 @@ def options_from_args(args: argparse.Namespace) -> NodeOptions:
                        no_rrd=args.no_rrd, viewer=args.viewer, connect=args.connect,
                        serve_grpc=args.serve_grpc, telemetry_every=args.telemetry_every,
                        rig=getattr(args, "rig", None),
-                       plausibility=not getattr(args, "no_plausibility", False))
+                       plausibility=not getattr(args, "no_plausibility", False),
+                       can_log_part_mb=getattr(args, "can_log_part_mb", NodeOptions.can_log_part_mb),
+                       disk_budget_mb=getattr(args, "disk_budget_mb", NodeOptions.disk_budget_mb))

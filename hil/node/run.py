@@ -60,7 +60,7 @@ from hil.loops.recording import Recorder
 from hil.loops.supervisor import State, Supervisor
 from hil.loops.timing import TimingStats, format_timing
 from hil.node.options import NodeOptions, node_scenario
-from hil.node.rundir import RecordingWriter, RunDirectory
+from hil.node.rundir import DiskBudget, RecordingWriter, RunDirectory
 from hil.telemetry import RRD_NAME, Telemetry, telemetry_from_args
 
 TRACKING_KEYS = ("max_abs_deg", "mean_abs_deg", "rms_deg", "max_last10s_deg", "mean_abs_last10s_deg",
@@ -201,7 +201,11 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
     info: dict[str, Any] = {}
     frames = sensor_set(scenario.sensors.channels, scenario.spool.enabled)
     wall_start = time.perf_counter()
-    with CanLog(rundir.can_log_path) as log, contextlib.ExitStack() as closing:
+    budget = DiskBudget(rundir, options.disk_budget_mb * 1e6, stop, emit=emit)
+    with CanLog(rundir.can_log_path, max_bytes=int(options.can_log_part_mb * 1e6)) as log, \
+            contextlib.ExitStack() as closing:
+        budget.start()
+        closing.callback(budget.close)
         if telemetry is not None:
             closing.callback(telemetry.close)
         closing.callback(recorder.flush)             # a run cut short keeps what it recorded
@@ -265,6 +269,8 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
             for problem in problems:
                 emit(f"hil run: rig stop: {problem}")
         log_frames = log.frames
+        log_parts_written = log.parts + 1
+    disk = budget.close()
     wall_s = time.perf_counter() - wall_start
 
     recorder.finish()                               # the last chunk to recording.arrows
@@ -275,6 +281,8 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
         tracking = {key: math.nan for key in TRACKING_KEYS}
     link_stats = link.stats()
     outcome = "fault" if supervisor.state is State.FAULT else ("stopped" if stopped else "completed")
+    if disk["stopped_by_budget"] and outcome == "stopped":
+        outcome = "stopped (disk budget)"
     metrics: dict[str, Any] = {
         **tracking,
         "outcome": outcome,
@@ -293,7 +301,9 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
             "operator_message": supervisor.operator_message,
             "events": [e.as_dict() for e in supervisor.events],
         },
-        "can_log": {"path": rundir.can_log_path.name, "frames": log_frames},
+        "can_log": {"path": rundir.can_log_path.name, "frames": log_frames, "parts": log_parts_written,
+                    "part_mb": options.can_log_part_mb},
+        "disk": disk,
         "telemetry": {"rrd": None if telemetry is None or options.no_rrd else RRD_NAME},
         "bus": str(getattr(bus, "channel_info", "")),
         "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(options).items()},

@@ -176,3 +176,75 @@ def _json_safe(value: Any) -> Any:
     if value is None or isinstance(value, (bool, int, str)):
         return value
     return str(value)
+
+
+class DiskBudget:
+    """A run directory's disk budget, watched while the run goes (a thread, every ``every_s``).
+
+    Over budget, the oldest rotated CAN log parts (``can.000.blf``, ...) are deleted first,
+    oldest first (the newest frames stay); if the directory is still over budget (the
+    recording and the telemetry alone), ``stop`` is set: the run ends as if stopped, with the
+    safe command and complete files, and :attr:`exhausted` says why.
+    """
+
+    def __init__(self, rundir: RunDirectory, budget_bytes: float, stop, *, every_s: float = 0.5,
+                 emit=lambda line: None) -> None:
+        self.rundir, self.budget_bytes, self.stop = rundir, float(budget_bytes), stop
+        self.every_s, self.emit = every_s, emit
+        self.pruned = 0
+        self.pruned_bytes = 0
+        self.exhausted = False
+        self.peak_bytes = 0
+        self._done = None
+        self._thread = None
+
+    def used_bytes(self) -> int:
+        return sum(p.stat().st_size for p in self.rundir.path.iterdir() if p.is_file())
+
+    def check(self) -> int:
+        """Prune or stop if over budget; returns the bytes in use after it."""
+        from hil.can.canlog import log_parts
+
+        used = self.used_bytes()
+        self.peak_bytes = max(self.peak_bytes, used)
+        if used <= self.budget_bytes:
+            return used
+        for part in log_parts(self.rundir.can_log_path)[:-1]:        # never the file being written
+            size = part.stat().st_size
+            part.unlink()
+            self.pruned += 1
+            self.pruned_bytes += size
+            used -= size
+            if used <= self.budget_bytes:
+                break
+        if used > self.budget_bytes and not self.exhausted:
+            self.exhausted = True
+            self.emit(f"hil run: disk budget {self.budget_bytes / 1e6:g} MB exhausted ({used / 1e6:.1f} MB "
+                      f"in {self.rundir.path}); stopping the run")
+            self.stop.set()
+        return used
+
+    def start(self) -> None:
+        import threading
+
+        self._done = threading.Event()
+
+        def watch() -> None:
+            while not self._done.wait(self.every_s):
+                try:
+                    self.check()
+                except OSError:
+                    pass
+
+        self._thread = threading.Thread(target=watch, name="disk-budget", daemon=True)
+        self._thread.start()
+
+    def close(self) -> dict[str, Any]:
+        """Stop watching; the figures for metrics.json."""
+        if self._done is not None:
+            self._done.set()
+            self._thread.join(5.0)
+        used = self.check() if not self.exhausted else self.used_bytes()
+        return {"budget_mb": self.budget_bytes / 1e6, "used_mb": used / 1e6, "peak_mb": self.peak_bytes / 1e6,
+                "can_log_parts_pruned": self.pruned, "pruned_mb": self.pruned_bytes / 1e6,
+                "stopped_by_budget": self.exhausted}

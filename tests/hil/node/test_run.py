@@ -20,6 +20,7 @@ import pytest
 from controller.errors import ConfigError
 from hil import cli
 from hil.can.canlog import CanLog
+from hil.can.native import protocol
 from hil.loops.offline import run_offline
 from hil.loops.supervisor import State
 from hil.node.demo import run_demo
@@ -229,3 +230,32 @@ def test_lockstep_over_the_bus_with_the_rig_sensor_set_reproduces_offline(tmp_pa
     assert len(e_bus) == len(e_off) and np.abs(e_bus - e_off).max() <= count * 1.001
     rms_bus, rms_off = (float(np.sqrt(np.mean(e ** 2))) for e in (e_bus, e_off))
     assert rms_bus == pytest.approx(rms_off, rel=0.05)
+
+
+def test_the_can_log_rotates_by_size_and_keeps_every_frame(tmp_path):
+    """``--can-log-part-mb``: the log rotates into numbered parts; together they hold every frame."""
+    from hil.can.canlog import log_parts
+    result = run_demo(NodeOptions(mode="lockstep", duration_s=1.0, out=tmp_path, rt_priority=None, no_rrd=True,
+                                  can_log_part_mb=0.05), emit=lambda text: None)
+    m = result.metrics
+    parts = log_parts(result.rundir.can_log_path)
+    assert len(parts) == m["can_log"]["parts"] >= 3
+    assert parts[-1].name == "can.blf" and parts[0].name == "can.000.blf"
+    assert sum(len(_read_blf(p)) for p in parts) == m["can_log"]["frames"]
+    assert m["disk"]["can_log_parts_pruned"] == 0 and not m["disk"]["stopped_by_budget"]
+
+
+def test_a_disk_budget_prunes_old_can_log_parts_then_stops_the_run(tmp_path):
+    """Over ``--disk-budget-mb`` the oldest CAN log parts go first; when the recording alone
+    exceeds it the run stops (safe command, files complete) and says why."""
+    result = run_demo(NodeOptions(mode="lockstep", duration_s=20.0, out=tmp_path, rt_priority=None, no_rrd=True,
+                                  can_log_part_mb=0.05, disk_budget_mb=0.6), emit=lambda text: None)
+    m = result.metrics
+    assert m["outcome"] == "stopped (disk budget)" and result.exit_status == 0
+    assert m["disk"]["stopped_by_budget"] and m["disk"]["can_log_parts_pruned"] >= 1
+    assert m["controller_time_s"] < 20.0
+    assert len(read_recording(result.rundir.path)) == m["samples_recorded"]
+    frames = _read_blf(result.rundir.can_log_path)
+    command = protocol.database().get_message_by_name("ValveCommand")
+    last = [command.decode(bytes(f.data)) for f in frames[-30:] if f.arbitration_id == command.frame_id]
+    assert last and str(last[-1]["mode"]) == "safe_stop"                # the run ended with the safe command
