@@ -41,7 +41,8 @@ TELEMETRY_MAX_BACKLOG = 8192
 def run_lockstep(controller: Controller, link: PlantLink, n_steps: int,
                  recorder: Recorder | None = None,
                  on_step: Callable[[int], None] | None = None,
-                 telemetry: TelemetrySink | None = None) -> None:
+                 telemetry: TelemetrySink | None = None,
+                 telemetry_gate: Callable[[int], bool] | None = None) -> None:
     """Run ``n_steps`` control periods: sample, compute, command.
 
     With ``telemetry``, each period is also pushed with its read/step/write times (the
@@ -52,7 +53,7 @@ def run_lockstep(controller: Controller, link: PlantLink, n_steps: int,
     however long the run.
     """
     if telemetry is not None:
-        _run_lockstep_telemetry(controller, link, n_steps, recorder, on_step, telemetry)
+        _run_lockstep_telemetry(controller, link, n_steps, recorder, on_step, telemetry, telemetry_gate)
         return
     for k in range(n_steps):
         sample = link.read()
@@ -66,7 +67,8 @@ def run_lockstep(controller: Controller, link: PlantLink, n_steps: int,
 
 def _run_lockstep_telemetry(controller: Controller, link: PlantLink, n_steps: int,
                             recorder: Recorder | None, on_step: Callable[[int], None] | None,
-                            telemetry: TelemetrySink) -> None:
+                            telemetry: TelemetrySink,
+                            gate: Callable[[int], bool] | None = None) -> None:
     push = telemetry.push
     clock = time.perf_counter_ns
     stats = getattr(link, "stats", None)
@@ -83,6 +85,10 @@ def _run_lockstep_telemetry(controller: Controller, link: PlantLink, n_steps: in
         used = law_input(controller)
         if recorder is not None:
             recorder.record(sample, command, signals, used)
+        if gate is not None and not gate(k):
+            if on_step is not None:
+                on_step(k)
+            continue
         can = None
         if stats is not None and sample.t_s >= next_can - 1e-9:
             while next_can <= sample.t_s + 1e-9:      # on the 0.1 s grid, skipped slots skipped
@@ -167,7 +173,8 @@ def run_lockstep_supervised(controller: Controller, link, supervisor: Supervisor
                             heartbeat_period_s: float = 0.1, fault_hold_s: float = 0.2,
                             monotonic: Callable[[], float] = time.monotonic,
                             telemetry: TelemetrySink | None = None,
-                            plausibility: PlausibilityMonitor | None = None) -> LockstepResult:
+                            plausibility: PlausibilityMonitor | None = None,
+                            telemetry_gate: Callable[[int], bool] | None = None) -> LockstepResult:
     """``n_steps`` lockstep periods with :func:`run_lockstep` and supervision.
 
     ``link`` is a :class:`hil.can.native.lockstep_link.LockstepCanLink` (or anything with
@@ -204,7 +211,8 @@ def run_lockstep_supervised(controller: Controller, link, supervisor: Supervisor
     fault: tuple[FaultReason, str] | None = None
     with gc_paused(True):
         try:
-            run_lockstep(controller, supervised, n_steps, recorder, on_step, telemetry=telemetry)
+            run_lockstep(controller, supervised, n_steps, recorder, on_step, telemetry=telemetry,
+                         telemetry_gate=telemetry_gate)
         except StopRequested:
             stopped = True
         except SensorTimeoutError as exc:

@@ -56,6 +56,8 @@ class NodeOptions:
     """The rig file (CANopen device profiles); None: the project's native DBC protocol."""
     plausibility: bool = True
     """Refuse samples that cannot be physical (:mod:`hil.loops.plausibility`); False: off."""
+    telemetry_full_s: float = 600.0
+    """Telemetry: every period for this long, then every 10th (a long run's .rrd stays readable)."""
     can_log_part_mb: float = 100.0
     """The CAN log rotates into parts of this size (MB)."""
     disk_budget_mb: float = 20_000.0
@@ -76,7 +78,7 @@ class NodeOptions:
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {value!r}")
         if self.period_s is not None and not (math.isfinite(self.period_s) and self.period_s > 0.0):
             raise ConfigError(f"--period-s must be > 0, got {self.period_s!r}")
-        for name in ("can_log_part_mb", "disk_budget_mb"):
+        for name in ("can_log_part_mb", "disk_budget_mb", "telemetry_full_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {value!r}")
@@ -127,6 +129,9 @@ def add_node_arguments(parser: argparse.ArgumentParser, defaults: NodeOptions = 
     parser.add_argument("--rig", type=Path, default=d.rig, metavar="FILE",
                         help="speak CANopen to the devices of this rig file (hil/rigs/emulated.toml "
                              "is the emulator's); default: the native DBC protocol")
+    parser.add_argument("--telemetry-full-s", type=float, default=d.telemetry_full_s, metavar="S",
+                        help=f"telemetry: every period for this long, then every 10th "
+                             f"(default {d.telemetry_full_s:g} s)")
     parser.add_argument("--can-log-part-mb", type=float, default=d.can_log_part_mb, metavar="MB",
                         help=f"rotate the CAN log into parts of this size (default {d.can_log_part_mb:g} MB)")
     parser.add_argument("--disk-budget-mb", type=float, default=d.disk_budget_mb, metavar="MB",
@@ -150,4 +155,5 @@ def options_from_args(args: argparse.Namespace) -> NodeOptions:
                        rig=getattr(args, "rig", None),
                        plausibility=not getattr(args, "no_plausibility", False),
                        can_log_part_mb=getattr(args, "can_log_part_mb", NodeOptions.can_log_part_mb),
+                       telemetry_full_s=getattr(args, "telemetry_full_s", NodeOptions.telemetry_full_s),
                        disk_budget_mb=getattr(args, "disk_budget_mb", NodeOptions.disk_budget_mb))

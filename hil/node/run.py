@@ -63,6 +63,9 @@ from hil.node.options import NodeOptions, node_scenario
 from hil.node.rundir import DiskBudget, RecordingWriter, RunDirectory
 from hil.telemetry import RRD_NAME, Telemetry, telemetry_from_args
 
+#: Beyond ``--telemetry-full-s`` telemetry takes every this many-th period.
+TELEMETRY_DECIMATION = 10
+
 TRACKING_KEYS = ("max_abs_deg", "mean_abs_deg", "rms_deg", "max_last10s_deg", "mean_abs_last10s_deg",
                  "rms_last10s_deg")
 
@@ -142,7 +145,10 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
         if telemetry is not None:
             telemetry.on_supervisor_event(e)
 
+    full = int(round(options.telemetry_full_s / node_period_s(options, scenario)))
     return PreparedNode(options=options, scenario=scenario, case=case, controller=controller,
+                        telemetry_gate=(lambda k: k < full or k % TELEMETRY_DECIMATION == 0)
+                        if telemetry is not None else None,
                         rundir=rundir, recorder=Recorder(sink=RecordingWriter(rundir.recording_path)),
                         telemetry=telemetry,
                         supervisor=Supervisor(on_event=on_event), rig=rig,
@@ -224,7 +230,8 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
                 n_steps = int(round(options.duration_s / period)) + 1
                 result = run_lockstep_supervised(controller, link, supervisor, n_steps, recorder,
                                                  stop_event=stop, telemetry=telemetry,
-                                                 plausibility=prepared.plausibility)
+                                                 plausibility=prepared.plausibility,
+                                                 telemetry_gate=prepared.telemetry_gate)
             timing = result.summary()
             timing["period_s"] = period
             timing_text = (f"lockstep: {result.steps} ticks in {result.wall_s:.2f} s wall = "

@@ -259,3 +259,17 @@ def test_a_disk_budget_prunes_old_can_log_parts_then_stops_the_run(tmp_path):
     command = protocol.database().get_message_by_name("ValveCommand")
     last = [command.decode(bytes(f.data)) for f in frames[-30:] if f.arbitration_id == command.frame_id]
     assert last and str(last[-1]["mode"]) == "safe_stop"                # the run ended with the safe command
+
+
+def test_telemetry_decimates_beyond_its_full_rate_duration(tmp_path):
+    """``--telemetry-full-s``: every period for that long, then every 10th, so a long run's .rrd
+    grows ten times slower (the recording keeps every period)."""
+    from hil.telemetry.rrd import read_rrd
+    result = run_demo(NodeOptions(mode="lockstep", duration_s=1.0, out=tmp_path, rt_priority=None,
+                                  telemetry_full_s=0.5), emit=lambda text: None)
+    entities = read_rrd(result.rundir.path / "telemetry.rrd")
+    timing = entities["/timing/compute"]
+    t = np.asarray(timing.time_s)
+    assert np.count_nonzero(t < 0.5 - 1e-9) == 1000                     # every period first
+    assert 95 <= np.count_nonzero(t >= 0.5 - 1e-9) <= 101               # then every 10th
+    assert len(read_recording(result.rundir.path)) == 2001
