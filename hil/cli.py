@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "hil.commands.review",
     "hil.commands.rig",
     "hil.commands.faults",
+    "hil.commands.fuzz",
 )
 
 

@@ -10,6 +10,7 @@ naming the supervisor reason:
   smaller area, the workspace's shortest lever dx_p/dq), times the time between the two
   samples (at least one period) and a margin of 1.5, plus the sensor's noise (6 sigma
   twice) and two resolution steps.
+* ``rate_range``: |dq| beyond 1.5 times that rate (plus the rate sensor's noise).
 * ``pressure_range``: P1 or P2 outside [Pr, Ps] widened by 5 % of Ps (and the noise).
 * ``supply_collapse``: Ps below 70 % of the scenario's supply pressure.
 * ``frozen_channel``: a channel whose noise makes a repeat unlikely gave exactly the same
@@ -70,6 +71,8 @@ class PlausibilityLimits:
     frozen_periods: Mapping[str, int]
     """channel -> identical values in a row that mean frozen (channels without noise absent)."""
     tracking_limit_rad: float = math.radians(2.0)
+    max_rate_limit_rad_s: float = math.inf
+    """The largest plausible |dq| [rad/s]: 1.5 x the valve's maximum rate plus the rate noise."""
 
 
 def max_rate_rad_s(scenario: Scenario) -> float:
@@ -120,7 +123,9 @@ def limits_for(scenario: Scenario, period_s: float, *,
         pressure_max_pa=sup.supply_pressure_pa + p_margin,
         supply_min_pa=0.7 * sup.supply_pressure_pa,
         frozen_periods=frozen,
-        tracking_limit_rad=tracking_limit_rad)
+        tracking_limit_rad=tracking_limit_rad,
+        max_rate_limit_rad_s=1.5 * rate + 12.0 * s.rate_noise_rad_s + 2.0 * max(s.rate_step_rad_s,
+                                                                               RESOLUTION_FLOOR["dq"]))
 
 
 class PlausibilityMonitor:
@@ -169,6 +174,11 @@ class PlausibilityMonitor:
                         "tracking_limit", f"tracking error {math.degrees(error):+.3f} deg (q "
                         f"{math.degrees(q):.4f} deg, q_d {math.degrees(q - error):.4f} deg) beyond the "
                         f"limit {math.degrees(lim.tracking_limit_rad):.3g} deg: the arm does not follow")
+        dq = m.dq_rad_s
+        if math.isfinite(dq) and abs(dq) > lim.max_rate_limit_rad_s:
+            raise ImplausibleSample(
+                "rate_range", f"implausible rate: dq = {dq:+.4g} rad/s, beyond what the valve can drive "
+                f"({lim.max_rate_limit_rad_s:.3g} rad/s)")
         ps = m.ps_pa
         if math.isfinite(ps) and ps < lim.supply_min_pa:
             raise ImplausibleSample(

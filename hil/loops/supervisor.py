@@ -48,6 +48,8 @@ class FaultReason(enum.StrEnum):
     """A rig device sent an EMCY, its heartbeat stopped, or it left OPERATIONAL (CANopen)."""
     ANGLE_STEP = "angle_step"
     """q moved more in one period than the valve can move the arm (:mod:`.plausibility`)."""
+    RATE_RANGE = "rate_range"
+    """|dq| beyond what the valve can drive."""
     PRESSURE_RANGE = "pressure_range"
     """P1, P2 or Ps outside what the supply allows."""
     SUPPLY_COLLAPSE = "supply_collapse"

@@ -106,6 +106,10 @@ class EmulatedDevice:
         network.unsubscribe(0, self.local.nmt.on_command)
         self.local._write_callbacks.remove(self.local.nmt.on_write)
         network.subscribe(0, self._on_nmt)
+        # python-canopen 2.4.1's SdoServer.abort() packs the index and subindex of the transfer
+        # under way, None before the first one: a stray segment request would raise struct.error
+        # out of the dispatch (found by tests/fuzz). Abort with 0x0000:00 instead.
+        self.local.sdo._index, self.local.sdo._subindex = 0, 0
         self.local.add_read_callback(self._on_read)
         self.local.add_write_callback(self._on_write)
         self.sample = sample

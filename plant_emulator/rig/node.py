@@ -119,7 +119,7 @@ class RigEmulatorNode:
         self._t0 = 0.0
         self._steps = 0
         self._h = self.period_s / self.substeps
-        self.counts = {"syncs": 0, "frames_received": 0}
+        self.counts = {"syncs": 0, "frames_received": 0, "malformed_frames": 0}
         self._started = False
         self._closed = False
         self._stop = threading.Event()
@@ -157,7 +157,12 @@ class RigEmulatorNode:
             if self.mode == "realtime":
                 self._hold_until(now)
             if not msg.is_error_frame and not msg.is_remote_frame:
-                self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+                try:
+                    self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+                except TransportError:
+                    raise
+                except Exception:        # a malformed request python-canopen's dispatch chokes on:
+                    self.counts["malformed_frames"] += 1     # a device ignores it, it does not die
         if self.mode == "realtime":
             self._hold_until(now)
         if self.injector:
