@@ -8,13 +8,62 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+#: Per-period values a series keeps (100 s at 1 kHz); beyond, a uniform sample of them.
+RESERVOIR_CAPACITY = 100_000
+
+
+class Reservoir(list):
+    """A list of per-period values that stops growing at ``capacity``: past it, each new value
+    replaces a kept one with probability capacity / n (Vitter's algorithm R), so the kept ones
+    stay a uniform sample of the run and memory stays flat on a long run. The replacement
+    slot comes from a hash of n, the same in every series, so series appended once per
+    period together (a tick and its value) stay aligned. ``n``, the exact ``max_value`` and
+    ``sum_value`` cover every value appended; a run shorter than ``capacity`` keeps them all.
+    """
+
+    def __init__(self, iterable=(), capacity: int = RESERVOIR_CAPACITY) -> None:
+        super().__init__(iterable)
+        self.capacity = capacity
+        self.n = len(self)
+        finite = [v for v in self if isinstance(v, (int, float)) and math.isfinite(v)]
+        self.max_value = max(finite, default=-math.inf)
+        self.sum_value = float(sum(finite))
+        self.n_finite = len(finite)
+
+    def append(self, value) -> None:
+        n = self.n
+        self.n = n + 1
+        if value == value and value not in (math.inf, -math.inf):     # finite (NaN != NaN)
+            if value > self.max_value:
+                self.max_value = value
+            self.sum_value += value
+            self.n_finite += 1
+        if n < self.capacity:
+            super().append(value)
+            return
+        j = (((n + 1) * 0x9E3779B97F4A7C15) & 0xFFFFFFFFFFFFFFFF) % (n + 1)
+        if j < self.capacity:
+            self[j] = value
+
+    def __setitem__(self, key, value) -> None:       # slice assignment (tests) keeps the figures true
+        super().__setitem__(key, value)
+        if isinstance(key, slice):
+            self.__init__(list(self), self.capacity)
+
+
 def quantiles(values: list[float]) -> dict[str, float]:
-    """p50, p99, max and mean of the finite ``values`` (NaN each if there are none)."""
+    """p50, p99, max and mean of the finite ``values`` (NaN each if there are none). For a
+    :class:`Reservoir` past its capacity, p50 and p99 come from its uniform sample, max and
+    mean from every value."""
     a = np.asarray([v for v in values if math.isfinite(v)], dtype=float)
     if a.size == 0:
         return {"p50": math.nan, "p99": math.nan, "max": math.nan, "mean": math.nan}
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()), "mean": float(a.mean())}
+    out = {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+           "max": float(a.max()), "mean": float(a.mean())}
+    if isinstance(values, Reservoir) and values.n > len(values) and values.n_finite:
+        out["max"] = float(values.max_value)
+        out["mean"] = values.sum_value / values.n_finite
+    return out
 
 
 @dataclass
@@ -22,20 +71,20 @@ class TimingStats:
     """Per-period timing of a real-time run (seconds; ``summary()`` adds fractions of the period)."""
 
     period_s: float
-    jitter_s: list[float] = field(default_factory=list)
-    compute_s: list[float] = field(default_factory=list)
-    read_s: list[float] = field(default_factory=list)
-    step_s: list[float] = field(default_factory=list)
-    write_s: list[float] = field(default_factory=list)
-    housekeeping_s: list[float] = field(default_factory=list)
-    record_s: list[float] = field(default_factory=list)
+    jitter_s: list[float] = field(default_factory=Reservoir)
+    compute_s: list[float] = field(default_factory=Reservoir)
+    read_s: list[float] = field(default_factory=Reservoir)
+    step_s: list[float] = field(default_factory=Reservoir)
+    write_s: list[float] = field(default_factory=Reservoir)
+    housekeeping_s: list[float] = field(default_factory=Reservoir)
+    record_s: list[float] = field(default_factory=Reservoir)
     """Recording and telemetry of an ACTIVE period (after the command went out)."""
-    work_s: list[float] = field(default_factory=list)
+    work_s: list[float] = field(default_factory=Reservoir)
     """Everything the loop thread did in a period: compute, record/telemetry, housekeeping."""
-    latency_s: list[float] = field(default_factory=list)
-    cycle_ticks: list[int] = field(default_factory=list)
+    latency_s: list[float] = field(default_factory=Reservoir)
+    cycle_ticks: list[int] = field(default_factory=Reservoir)
     """The period index k of each ``jitter_s``/``work_s`` entry (every cycle)."""
-    compute_ticks: list[int] = field(default_factory=list)
+    compute_ticks: list[int] = field(default_factory=Reservoir)
     """The period index k of each ``compute_s``/``record_s``/``latency_s`` entry (the
     periods that computed and sent a command)."""
     cycles: int = 0

@@ -1,0 +1,40 @@
+"""A long real-time run's timing statistics stay in bounded memory (hil/loops/timing.py Reservoir)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hil.loops.timing import Reservoir, TimingStats, quantiles
+
+
+def test_a_reservoir_stops_growing_keeps_exact_max_and_mean_and_a_uniform_sample():
+    values = np.random.default_rng(1).exponential(1e-4, 400_000)
+    values[123_456] = 5e-3                                        # one long stall, late in the run
+    r = Reservoir(capacity=20_000)
+    for v in values:
+        r.append(float(v))
+    assert len(r) == 20_000 and r.n == 400_000
+    q = quantiles(r)
+    assert q["max"] == 5e-3                                        # exact, though maybe not sampled
+    assert q["mean"] == pytest.approx(values.mean(), rel=1e-9)
+    assert q["p50"] == pytest.approx(np.percentile(values, 50), rel=0.05)
+    assert q["p99"] == pytest.approx(np.percentile(values, 99), rel=0.08)
+
+
+def test_series_appended_together_stay_aligned():
+    ticks, values = Reservoir(capacity=1000), Reservoir(capacity=1000)
+    for k in range(50_000):
+        ticks.append(k)
+        values.append(k * 2.0)
+    assert len(ticks) == len(values) == 1000
+    assert all(v == 2.0 * t for t, v in zip(ticks, values))
+    assert max(ticks) > 40_000                                     # late periods are sampled too
+
+
+def test_a_short_run_keeps_every_value():
+    stats = TimingStats(period_s=1e-3)
+    for k in range(500):
+        stats.jitter_s.append(k * 1e-6)
+    assert list(stats.jitter_s) == [k * 1e-6 for k in range(500)]
+    assert quantiles(stats.jitter_s)["max"] == pytest.approx(499e-6)
