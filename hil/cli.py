@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "hil.commands.rig",
     "hil.commands.faults",
     "hil.commands.fuzz",
+    "hil.commands.soak",
 )
 
 

@@ -39,6 +39,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -81,7 +82,8 @@ def emulator_command(url: str, options: NodeOptions, command_timeout_s: float) -
 
 def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout_s: float,
           stop_event: threading.Event | None = None, emit=print,
-          alternate_block_s: float | None = None) -> dict:
+          alternate_block_s: float | None = None,
+          on_started: Callable[[object, subprocess.Popen], None] | None = None) -> dict:
     """Hub + emulator subprocess + controller loop here; returns the benchmark figures.
 
     ``alternate_block_s``: telemetry on in every other block of that length only, and the
@@ -108,6 +110,8 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
                                        stderr=subprocess.STDOUT, env=child_env())
                 try:
                     peers_fifo = bool(peer_rt_priority) and set_fifo(emu.pid, peer_rt_priority)
+                    if on_started is not None:
+                        on_started(prepared, emu)
                     filters = (controller_can_filters() if prepared.rig is None
                                else rig_can_filters(prepared.rig))
                     bus = open_bus({"interface": "remote", "channel": url}, can_filters=filters)

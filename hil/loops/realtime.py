@@ -135,6 +135,9 @@ class RealtimeLoop:
         if not period_s > 0.0:
             raise ValueError("period_s must be > 0")
         self.plausibility = plausibility
+        self.stats: TimingStats | None = None
+        """The running loop's statistics, from the start of :meth:`run` (counters are safe to read
+        from another thread)."""
         self.controller = controller
         self.link = link
         self.supervisor = supervisor
@@ -158,7 +161,7 @@ class RealtimeLoop:
         gate = self.telemetry_gate
         plausibility = self.plausibility
         can_every = max(1, int(round(TELEMETRY_CAN_PERIOD_S / period)))
-        stats = TimingStats(period_s=period)
+        stats = self.stats = TimingStats(period_s=period)      # readable while it runs (hil soak)
         n_active = int(round(duration_s / period))
         startup_periods = int(math.ceil(self.startup_timeout_s / period))
         hb_periods = max(1, int(round(self.heartbeat_period_s / period)))

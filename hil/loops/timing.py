@@ -8,12 +8,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
-#: Per-period values a series keeps (100 s at 1 kHz); beyond, a uniform sample of them.
-RESERVOIR_CAPACITY = 100_000
+#: Per-period values a series keeps (50 s at 1 kHz, so a long run's memory is flat from its
+#: first minute); beyond, a uniform sample of them.
+RESERVOIR_CAPACITY = 50_000
 
 
 class Reservoir(list):
-    """A list of per-period values that stops growing at ``capacity``: past it, each new value
+    """A list of per-period values that stops growing at ``capacity`` (:data:`RESERVOIR_CAPACITY`): past it, each new value
     replaces a kept one with probability capacity / n (Vitter's algorithm R), so the kept ones
     stay a uniform sample of the run and memory stays flat on a long run. The replacement
     slot comes from a hash of n, the same in every series, so series appended once per

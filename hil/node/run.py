@@ -104,6 +104,8 @@ class PreparedNode:
     """The rig file (CANopen), None for the native protocol."""
     plausibility: PlausibilityMonitor | None = None
     """Checks each sample before the controller sees it (None: ``--no-plausibility``)."""
+    observer: Callable[[Any], None] | None = None
+    """Called with the real-time loop before it runs (``hil soak`` reads its counters)."""
 
 
 def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | None = None,
@@ -253,6 +255,8 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
                                     startup_timeout_s=options.startup_timeout_s,
                                     telemetry=telemetry, telemetry_gate=prepared.telemetry_gate,
                                     plausibility=prepared.plausibility)
+                if prepared.observer is not None:
+                    prepared.observer(loop)
                 with realtime_priority(options.rt_priority) as priority:
                     rt = loop.run(options.duration_s, stop_event=stop)
             timing_stats = rt.stats

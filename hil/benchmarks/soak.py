@@ -1,0 +1,207 @@
+"""``hil soak --duration-s N``: the two-process real-time pair for a long run, minute by minute.
+
+The same pair as ``hil bench-hil`` (a loopback hub, the plant emulator in real time as a
+second process, the controller's loop here at 1 kHz, telemetry on: every period for the
+first ``--telemetry-full-s``, then every 10th), for ``--duration-s``. A watcher thread
+samples, every ``--minute-s`` (60 s): the resident memory (RSS, ``/proc/<pid>/status``) of
+the controller process and of the emulator process, the run directory's disk use, and the
+loop's cycle, overrun and skipped-period counters. After the run the recording
+(``recording.arrows``, streamed in chunks) is read batch by batch for the tracking RMS of
+each minute. Printed: one row per minute, and the aims:
+
+* RSS growth after the first minute under 5 %, for both processes (the largest RSS of any
+  later minute against the first minute's);
+* deadline misses under 0.5 % in every minute;
+* the run directory within its disk budget (``--disk-budget-mb``).
+
+The command exits 1 when an aim is missed. ``soak.json`` in the run directory has the rows.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from hil.benchmarks.realtime import DEADLINE_MISS_BUDGET, bench
+from hil.node.options import NodeOptions
+
+#: The most RSS may grow after the first minute (the issue's aim).
+RSS_GROWTH_BUDGET = 0.05
+
+
+def rss_bytes(pid: int) -> int | None:
+    """Resident set size of process ``pid`` (Linux ``/proc``), None if it is gone."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def dir_bytes(path: Path) -> int:
+    try:
+        return sum(p.stat().st_size for p in path.iterdir() if p.is_file())
+    except OSError:
+        return 0
+
+
+class Watcher:
+    """Samples RSS, disk and the loop's counters every ``every_s`` (a thread)."""
+
+    def __init__(self, every_s: float) -> None:
+        self.every_s = every_s
+        self.samples: list[dict[str, Any]] = []
+        self.loop = None
+        self.emulator_pid: int | None = None
+        self.rundir: Path | None = None
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._t0 = 0.0
+
+    def attach(self, prepared, emulator) -> None:
+        self.emulator_pid = emulator.pid
+        self.rundir = prepared.rundir.path
+        prepared.observer = self._on_loop
+
+    def _on_loop(self, loop) -> None:
+        self.loop = loop
+        self._t0 = time.monotonic()
+        self._sample()
+        self._thread = threading.Thread(target=self._run, name="soak-watcher", daemon=True)
+        self._thread.start()
+
+    def _sample(self) -> None:
+        stats = getattr(self.loop, "stats", None)
+        self.samples.append({
+            "t_s": time.monotonic() - self._t0,
+            "controller_rss_mb": (rss_bytes(os.getpid()) or 0) / 1e6,
+            "emulator_rss_mb": (rss_bytes(self.emulator_pid) or 0) / 1e6 if self.emulator_pid else math.nan,
+            "disk_mb": dir_bytes(self.rundir) / 1e6 if self.rundir else math.nan,
+            "cycles": stats.cycles if stats else 0,
+            "overruns": stats.overruns if stats else 0,
+            "skipped": stats.skipped_periods if stats else 0,
+        })
+
+    def _run(self) -> None:
+        while not self._done.wait(self.every_s):
+            self._sample()
+
+    def stop(self) -> None:
+        """Stop sampling (a minute cut short by the end of the run is left out)."""
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+
+
+def rms_per_minute(recording: Path, minute_s: float) -> list[float]:
+    """Tracking RMS [deg] of each ``minute_s`` of a recording, read batch by batch."""
+    sums: dict[int, list[float]] = {}
+    try:
+        with pa.OSFile(str(recording), "rb") as fh:
+            reader = pa.ipc.open_stream(fh)
+            names = reader.schema.names
+            it, ie = names.index("t_s"), names.index("e_rad")
+            while True:
+                try:
+                    batch = reader.read_next_batch()
+                except (StopIteration, pa.ArrowInvalid, OSError):
+                    break
+                t = batch.column(it).to_numpy()
+                e = np.degrees(batch.column(ie).to_numpy())
+                minute = (t // minute_s).astype(int)
+                for m in np.unique(minute):
+                    sel = e[minute == m]
+                    acc = sums.setdefault(int(m), [0.0, 0])
+                    acc[0] += float(np.dot(sel, sel))
+                    acc[1] += sel.size
+    except (OSError, pa.ArrowInvalid):
+        return []
+    return [math.sqrt(s / n) if n else math.nan for _m, (s, n) in sorted(sums.items())]
+
+
+def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: int | None = 50,
+         peer_rt_priority: int | None = 40, disk_budget_mb: float = NodeOptions.disk_budget_mb,
+         telemetry_full_s: float = NodeOptions.telemetry_full_s, sensor_timeout_s: float = 0.2,
+         emit=print) -> dict[str, Any]:
+    """The soak run (see the module docstring); returns its rows and verdicts.
+
+    ``sensor_timeout_s`` is 0.2 s rather than ``hil run``'s 0.05 s: on a shared machine a
+    peer process stalls for 50-90 ms now and then over half an hour, which would end the
+    soak in FAULT (a correct reaction, counted in the misses) before it measured anything.
+    """
+    options = NodeOptions(mode="realtime", duration_s=duration_s, rate_hz=1000.0, out=out,
+                          sensor_timeout_s=sensor_timeout_s,
+                          rt_priority=rt_priority, startup_timeout_s=10.0, disk_budget_mb=disk_budget_mb,
+                          telemetry_full_s=telemetry_full_s)
+    options.check()
+    watcher = Watcher(minute_s)
+    try:
+        figures = bench(options, peer_rt_priority=peer_rt_priority, command_timeout_s=0.1,
+                        emit=emit, on_started=watcher.attach)
+    finally:
+        watcher.stop()
+    rundir = Path(figures["run_directory"])
+    rms = rms_per_minute(rundir / "recording.arrows", minute_s)
+    samples = watcher.samples
+    rows = []
+    for i in range(1, len(samples)):
+        a, b = samples[i - 1], samples[i]
+        cycles = b["cycles"] - a["cycles"]
+        skipped = b["skipped"] - a["skipped"]
+        misses = (b["overruns"] - a["overruns"]) + skipped
+        scheduled = cycles + skipped
+        rows.append({"minute": i, "t_s": b["t_s"], "controller_rss_mb": b["controller_rss_mb"],
+                     "emulator_rss_mb": b["emulator_rss_mb"], "disk_mb": b["disk_mb"],
+                     "deadline_miss_rate": misses / scheduled if scheduled else math.nan,
+                     "rms_deg": rms[i - 1] if i - 1 < len(rms) else math.nan})
+    full = [r for r in rows if r["t_s"] >= minute_s * 0.99]
+    verdict: dict[str, Any] = {}
+    for proc in ("controller", "emulator"):
+        if len(full) >= 2:
+            first = full[0][f"{proc}_rss_mb"]
+            peak = max(r[f"{proc}_rss_mb"] for r in full[1:])
+            verdict[f"{proc}_rss_growth"] = (peak - first) / first if first else math.nan
+        else:
+            verdict[f"{proc}_rss_growth"] = math.nan
+    verdict["worst_minute_miss_rate"] = max((r["deadline_miss_rate"] for r in full), default=math.nan)
+    verdict["disk_mb"] = rows[-1]["disk_mb"] if rows else math.nan
+    verdict["disk_budget_mb"] = disk_budget_mb
+    verdict["within_aims"] = bool(
+        full and all(verdict[f"{p}_rss_growth"] < RSS_GROWTH_BUDGET for p in ("controller", "emulator"))
+        and verdict["worst_minute_miss_rate"] < DEADLINE_MISS_BUDGET
+        and verdict["disk_mb"] <= disk_budget_mb and figures["outcome"] == "completed")
+    result = {"duration_s": duration_s, "minute_s": minute_s, "rows": rows, "verdict": verdict,
+              "outcome": figures["outcome"], "run_directory": str(rundir),
+              "overall_miss_rate": figures["deadline_miss_rate"], "rms_deg": figures["rms_deg"]}
+    (rundir / "soak.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def format_soak(r: dict[str, Any]) -> str:
+    lines = [f"hil soak: {r['duration_s']:g} s at 1 kHz over the two-process hub, outcome {r['outcome']}, "
+             f"run directory {r['run_directory']}",
+             f"{'minute':>6} {'ctl RSS MB':>10} {'emu RSS MB':>10} {'disk MB':>8} {'misses':>8} {'RMS deg':>10}"]
+    for row in r["rows"]:
+        lines.append(f"{row['minute']:>6} {row['controller_rss_mb']:>10.1f} {row['emulator_rss_mb']:>10.1f} "
+                     f"{row['disk_mb']:>8.1f} {row['deadline_miss_rate']:>8.3%} {row['rms_deg']:>10.3g}")
+    v = r["verdict"]
+    lines += [
+        f"RSS growth after the first minute: controller {v['controller_rss_growth']:.1%}, emulator "
+        f"{v['emulator_rss_growth']:.1%}   aim < {RSS_GROWTH_BUDGET:.0%}",
+        f"deadline misses, worst minute {v['worst_minute_miss_rate']:.3%} (whole run "
+        f"{r['overall_miss_rate']:.3%})   aim < {DEADLINE_MISS_BUDGET:.1%} in every minute",
+        f"disk {v['disk_mb']:.1f} MB of the budget {v['disk_budget_mb']:g} MB",
+        f"verdict: {'within the aims' if v['within_aims'] else 'an aim is MISSED'}",
+    ]
+    return "\n".join(lines)
