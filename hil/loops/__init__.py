@@ -14,6 +14,6 @@ seam only: a loop never imports Rerun or a bus.
 
 Imports allowed: controller.errors, controller.types, controller.params, controller.registry,
     controller.trajectory, controller.model, controller.arc, controller.pid, hil.errors, plant_emulator.plant,
-    plant_emulator.sensors
+    plant_emulator.sensors, plant_emulator.faults
 Imports forbidden: can, cantools, canopen, rerun
 """

@@ -14,6 +14,7 @@ from hil.loops.lockstep import run_lockstep
 from hil.loops.metrics import tracking_metrics
 from hil.loops.recording import Recorder, Recording
 from hil.loops.telemetry_sink import TelemetrySink
+from plant_emulator.faults import FaultSchedule
 from plant_emulator.plant import HydraulicArmPlant
 from plant_emulator.sensors import SensorModel
 
@@ -31,11 +32,14 @@ class OfflineResult:
 
 def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
                 duration_s: float | None = None,
-                telemetry: TelemetrySink | None = None) -> OfflineResult:
+                telemetry: TelemetrySink | None = None,
+                faults: FaultSchedule | None = None) -> OfflineResult:
     """Run ``controller_name`` on ``case`` against the truth plant of ``scenario``, in process.
 
     ``scenario.valve`` is the truth valve of the run (see :meth:`Scenario.with_valve`).
     ``telemetry`` (owned and closed by the caller) gets every period and the run's events.
+    ``faults``: a fault schedule's value and plant faults, as the emulator plays them
+    (:class:`~hil.loops.inprocess.InProcessLink`).
 
     Raises:
         TrajectoryError: the case's trajectory leaves the workspace.
@@ -47,7 +51,8 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     controller = make_controller(controller_name, scenario, trajectory)
     plant = HydraulicArmPlant(scenario)
     period = scenario.timing.control_period_s
-    link = InProcessLink(plant, SensorModel(scenario.sensors), period, scenario.timing.plant_substeps)
+    link = InProcessLink(plant, SensorModel(scenario.sensors), period, scenario.timing.plant_substeps,
+                         faults=faults)
     n_steps = int(round(duration_s / period)) + 1
     recorder = Recorder()
     if telemetry is not None:

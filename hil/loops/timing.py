@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-
 #: Per-period values a series keeps (50 s at 1 kHz, so a long run's memory is flat from its
 #: first minute); beyond, a uniform sample of them.
 RESERVOIR_CAPACITY = 50_000
@@ -34,9 +33,8 @@ class Reservoir(list):
     def append(self, value) -> None:
         n = self.n
         self.n = n + 1
-        if value == value and value not in (math.inf, -math.inf):     # finite (NaN != NaN)
-            if value > self.max_value:
-                self.max_value = value
+        if math.isfinite(value):
+            self.max_value = max(self.max_value, value)
             self.sum_value += value
             self.n_finite += 1
         if n < self.capacity:

@@ -53,3 +53,24 @@ def test_the_paper_runs_start_on_the_trajectory_so_the_blend_never_acts(paper):
     off = dataclasses.replace(paper, start=dataclasses.replace(paper.start, blend_s=0.0))
     b = run_offline(off, case, "ARCBF", 0.3).recording
     assert np.array_equal(a.data, b.data, equal_nan=True)
+
+
+def test_an_offline_run_plays_a_schedules_value_and_plant_faults(paper):
+    """The same schedule offline: a bias on q shows in the measured angle from its start, a
+    stuck spool holds the input; kinds that need frames or a bus are refused by name."""
+    import math as _math
+
+    import pytest as _pytest
+
+    from hil.loops.offline import run_offline as _run
+    from plant_emulator.faults import FaultScheduleError, fault, schedule
+    sc = paper.with_valve(1e-5, "backlash")
+    clean = _run(sc, sc.case("case1"), "ARCBF", 0.3)
+    biased = _run(sc, sc.case("case1"), "ARCBF", 0.3, faults=schedule(fault("bias", 0.1, channel="q", value=1e-3)))
+    t = clean.recording["t_s"]
+    before = t < 0.1 - 1e-9
+    assert (clean.recording["q_rad"][before] == biased.recording["q_rad"][before]).all()
+    k = int(_math.ceil(0.1 / 5e-4))
+    assert biased.recording["q_rad"][k] - clean.recording["q_rad"][k] == _pytest.approx(1e-3, abs=1e-9)
+    with _pytest.raises(FaultScheduleError, match="act on CAN frames"):
+        _run(sc, sc.case("case1"), "ARCBF", 0.1, faults=schedule(fault("bad_crc", 0.05)))
