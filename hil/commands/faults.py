@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hil.node.fault_matrix import ROWS, format_table, run_matrix
+from hil.node.fault_matrix import HUB_ROWS, ROWS, format_table, run_matrix
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,11 +31,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--only", action="append", default=None, metavar="TEXT",
                         help="only the rows whose name contains TEXT (repeatable)")
     parser.add_argument("--no-rrd", action="store_true", help="no telemetry file per row (faster)")
+    parser.add_argument("--hub", action="store_true",
+                        help="also the subset over the loopback hub: the emulator a second process "
+                             "(killed for real in one row), the hub dying in another")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    rows = [r for r in ROWS if not args.only or any(t in r.name for t in args.only)]
+    rows = [r for r in (*ROWS, *(HUB_ROWS if args.hub else ()))
+            if not args.only or any(t in r.name for t in args.only)]
     results = run_matrix(args.out, rows=rows, telemetry=not args.no_rrd,
                          emit=lambda line: print(line, flush=True))
     print(format_table(results), flush=True)

@@ -118,6 +118,84 @@ ROWS: tuple[Row, ...] = (
 )
 
 
+#: The subset over the python-can-remote hub: the emulator a second process (``plant-emulator
+#: --faults``), killed for real, and the hub itself dying (``hil faults --hub``).
+HUB_ROWS: tuple[Row, ...] = (
+    Row("hub: dropout all", "detect", _f("dropout", channel="all"), ("sensor_timeout",), protocol="hub",
+        duration_s=2.0),
+    Row("hub: bad CRC, single", "ride", _f("bad_crc", message="ArmEncoder", count=1), protocol="hub",
+        duration_s=1.0),
+    Row("hub: emulator process killed (SIGKILL)", "detect", (), ("sensor_timeout",), protocol="hub",
+        duration_s=5.0, bus_proxy="kill_emulator"),
+    Row("hub: the hub dies", "detect", (), ("transport_error", "sensor_timeout"), protocol="hub",
+        duration_s=5.0, bus_proxy="kill_hub"),
+)
+
+
+def write_schedule(path: Path, faults: Sequence[Fault]) -> Path:
+    """A schedule as the TOML ``load_fault_schedule`` reads (what a hub row gives its emulator)."""
+    lines = []
+    for f in faults:
+        lines.append("[[fault]]")
+        lines.append(f"start_s = {f.start_s!r}")
+        if math.isfinite(f.duration_s):
+            lines.append(f"duration_s = {f.duration_s!r}")
+        lines.append(f'kind = "{f.kind}"')
+        for key, value in f.params.items():
+            lines.append(f'{key} = "{value}"' if isinstance(value, str) else f"{key} = {value!r}")
+        lines.append("")
+    path.write_text("\n".join(lines))
+    return path
+
+
+def run_hub_row(row: Row, out: Path, *, telemetry: bool = True) -> RowResult:
+    """One hub row: the hub and the emulator as processes (``plant-emulator --faults``), the
+    controller here, the paper scenario; ``kill_emulator`` / ``kill_hub`` SIGKILL that process
+    1.5 s of wall time into the run."""
+    import signal
+    import subprocess
+    import sys
+    import threading
+
+    from hil.can.busconfig import open_bus, safe_shutdown
+    from hil.can.hub import HUB_HOST, child_env, free_port, stop_process, wait_for_port
+    from hil.can.native.links import controller_can_filters
+    from hil.node.run import run_controller_node
+
+    out.mkdir(parents=True, exist_ok=True)
+    options = NodeOptions(mode="lockstep", duration_s=row.duration_s, out=out, rt_priority=None,
+                          lockstep_timeout_s=0.5, startup_timeout_s=20.0, no_rrd=not telemetry)
+    period = load_paper_scenario().timing.control_period_s
+    start = time.monotonic()
+    port = free_port()
+    url = f"ws://{HUB_HOST}:{port}/"
+    hub_log, emu_log = open(out / "hub.log", "wb"), open(out / "emulator.log", "wb")
+    hub = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-H", HUB_HOST, "-p", str(port)],
+                           stdout=hub_log, stderr=subprocess.STDOUT, env=child_env())
+    emu = bus = None
+    try:
+        wait_for_port(port, 15.0, hub)
+        cmd = [sys.executable, "-m", "plant_emulator", "--mode", "lockstep", "-i", "remote", "-c", url,
+               "--eps", "1e-5", "--valve-mode", "backlash", "--command-timeout-s", "2"]
+        if row.faults:
+            cmd += ["--faults", str(write_schedule(out / "faults.toml", row.faults))]
+        emu = subprocess.Popen(cmd, stdout=emu_log, stderr=subprocess.STDOUT, env=child_env())
+        victim = {"kill_emulator": emu, "kill_hub": hub}.get(row.bus_proxy or "")
+        bus = open_bus({"interface": "remote", "channel": url}, can_filters=controller_can_filters())
+        if victim is not None:
+            threading.Timer(1.5, lambda: victim.send_signal(signal.SIGKILL)).start()
+        result = run_controller_node(bus, options, emit=lambda text: None)
+    finally:
+        safe_shutdown(bus)
+        for proc in (emu, hub):
+            if proc is not None:
+                stop_process(proc)
+        hub_log.close()
+        emu_log.close()
+    wall = time.monotonic() - start
+    return _evaluate(row, result, {}, 1, period, telemetry, wall)
+
+
 def matrix_scenario() -> Scenario:
     """The paper's scenario with sensor noise: 2e-6 rad on q, 2e-5 rad/s on dq, 2e-4 rad/s^2
     on ddq, 5 kPa on the pressures (a frozen channel must be distinguishable from a still one)."""
@@ -249,11 +327,18 @@ def run_row(row: Row, out: Path, scenario: Scenario, *, telemetry: bool = True) 
         return RowResult(row.name, row.expect, True, name, None, None, None, log_ok, None, 2,
                          0, 0, ok and log_ok, problems, wall, str(rundirs[-1]) if rundirs else "")
     wall = time.monotonic() - start
-    m = result.metrics
-    emu = m.get("emulator", {})
+    emu = result.metrics.get("emulator", {})
     injected = sum(emu.get("faults_injected", {}).values())
     if row.bus_proxy and proxy:
         injected += proxy[0].dropped + proxy[0].refused
+    return _evaluate(row, result, emu, injected, period, telemetry, wall)
+
+
+def _evaluate(row: Row, result, emu: dict[str, Any], injected: int, period: float, telemetry: bool,
+              wall: float) -> RowResult:
+    """A finished row's run against what it expects (see the module docstring)."""
+    problems: list[str] = []
+    m = result.metrics
     sup = m["supervisor"]
     detected = m["outcome"] == "fault"
     reason = sup["fault_reason"]
@@ -272,8 +357,9 @@ def run_row(row: Row, out: Path, scenario: Scenario, *, telemetry: bool = True) 
             problems.append("telemetry.rrd does not read back to the last period")
 
     safe_same = None
-    if detected and frames is not None and fault_t is not None and row.bus_proxy != "enobufs":
-        # (a bus that refuses every frame carries no safe command either: not asked of that row)
+    if detected and frames is not None and fault_t is not None and row.bus_proxy not in ("enobufs", "kill_hub"):
+        # (a bus that refuses every frame, or a hub that is gone, carries no safe command either:
+        # not asked of those rows)
         k = round(fault_t / period)
         if row.protocol == "native":
             commands = _commands(frames)
@@ -364,14 +450,18 @@ def format_table(results: Sequence[RowResult]) -> str:
 
 def run_matrix(out: Path, *, rows: Sequence[Row] = ROWS, telemetry: bool = True,
                emit: Callable[[str], None] = print) -> list[RowResult]:
-    """Every row in ``out``; writes ``faults.json`` and ``faults.txt``; returns the results."""
+    """Every row in ``out`` (hub rows with :func:`run_hub_row`); writes ``faults.json`` and
+    ``faults.txt``; returns the results."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scenario = matrix_scenario()
     results = []
     for i, row in enumerate(rows):
-        r = run_row(row, out / f"{i:02d}-{row.name.replace(' ', '-').replace(',', '').replace(':', '')}",
-                    scenario, telemetry=telemetry)
+        where = out / f"{i:02d}-{row.name.replace(' ', '-').replace(',', '').replace(':', '').replace('(', '').replace(')', '')}"
+        if row.protocol == "hub":
+            r = run_hub_row(row, where, telemetry=telemetry)
+        else:
+            r = run_row(row, where, scenario, telemetry=telemetry)
         results.append(r)
         emit(f"hil faults: {row.name}: {'ok' if r.ok else 'FAILS: ' + '; '.join(r.problems)} "
              f"({r.wall_s:.1f} s)")

@@ -300,3 +300,16 @@ def test_canopen_realtime_over_the_hub_tracks_with_sync_from_the_producer(paper,
     assert m["rms_deg"] < REALTIME_RMS_BOUND_DEG
     assert m["rig"]["sync_source"] == "producer"
     assert m["link"]["pdos_received"] > 0.9 * 2000 * 6
+
+
+def test_the_fault_matrix_subset_over_the_hub(tmp_path, capsys):
+    """``hil faults --hub``: the emulator a second process with a fault schedule, killed for real
+    in one row, the hub dying in another: each detected (or ridden through) as its row says."""
+    from hil import cli
+    status = cli.main(["faults", "--hub", "--only", "hub:", "--no-rrd", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    print(out)
+    rows = json.loads((tmp_path / "faults.json").read_text())
+    assert status == 0, [(r["name"], r["problems"]) for r in rows if not r["ok"]]
+    assert [r["name"] for r in rows] == ["hub: dropout all", "hub: bad CRC, single",
+                                         "hub: emulator process killed (SIGKILL)", "hub: the hub dies"]
