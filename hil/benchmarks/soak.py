@@ -59,8 +59,9 @@ def dir_bytes(path: Path) -> int:
 class Watcher:
     """Samples RSS, disk and the loop's counters every ``every_s`` (a thread)."""
 
-    def __init__(self, every_s: float) -> None:
+    def __init__(self, every_s: float, emit=lambda line: None) -> None:
         self.every_s = every_s
+        self.emit = emit
         self.samples: list[dict[str, Any]] = []
         self.loop = None
         self.emulator_pid: int | None = None
@@ -96,6 +97,12 @@ class Watcher:
     def _run(self) -> None:
         while not self._done.wait(self.every_s):
             self._sample()
+            a, b = self.samples[-2], self.samples[-1]
+            scheduled = (b["cycles"] - a["cycles"]) + (b["skipped"] - a["skipped"])
+            misses = (b["overruns"] - a["overruns"]) + (b["skipped"] - a["skipped"])
+            self.emit(f"hil soak: {b['t_s']:7.0f} s  controller RSS {b['controller_rss_mb']:.1f} MB, emulator "
+                      f"{b['emulator_rss_mb']:.1f} MB, disk {b['disk_mb']:.1f} MB, misses "
+                      f"{misses / scheduled if scheduled else math.nan:.3%}")
 
     def stop(self) -> None:
         """Stop sampling (a minute cut short by the end of the run is left out)."""
@@ -133,7 +140,7 @@ def rms_per_minute(recording: Path, minute_s: float) -> list[float]:
 def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: int | None = 50,
          peer_rt_priority: int | None = 40, disk_budget_mb: float = NodeOptions.disk_budget_mb,
          telemetry_full_s: float = NodeOptions.telemetry_full_s, sensor_timeout_s: float = 0.2,
-         emit=print) -> dict[str, Any]:
+         emit=print, progress=lambda line: None) -> dict[str, Any]:
     """The soak run (see the module docstring); returns its rows and verdicts.
 
     ``sensor_timeout_s`` is 0.2 s rather than ``hil run``'s 0.05 s: on a shared machine a
@@ -145,7 +152,7 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
                           rt_priority=rt_priority, startup_timeout_s=10.0, disk_budget_mb=disk_budget_mb,
                           telemetry_full_s=telemetry_full_s)
     options.check()
-    watcher = Watcher(minute_s)
+    watcher = Watcher(minute_s, progress)
     try:
         figures = bench(options, peer_rt_priority=peer_rt_priority, command_timeout_s=0.1,
                         emit=emit, on_started=watcher.attach)

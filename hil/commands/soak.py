@@ -39,6 +39,6 @@ def run(args: argparse.Namespace) -> int:
                            rt_priority=args.rt_priority or None, peer_rt_priority=args.peer_rt_priority or None,
                            disk_budget_mb=args.disk_budget_mb, telemetry_full_s=args.telemetry_full_s,
                            sensor_timeout_s=args.sensor_timeout_s,
-                           emit=lambda text: None)
+                           emit=lambda text: None, progress=lambda line: print(line, flush=True))
     print(soak.format_soak(result), flush=True)
     return 0 if result["verdict"]["within_aims"] else 1

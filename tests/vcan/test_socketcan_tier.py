@@ -477,3 +477,44 @@ def test_canopen_sync_from_the_kernels_broadcast_manager_is_answered_by_the_devi
     print(f"SYNC from the broadcast manager: {len(syncs)} in 2 s, encoder TPDO1 {len(encoder)}")
     assert 30 <= len(syncs) <= 50
     assert len(encoder) >= len(syncs) - 2
+
+
+# --------------------------------------------------------------------------- faults on vcan0
+
+
+def test_fault_schedule_on_vcan0_rides_error_frames_and_detects_a_dropout(tmp_path: Path) -> None:
+    """The kernel-CAN subset of ``hil faults``: ``plant-emulator --faults`` on vcan0 sends real
+    CAN error frames (ridden through, counted by the controller) and then stops every sensor
+    frame (a sensor timeout: FAULT, with the safe command in the log)."""
+    out = results_root(tmp_path, "faults")
+    schedule = out / "faults.toml"
+    schedule.write_text('[[fault]]\nstart_s = 0.02\nduration_s = 0.02\nkind = "error_frames"\nper_period = 2\n\n'
+                        '[[fault]]\nstart_s = 0.1\nkind = "dropout"\nchannel = "all"\n')
+    emulator = Child(python_module(
+        "plant_emulator", "--mode", "lockstep", "-i", "socketcan", "-c", CHANNEL, "--eps", "1e-5",
+        "--faults", str(schedule), "--command-timeout-s", "30", "--republish-s", "0.5"))
+    controller = None
+    try:
+        emulator.wait_for_line("plant-emulator: lockstep", timeout_s=300)
+        controller = Child(python_module(
+            "hil.cli", "run", "--mode", "lockstep", "-i", "socketcan", "-c", CHANNEL, "--eps", "1e-5",
+            "--duration-s", "0.3", "--out", str(out / "run"), "--lockstep-timeout-s", "5",
+            "--startup-timeout-s", "120", "--no-rrd"))
+        status = controller.wait(timeout_s=900)
+        print(controller.output)
+    finally:
+        if controller is not None:
+            controller.kill()
+        emulator.terminate()
+    assert status == 1, controller.output
+    (metrics_path,) = glob.glob(str(out / "run" / "*" / "metrics.json"))
+    metrics = json.loads(Path(metrics_path).read_text())
+    assert metrics["outcome"] == "fault" and metrics["supervisor"]["fault_reason"] == "sensor_timeout"
+    assert metrics["rejections"].get("error_frame", 0) >= 2                 # ridden through, counted
+    fault_t = next(e["t_s"] for e in metrics["supervisor"]["events"] if e["to_state"] == "fault")
+    assert fault_t == pytest.approx(0.1, abs=0.001)
+    log = list(can.LogReader(str(Path(metrics_path).parent / "can.blf")))
+    assert len(log) == metrics["can_log"]["frames"]
+    command = protocol.database().get_message_by_name("ValveCommand")
+    modes = [str(command.decode(bytes(f.data))["mode"]) for f in log if f.arbitration_id == command.frame_id]
+    assert modes[-1] == "safe_stop"
