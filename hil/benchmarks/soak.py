@@ -84,6 +84,8 @@ class Watcher:
 
     def _sample(self) -> None:
         stats = getattr(self.loop, "stats", None)
+        if self.samples and stats is not None and stats.cycles == self.samples[-1]["cycles"]:
+            return          # the loop has ended (closing files, telemetry): not the run's memory
         self.samples.append({
             "t_s": time.monotonic() - self._t0,
             "controller_rss_mb": (rss_bytes(os.getpid()) or 0) / 1e6,
@@ -96,7 +98,10 @@ class Watcher:
 
     def _run(self) -> None:
         while not self._done.wait(self.every_s):
+            n = len(self.samples)
             self._sample()
+            if len(self.samples) == n:
+                return
             a, b = self.samples[-2], self.samples[-1]
             scheduled = (b["cycles"] - a["cycles"]) + (b["skipped"] - a["skipped"])
             misses = (b["overruns"] - a["overruns"]) + (b["skipped"] - a["skipped"])

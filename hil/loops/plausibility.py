@@ -8,8 +8,9 @@ naming the supervisor reason:
 * ``angle_step``: q moved more since the last sample than the valve can move the arm: the
   rate at full stroke and supply pressure (Q = k_q k_i u_max sqrt(Ps - Pr), the cylinder's
   smaller area, the workspace's shortest lever dx_p/dq), times the time between the two
-  samples (at least one period) and a margin of 1.5, plus the sensor's noise (6 sigma
-  twice) and two resolution steps.
+  samples (at least one period; in real time plus the oldest a sample may be, the sensor
+  timeout, since a backlog after a stall can arrive in a burst) and a margin of 1.5, plus
+  the sensor's noise (6 sigma twice) and two resolution steps.
 * ``rate_range``: |dq| beyond 1.5 times that rate (plus the rate sensor's noise).
 * ``pressure_range``: P1 or P2 outside [Pr, Ps] widened by 5 % of Ps (and the noise).
 * ``supply_collapse``: Ps below 70 % of the scenario's supply pressure.
@@ -73,6 +74,10 @@ class PlausibilityLimits:
     tracking_limit_rad: float = math.radians(2.0)
     max_rate_limit_rad_s: float = math.inf
     """The largest plausible |dq| [rad/s]: 1.5 x the valve's maximum rate plus the rate noise."""
+    sample_age_s: float = 0.0
+    """How old a sample may be when used (real time: the sensor timeout; lockstep: 0). Two
+    samples received close together may have been measured up to this much further apart (a
+    backlog delivered in a burst after a stall), so the angle step allows for it."""
 
 
 def max_rate_rad_s(scenario: Scenario) -> float:
@@ -98,7 +103,7 @@ def _frozen_periods(noise: float, step: float) -> int | None:
 
 
 def limits_for(scenario: Scenario, period_s: float, *,
-               tracking_limit_rad: float = math.radians(2.0)) -> PlausibilityLimits:
+               tracking_limit_rad: float = math.radians(2.0), sample_age_s: float = 0.0) -> PlausibilityLimits:
     """The limits of a run of ``scenario`` at ``period_s``."""
     s = scenario.sensors
     sup = scenario.supply
@@ -118,7 +123,7 @@ def limits_for(scenario: Scenario, period_s: float, *,
     return PlausibilityLimits(
         max_rate_rad_s=rate,
         max_step_rad=1.5 * rate * period_s + 12.0 * s.angle_noise_rad + 2.0 * q_step,
-        step_margin_rad=12.0 * s.angle_noise_rad + 2.0 * q_step, period_s=period_s,
+        step_margin_rad=12.0 * s.angle_noise_rad + 2.0 * q_step, period_s=period_s, sample_age_s=sample_age_s,
         pressure_min_pa=sup.return_pressure_pa - p_margin,
         pressure_max_pa=sup.supply_pressure_pa + p_margin,
         supply_min_pa=0.7 * sup.supply_pressure_pa,
@@ -159,7 +164,7 @@ class PlausibilityMonitor:
         if math.isfinite(q):
             last = self._last_q
             if last is not None:
-                dt = max(t_s - self._last_t, lim.period_s)
+                dt = max(t_s - self._last_t, lim.period_s) + lim.sample_age_s
                 allowed = 1.5 * lim.max_rate_rad_s * dt + lim.step_margin_rad
                 if abs(q - last) > allowed:
                     raise ImplausibleSample(

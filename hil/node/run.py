@@ -154,8 +154,10 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
                         rundir=rundir, recorder=Recorder(sink=RecordingWriter(rundir.recording_path)),
                         telemetry=telemetry,
                         supervisor=Supervisor(on_event=on_event), rig=rig,
-                        plausibility=(PlausibilityMonitor(limits_for(scenario, node_period_s(options, scenario)),
-                                                          reference=lambda t: trajectory(t).q)
+                        plausibility=(PlausibilityMonitor(
+                            limits_for(scenario, node_period_s(options, scenario),
+                                       sample_age_s=options.sensor_timeout_s if options.mode == "realtime" else 0.0),
+                            reference=lambda t: trajectory(t).q)
                                       if options.plausibility else None))
 
 

@@ -393,3 +393,30 @@ def test_implausible_sample_pickles(scenario, period):
     exc = _all_faults(scenario, period)["angle_step"]
     back = pickle.loads(pickle.dumps(exc))
     assert back.reason == "angle_step" and str(back) == str(exc)
+
+
+def test_in_real_time_a_burst_after_a_stall_is_not_an_angle_step():
+    """Samples received 2 ms apart may have been measured up to the sensor timeout apart (a
+    backlog delivered in a burst after a stall, seen in a 30 min soak): real time allows for it."""
+    import math as _math
+
+    from controller.params import load_paper_scenario as _paper
+    from controller.types import Measurement as _M
+    from hil.loops.plausibility import ImplausibleSample as _Bad
+    from hil.loops.plausibility import PlausibilityMonitor as _Mon
+    from hil.loops.plausibility import limits_for as _limits
+
+    nan = _math.nan
+    def m(q):
+        return _M(q_rad=q, dq_rad_s=nan, ddq_rad_s2=nan, p1_pa=nan, p2_pa=nan, ps_pa=nan)
+    paper = _paper()
+    jump = 0.6 * _limits(paper, 1e-3).max_rate_rad_s * 0.035      # 35 ms of fast motion
+    lockstep = _Mon(_limits(paper, 1e-3))
+    lockstep.check(0.0, m(0.0))
+    with pytest.raises(_Bad):
+        lockstep.check(0.002, m(jump))
+    realtime = _Mon(_limits(paper, 1e-3, sample_age_s=0.05))
+    realtime.check(0.0, m(0.0))
+    realtime.check(0.002, m(jump))
+    with pytest.raises(_Bad):                                       # a spike is still one
+        realtime.check(0.004, m(jump + 0.1))
