@@ -45,7 +45,7 @@ class TrackingAccumulator:
         self.last_t_s = math.nan
 
     def add(self, t_s: np.ndarray, e_rad: np.ndarray) -> None:
-        t = np.asarray(t_s, dtype=float)
+        t = np.array(t_s, dtype=float)                 # a copy: the caller may reuse its buffer
         e = np.degrees(np.asarray(e_rad, dtype=float))
         if e.size == 0:
             return

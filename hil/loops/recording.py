@@ -34,6 +34,7 @@ RIG_COLUMNS = ("dq_law_rad_s", "ddq_law_rad_s2", "q_true_rad", "e_true_rad", "dq
 COLUMNS = BASE_COLUMNS + ARC_COLUMNS + RIG_COLUMNS
 _NAN_ARC = (math.nan,) * len(ARC_COLUMNS)
 _NAN_TRUTH = (math.nan,) * 4       # q_true, e_true, dq_true, ddq_true
+_T, _E, _E_TRUE = COLUMNS.index("t_s"), COLUMNS.index("e_rad"), COLUMNS.index("e_true_rad")
 
 
 def law_input(controller: Any) -> Measurement | None:
@@ -46,7 +47,7 @@ class Recorder:
     """Collects one row per loop period; :meth:`finish` returns a :class:`Recording`.
 
     With a ``sink`` (a long run: the controller node) the rows go out in chunks of
-    ``chunk_rows`` as numpy arrays (:class:`~hil.node.rundir.RecordingWriter` streams them
+    ``chunk_rows`` as numpy arrays of shape (columns, rows) (:class:`~hil.node.rundir.RecordingWriter` streams them
     to ``recording.arrows``) and are not kept: memory stays flat however long the run. The
     run's tracking metrics are then accumulated chunk by chunk (:attr:`tracking`), and
     :meth:`finish` returns only the rows not yet sent (none, after it flushed them).
@@ -62,6 +63,10 @@ class Recorder:
         """Rows recorded so far (sent and buffered)."""
         self.last_t_s = math.nan
         self.tracking = TrackingAccumulator() if sink is not None else None
+        # with a sink, rows go straight into a column-major buffer (1.4 us a row, no spike of
+        # converting a list of tuples when a chunk is due)
+        self._buf = np.empty((len(COLUMNS), self.chunk_rows)) if sink is not None else None
+        self._n = 0
 
     def record(self, sample: SensorSample, command: ValveCommand, signals: Any,
                law_input: Measurement | None = None) -> None:
@@ -85,23 +90,30 @@ class Recorder:
                    truth.ddq_rad_s2, sample.spool_position_m)
         else:
             rig = (used.dq_rad_s, used.ddq_rad_s2, *_NAN_TRUTH, sample.spool_position_m)
-        self._rows.append((sample.t_s, m.q_rad, q_d, m.q_rad - q_d, m.dq_rad_s, m.ddq_rad_s2,
-                           m.p1_pa, m.p2_pa, command.u_v, u_unsat, float(command.saturated),
-                           z_true) + arc + rig)
+        row = (sample.t_s, m.q_rad, q_d, m.q_rad - q_d, m.dq_rad_s, m.ddq_rad_s2,
+               m.p1_pa, m.p2_pa, command.u_v, u_unsat, float(command.saturated), z_true) + arc + rig
         self.rows += 1
         self.last_t_s = sample.t_s
-        if self.sink is not None and len(self._rows) >= self.chunk_rows:
+        if self._buf is None:
+            self._rows.append(row)
+            return
+        self._buf[:, self._n] = row
+        self._n += 1
+        if self._n >= self.chunk_rows:
             self.flush()
 
     def flush(self) -> int:
-        """Send the buffered rows to the sink (if any); returns how many went."""
-        if self.sink is None or not self._rows:
+        """Send the buffered rows to the sink (if any) as a (columns, rows) array; returns how many went."""
+        n = self._n
+        if self._buf is None or n == 0:
             return 0
-        chunk = Recording(np.asarray(self._rows, dtype=float).reshape(-1, len(COLUMNS)))
-        self._rows = []
-        self.tracking.add(chunk["t_s"], chunk.tracking_error_rad())
-        self.sink(chunk.data)
-        return len(chunk)
+        columns = self._buf[:, :n]
+        self._n = 0
+        t = columns[_T]
+        e_true = columns[_E_TRUE]
+        self.tracking.add(t, e_true if np.isfinite(e_true).all() else columns[_E])
+        self.sink(columns)
+        return n
 
     def finish(self) -> "Recording":
         """The rows as a Recording (with a sink: flushed first, so empty)."""

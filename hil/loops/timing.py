@@ -13,18 +13,27 @@ RESERVOIR_CAPACITY = 50_000
 
 
 class Reservoir(list):
-    """A list of per-period values that stops growing at ``capacity`` (:data:`RESERVOIR_CAPACITY`): past it, each new value
-    replaces a kept one with probability capacity / n (Vitter's algorithm R), so the kept ones
-    stay a uniform sample of the run and memory stays flat on a long run. The replacement
-    slot comes from a hash of n, the same in every series, so series appended once per
-    period together (a tick and its value) stay aligned. ``n``, the exact ``max_value`` and
-    ``sum_value`` cover every value appended; a run shorter than ``capacity`` keeps them all.
+    """A list of per-period values that stops growing at ``capacity`` (:data:`RESERVOIR_CAPACITY`):
+    past it, each new value replaces a kept one with probability capacity / n (Vitter's
+    algorithm R), so the kept ones stay a uniform sample of the run and memory stays flat on a
+    long run. The replacement slot comes from a hash of n, the same in every series, so series
+    appended once per period together (a tick and its value) stay aligned. ``n``, the exact
+    ``max_value`` and ``sum_value`` cover every value appended (kept from the moment the list
+    is full; before, the list itself has every value); a run shorter than ``capacity`` keeps
+    them all.
     """
 
     def __init__(self, iterable=(), capacity: int = RESERVOIR_CAPACITY) -> None:
         super().__init__(iterable)
         self.capacity = capacity
         self.n = len(self)
+        self.max_value = -math.inf
+        self.sum_value = 0.0
+        self.n_finite = 0
+        if self.n >= capacity:
+            self._start_tracking()
+
+    def _start_tracking(self) -> None:
         finite = [v for v in self if isinstance(v, (int, float)) and math.isfinite(v)]
         self.max_value = max(finite, default=-math.inf)
         self.sum_value = float(sum(finite))
@@ -33,16 +42,18 @@ class Reservoir(list):
     def append(self, value) -> None:
         n = self.n
         self.n = n + 1
+        if n < self.capacity:
+            super().append(value)
+            if n + 1 == self.capacity:
+                self._start_tracking()
+            return
         if math.isfinite(value):
             self.max_value = max(self.max_value, value)
             self.sum_value += value
             self.n_finite += 1
-        if n < self.capacity:
-            super().append(value)
-            return
         j = (((n + 1) * 0x9E3779B97F4A7C15) & 0xFFFFFFFFFFFFFFFF) % (n + 1)
         if j < self.capacity:
-            self[j] = value
+            super().__setitem__(j, value)
 
     def __setitem__(self, key, value) -> None:       # slice assignment (tests) keeps the figures true
         super().__setitem__(key, value)

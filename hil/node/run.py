@@ -63,6 +63,10 @@ from hil.node.options import NodeOptions, node_scenario
 from hil.node.rundir import DiskBudget, RecordingWriter, RunDirectory
 from hil.telemetry import RRD_NAME, Telemetry, telemetry_from_args
 
+#: Periods per chunk of recording.arrows: a chunk costs the loop ~0.4 ms once (converting
+#: and writing it), so one a second at 1 kHz rather than ten (a 100-row chunk was a deadline
+#: miss ten times a second in hil bench-hil).
+RECORDING_CHUNK_ROWS = 1000
 #: Beyond ``--telemetry-full-s`` telemetry takes every this many-th period.
 TELEMETRY_DECIMATION = 10
 
@@ -151,7 +155,8 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
     return PreparedNode(options=options, scenario=scenario, case=case, controller=controller,
                         telemetry_gate=(lambda k: k < full or k % TELEMETRY_DECIMATION == 0)
                         if telemetry is not None else None,
-                        rundir=rundir, recorder=Recorder(sink=RecordingWriter(rundir.recording_path)),
+                        rundir=rundir, recorder=Recorder(sink=RecordingWriter(rundir.recording_path),
+                                                                 chunk_rows=RECORDING_CHUNK_ROWS),
                         telemetry=telemetry,
                         supervisor=Supervisor(on_event=on_event), rig=rig,
                         plausibility=(PlausibilityMonitor(
@@ -211,7 +216,7 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
     info: dict[str, Any] = {}
     frames = sensor_set(scenario.sensors.channels, scenario.spool.enabled)
     wall_start = time.perf_counter()
-    budget = DiskBudget(rundir, options.disk_budget_mb * 1e6, stop, emit=emit)
+    budget = DiskBudget(rundir, options.disk_budget_mb * 1e6, stop, emit=emit, every_s=2.0)
     with CanLog(rundir.can_log_path, max_bytes=int(options.can_log_part_mb * 1e6)) as log, \
             contextlib.ExitStack() as closing:
         budget.start()

@@ -106,11 +106,12 @@ class RecordingWriter:
         self.rows = 0
         self.chunks = 0
 
-    def __call__(self, chunk: np.ndarray) -> None:
-        batch = pa.record_batch([pa.array(chunk[:, i]) for i in range(chunk.shape[1])], schema=self._schema)
+    def __call__(self, columns: np.ndarray) -> None:
+        """Write one chunk, an array of shape (columns, rows) (a Recorder's)."""
+        batch = pa.record_batch([pa.array(columns[i]) for i in range(columns.shape[0])], schema=self._schema)
         self._writer.write_batch(batch)
         self._file.flush()
-        self.rows += chunk.shape[0]
+        self.rows += columns.shape[1]
         self.chunks += 1
 
     def close(self) -> None:

@@ -42,7 +42,7 @@ def test_a_sink_keeps_memory_flat_and_gives_the_whole_runs_metrics(tmp_path):
     writer = RecordingWriter(tmp_path / "recording.arrows")
     rec = Recorder(sink=writer, chunk_rows=100)
     _record(rec, 25_050)
-    assert len(rec._rows) == 50 and writer.rows == 25_000            # only the open chunk is kept
+    assert rec._n == 50 and writer.rows == 25_000 and rec._buf.shape[1] == 100   # only the open chunk is kept
     rec.finish()
     writer.close()
     assert rec.rows == writer.rows == 25_050 and writer.chunks == 251
