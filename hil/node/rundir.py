@@ -10,7 +10,7 @@ Contents:
   statistics, rejection counts, supervisor events, ``wall_s``. NaN is written as null.
 * ``summary.txt``: what the command printed at the end.
 * ``recording.arrows``: the per-period recording (the offline loop's columns), an Arrow IPC
-  stream written in chunks of 100 periods while the run goes (:class:`RecordingWriter`), so
+  stream written in chunks of 1000 periods while the run goes (:class:`RecordingWriter`), so
   memory stays flat on a long run and a run killed by SIGKILL leaves a file readable up to
   its last chunk (:func:`read_recording`; pandas, polars and DuckDB read it as well). Arrow
   IPC rather than Parquet: a Parquet file is unreadable until its footer is written at the
