@@ -254,10 +254,24 @@ def main() -> int:
             if reader.wait(0.0) and take_messages():
                 reply(("closed", worker.close()))
                 return 0
-            worker.batch(worker.ring.take(written), final=False)
+            rows = worker.ring.take(written)
+            worker.batch(rows, final=False)
             behind = worker.ring.written - worker.ring.taken
-            # a loop faster than real time: take the next batch at once
-            next_batch = now if behind >= MAX_BATCH_ROWS // 2 else now + worker.interval_s
+            # a loop faster than real time: take the next batch at once; a thin stream (a long
+            # run's decimated telemetry, a slow loop): wait up to SPARSE_INTERVAL_S, since every
+            # batch costs each entity a chunk whatever its rows (at 100 rows/s, 10 batches a
+            # second made the .rrd grow 0.5 MB/s, half the undecimated rate)
+            if behind >= MAX_BATCH_ROWS // 2:
+                next_batch = now
+            elif len(rows) < SPARSE_BATCH_ROWS:
+                next_batch = now + max(worker.interval_s, SPARSE_INTERVAL_S)
+            else:
+                next_batch = now + worker.interval_s
+
+
+#: A batch of fewer rows than this waits SPARSE_INTERVAL_S for the next one.
+SPARSE_BATCH_ROWS = 50
+SPARSE_INTERVAL_S = 1.0
 
 
 def _take(items: list) -> list:
