@@ -361,7 +361,7 @@ def _evaluate(row: Row, result, emu: dict[str, Any], injected: int, period: floa
         # (a bus that refuses every frame, or a hub that is gone, carries no safe command either:
         # not asked of those rows)
         k = round(fault_t / period)
-        if row.protocol == "native":
+        if row.protocol in ("native", "hub"):
             commands = _commands(frames)
             safe_same = (any(tick == k and mode == "safe_stop" for tick, mode, _t in commands)
                          and not any(tick >= k and mode == "normal" for tick, mode, _t in commands))
