@@ -15,7 +15,8 @@
   lockstep (one SYNC, one period) and in real time, with the node supervision
   (heartbeat consumer time, EMCY, NMT state, the valve's status word) that python-canopen
   leaves to the application;
-* :mod:`.busload`: the CANopen frame set's worst-case bus load.
+* :mod:`.busload`: the CANopen frame set's worst-case bus load; :mod:`.pdo_cost` what a
+  period's PDOs cost through python-canopen's ``PdoMap`` and through the codec.
 
 Imports allowed: controller.types, controller.errors, hil.errors, hil.can.busconfig,
     hil.can.frame_timing, hil.can.native.busload, hil.loops.link

@@ -211,7 +211,11 @@ class CanopenLinkBase:
         if tpdo is not None:
             if msg.is_remote_frame or msg.is_error_frame:
                 return None
-            raw = tpdo.codec.decode(msg.data)          # PdoLengthError on a wrong length
+            try:
+                raw = tpdo.codec.decode(msg.data)
+            except PdoLengthError:
+                self.length_errors += 1                # counted, then the caller decides
+                raise
             values = tpdo.values
             for (channel, scale, offset), r in zip(tpdo.slots, raw):
                 if channel == "status_word":
@@ -270,13 +274,18 @@ class CanopenLinkBase:
             if msg is None:
                 break
             n += 1
-            try:
-                self._handle(msg)
-            except PdoLengthError:
-                self.length_errors += 1
+            self._take(msg)
         if len(self._pending_log) > self.max_log_queue:
             self.flush_log()
         return n
+
+    def _take(self, msg: can.Message) -> None:
+        """Handle a frame outside a read (a fault's safe-state periods, the end of a run): a
+        malformed PDO is counted, not raised."""
+        try:
+            self._handle(msg)
+        except PdoLengthError:
+            pass
 
     def drain_for(self, duration_s: float) -> int:
         end = self._monotonic() + duration_s
@@ -286,10 +295,7 @@ class CanopenLinkBase:
             if msg is None:
                 continue
             n += 1
-            try:
-                self._handle(msg)
-            except PdoLengthError:
-                self.length_errors += 1
+            self._take(msg)
         return n
 
     # ---------------------------------------------------------------- send

@@ -315,6 +315,7 @@ def test_a_malformed_pdo_latches_fault(paper, tmp_path):
     m, frames, pair = _fault_run(paper, tmp_path, third_party)
     assert m["supervisor"]["fault_reason"] == "transport_error"
     assert any("3 data bytes, its mapping has 4" in e["message"] for e in m["supervisor"]["events"])
+    assert m["link"]["rejected_by_reason"]["pdo_length"] == 1            # the frame that faulted, counted
     assert any(f.arbitration_id == 0x182 and len(f.data) == 3 for f in frames)
     _assert_log_complete(frames, pair)
 
