@@ -276,30 +276,23 @@ def test_canopen_lockstep_over_the_hub_reproduces_the_offline_run(paper, tmp_pat
     assert len(_read_log(result.rundir.can_log_path)) == m["can_log"]["frames"]
 
 
-def test_canopen_realtime_over_the_hub_tracks_with_sync_from_the_producer(paper, tmp_path):
+def test_canopen_realtime_over_the_hub_tracks_with_sync_from_the_producer(tmp_path):
     """Real time at 1 kHz over the hub with python-canopen's SYNC producer (send_periodic,
-    which python-can-remote runs in the hub): it completes and tracks."""
-    from hil.can.canopen.links import rig_can_filters
-    from hil.can.canopen.rig import load_rig, shipped_rig_path
-    rig = load_rig(shipped_rig_path())
-    with remote_hub(tmp_path / "hub.log") as url:
-        emu = _rig_emulator(url, "realtime", "--period-s", "0.001")
-        bus = None
-        try:
-            bus = open_bus({"interface": "remote", "channel": url}, can_filters=rig_can_filters(rig))
-            result = run_controller_node(bus, NodeOptions(mode="realtime", duration_s=2.0, out=tmp_path,
-                                                          rig=shipped_rig_path(), no_rrd=True,
-                                                          rt_priority=None), emit=lambda text: None)
-        finally:
-            safe_shutdown(bus)
-            stop_process(emu)
-    m = result.metrics
-    print(f"CANopen real time over the hub: RMS {m['rms_deg']:.3g} deg, misses "
-          f"{m['timing']['deadline_miss_rate']:.3%}")
-    assert m["outcome"] == "completed"
-    assert m["rms_deg"] < REALTIME_RMS_BOUND_DEG
-    assert m["rig"]["sync_source"] == "producer"
-    assert m["link"]["pdos_received"] > 0.9 * 2000 * 6
+    which python-can-remote runs in the hub), the pair as ``hil bench-hil --rig`` runs it (the
+    loop, the hub and the emulator at SCHED_FIFO where allowed, as the native real-time test):
+    it completes and tracks. At normal priority on this shared VM a stall once took its RMS to
+    0.08 deg."""
+    from hil.can.canopen.rig import shipped_rig_path
+    options = NodeOptions(mode="realtime", duration_s=2.0, rate_hz=1000.0, sensor_timeout_s=0.2,
+                          startup_timeout_s=10.0, out=tmp_path, rig=shipped_rig_path(), no_rrd=True)
+    figures = bench(options, peer_rt_priority=40, command_timeout_s=0.5, emit=lambda text: None)
+    print(f"CANopen real time over the hub: RMS {figures['rms_deg']:.3g} deg, misses "
+          f"{figures['deadline_miss_rate']:.3%}")
+    assert figures["outcome"] == "completed" and figures["protocol"] == "canopen"
+    assert figures["rms_deg"] < REALTIME_RMS_BOUND_DEG
+    metrics = json.loads((Path(figures["run_directory"]) / "metrics.json").read_text())
+    assert metrics["rig"]["sync_source"] == "producer"
+    assert metrics["link"]["pdos_received"] > 0.9 * 2000 * 6
 
 
 def test_the_fault_matrix_subset_over_the_hub(tmp_path, capsys):
