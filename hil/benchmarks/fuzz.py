@@ -75,6 +75,17 @@ def fuzz(frames: int, seed: int = 0) -> dict:
             crashes.append(f"{type(exc).__name__}: {exc} (id {msg.arbitration_id:#x}, data {bytes(msg.data).hex()})")
             return None
 
+    frame_lengths = {(spec.frame_id, spec.length_bytes) for spec in protocol.message_specs().values()}
+
+    def note_corrupt(decoded) -> None:
+        """An accepted corrupt frame: counted by message; an angle frame put to plausibility."""
+        nonlocal corrupt_angles, caught
+        accepted_corrupt[decoded.name] = accepted_corrupt.get(decoded.name, 0) + 1
+        if decoded.name == "ArmEncoder":
+            corrupt_angles += 1
+            caught += _caught(monitor, last_q, float(decoded["angle_rad"]), float(decoded["rate_rad_s"]),
+                              k * period)
+
     injected = 0
     while injected < frames:
         name = SENSOR_FRAMES[k % len(SENSOR_FRAMES)]
@@ -88,19 +99,12 @@ def fuzz(frames: int, seed: int = 0) -> dict:
                               is_extended_id=False, is_error_frame=rng.random() < 0.02,
                               is_remote_frame=rng.random() < 0.02)
             injected += 1
-            spec = protocol.message_specs()
-            right_length = any(s.message.frame_id == arbitration_id and s.length_bytes == dlc
-                               for s in spec.values())
             decoded = take(msg)
-            if right_length and not msg.is_error_frame and not msg.is_remote_frame:
+            if (arbitration_id, dlc) in frame_lengths and not msg.is_error_frame and not msg.is_remote_frame:
                 random_on_rx += 1
                 if decoded is not None:
                     random_accepted += 1
-                    accepted_corrupt[decoded.name] = accepted_corrupt.get(decoded.name, 0) + 1
-                    if decoded.name == "ArmEncoder":
-                        corrupt_angles += 1
-                        caught += _caught(monitor, last_q, float(decoded["angle_rad"]),
-                                          float(decoded["rate_rad_s"]), k * period)
+                    note_corrupt(decoded)
         else:
             data = bytearray(good.data)
             how = rng.random()
@@ -119,11 +123,7 @@ def fuzz(frames: int, seed: int = 0) -> dict:
                 decoded = take(msg)
                 if decoded is not None:
                     mutated_accepted += 1
-                    accepted_corrupt[decoded.name] = accepted_corrupt.get(decoded.name, 0) + 1
-                    if decoded.name == "ArmEncoder":
-                        corrupt_angles += 1
-                        caught += _caught(monitor, last_q, float(decoded["angle_rad"]),
-                                          float(decoded["rate_rad_s"]), k * period)
+                    note_corrupt(decoded)
         # the valid frame goes out too, so the stream (and the receiver's counters) goes on
         decoded = take(good)
         valid_sent += 1

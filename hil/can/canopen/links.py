@@ -268,13 +268,17 @@ class CanopenLinkBase:
 
     def poll(self) -> int:
         """Take what the bus holds without blocking (supervision data, PDOs); return the count."""
+        return self._drain_queued(self._take)
+
+    def _drain_queued(self, handle: Callable[[can.Message], object]) -> int:
+        """``handle`` every frame the bus holds now (at most ``max_frames_per_poll``); the count."""
         n = 0
         while n < self.max_frames_per_poll:
             msg = self._recv(0.0)
             if msg is None:
                 break
             n += 1
-            self._take(msg)
+            handle(msg)
         if len(self._pending_log) > self.max_log_queue:
             self.flush_log()
         return n
@@ -495,15 +499,7 @@ class CanopenRealtimeLink(CanopenLinkBase):
         """
         if self.sync_from_loop:
             self._sync()
-        n = 0
-        while n < self.max_frames_per_poll:
-            msg = self._recv(0.0)
-            if msg is None:
-                break
-            n += 1
-            self._handle(msg)
-        if len(self._pending_log) > self.max_log_queue:
-            self.flush_log()
+        self._drain_queued(self._handle)            # a malformed PDO raises here, unlike in poll()
         self.supervise()
         now = self._monotonic()
         for tpdo in self.tpdos.values():
