@@ -1,0 +1,70 @@
+"""One campaign run, in whatever process an engine gives it: the row of the results table.
+
+:func:`execute_run` builds the run's scenario from its mapping, runs the offline closed loop
+(:func:`hil.loops.offline.run_offline`) and returns its row. A run that diverges or is
+refused by the controller is a result with its error, not a crash of the campaign; so is any
+other exception, recorded with its type, so that one bad sample cannot stop a campaign of
+thousands. The row's metrics are those of the study's ``metrics.json`` (:data:`METRIC_KEYS`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+from typing import Any
+
+from controller.errors import ArcHilError
+from controller.params import load_scenario_mapping
+from hil.campaign.spec import CampaignRun
+from hil.loops.offline import run_offline
+
+#: Tracking metrics of a row, as the study's metrics.json names them (degrees).
+METRIC_KEYS = ("max_abs_deg", "mean_abs_deg", "rms_deg", "max_last10s_deg",
+               "mean_abs_last10s_deg", "rms_last10s_deg")
+#: Row status: a finished run, a run that ended in an error (diverged, refused), a run whose
+#: worker died more often than the retries allow (run again by the next ``campaign run``).
+STATUSES = ("ok", "failed", "lost")
+
+
+def worker_name() -> str:
+    """host:pid of this process (the ``worker`` column)."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def execute_run(run: CampaignRun) -> dict[str, Any]:
+    """Run ``run`` in this process and return its row (see :mod:`hil.campaign.store`)."""
+    start = time.perf_counter()
+    row: dict[str, Any] = {"run_id": run.run_id, "sample": run.sample, "case": run.case,
+                           "controller": run.controller, "duration_s": run.duration_s}
+    row.update(dict(run.values))
+    try:
+        scenario = load_scenario_mapping(run.mapping, f"run {run.run_id}")
+        result = run_offline(scenario, scenario.case(run.case), run.controller, run.duration_s)
+    except (ArithmeticError, ArcHilError, ValueError) as exc:   # diverged, refused
+        row.update(dict.fromkeys(METRIC_KEYS, math.nan), pressure_clamps=0,
+                   saturated_fraction=math.nan, loop_wall_s=math.nan, status="failed",
+                   error=f"{type(exc).__name__}: {exc}")
+    except Exception as exc:     # noqa: BLE001 - a bug in one sample must not end the campaign
+        row.update(dict.fromkeys(METRIC_KEYS, math.nan), pressure_clamps=0,
+                   saturated_fraction=math.nan, loop_wall_s=math.nan, status="failed",
+                   error=f"unexpected {type(exc).__name__}: {exc}")
+    else:
+        row.update({k: float(result.metrics[k]) for k in METRIC_KEYS},
+                   pressure_clamps=int(result.pressure_clamps),
+                   saturated_fraction=float(result.saturated_fraction),
+                   loop_wall_s=float(result.wall_s), status="ok", error=None)
+    row.update(wall_s=time.perf_counter() - start, worker=worker_name(), attempts=1)
+    return row
+
+
+def lost_row(run: CampaignRun, attempts: int, reason: str) -> dict[str, Any]:
+    """The row of a run that no worker could finish (its worker died ``attempts`` times)."""
+    row: dict[str, Any] = {"run_id": run.run_id, "sample": run.sample, "case": run.case,
+                           "controller": run.controller, "duration_s": run.duration_s}
+    row.update(dict(run.values))
+    row.update(dict.fromkeys(METRIC_KEYS, math.nan), pressure_clamps=0,
+               saturated_fraction=math.nan, loop_wall_s=math.nan, status="lost",
+               error=reason, wall_s=math.nan, worker=None, attempts=attempts)
+    return row
