@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "hil.commands.faults",
     "hil.commands.fuzz",
     "hil.commands.soak",
+    "hil.commands.campaign",
 )
 
 

@@ -308,6 +308,11 @@ def shipped_scenario_path(name: str) -> Path | None:
     return path if path.is_file() else None
 
 
+def shipped_campaign_path(name: str) -> Path:
+    """``hil/campaign/campaigns/NAME.toml``, a campaign file shipped with the package."""
+    return Path(str(resources.files("hil.campaign") / "campaigns" / f"{name}.toml"))
+
+
 def run_id_of(mapping: Mapping[str, Any], case: str, controller: str, duration_s: float) -> str:
     """The stable ID of a run: a hash of its whole specification (16 hex digits)."""
     text = json.dumps({"version": SPEC_VERSION, "scenario": mapping, "case": case,
