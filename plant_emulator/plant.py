@@ -19,6 +19,9 @@ Beyond the paper (issue 10, ``[spool]``; all off by default):
 With the ideal valve and no history the integration runs the paper's code path, unchanged;
 any extension runs :meth:`HydraulicArmPlant._advance_extended`, whose 5-state arithmetic is
 the same, so a history alone (or a delay of zero) changes no digit.
+
+The arithmetic is in :mod:`plant_emulator.kernels` (compiled by numba): this class holds the
+parameters, the state, the command queue, the history and the counters.
 """
 
 from __future__ import annotations
@@ -27,8 +30,9 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
-from controller.model import dxp_dq_m_per_rad, friction_n, signed_sqrt
+from controller.model import dxp_dq_m_per_rad
 from controller.params import Scenario
+from plant_emulator import kernels
 
 #: Entries of :attr:`HydraulicArmPlant.history`: time and state after each sub-step.
 HISTORY_FIELDS = ("t_s", "q_rad", "dq_rad_s", "p1_pa", "p2_pa", "x_v_m")
@@ -76,6 +80,8 @@ class HydraulicArmPlant:
         self._d_amp = scenario.disturbance.amplitude_nm
         self._d_w = scenario.disturbance.angular_frequency_rad_s
         self.true_theta = tr.theta(valve)
+        #: The kernels' parameter tuple (:func:`plant_emulator.kernels.pack_parameters`).
+        self._params = kernels.pack_parameters(scenario, self._ps)
         # Spool dynamics and transport delay ([spool], issue 10).
         spool = scenario.spool
         self._spool_on = spool.enabled
@@ -149,18 +155,7 @@ class HydraulicArmPlant:
 
     def flows(self, x_v: float, p1: float, p2: float) -> tuple[float, float]:
         """(Q1, Q2) of eqs. (14)-(19) for the truth valve at spool position ``x_v`` (m)."""
-        eps = self._eps
-        s_pos = x_v + eps >= 0.0
-        s_neg = -x_v + eps >= 0.0
-        kq = self._kq
-        q1 = q2 = 0.0
-        if s_pos:
-            q1 += kq * (x_v + eps) * signed_sqrt(self._ps - p1)
-            q2 += kq * (x_v + eps) * signed_sqrt(p2 - self._pr)
-        if s_neg:
-            q1 -= kq * (-x_v + eps) * signed_sqrt(p1 - self._pr)
-            q2 -= kq * (-x_v + eps) * signed_sqrt(self._ps - p2)
-        return q1, q2
+        return kernels.valve_flows(x_v, p1, p2, self._params)
 
     def derivatives(self, t: float, x: list[float] | tuple[float, ...], u: float) -> tuple[float, ...]:
         """dx/dt of the truth plant at (t, x) under input ``u`` (V), ideal spool x_v = k_i u."""
@@ -170,35 +165,16 @@ class HydraulicArmPlant:
                              x_v: float) -> tuple[float, ...]:
         """dx/dt of the 5 arm states at (t, x) with the spool at ``x_v`` (m): eqs. (5)-(9), (19)."""
         q, dq, p1, p2, z = x
-        phi = q + self._q0
-        length = math.sqrt(self._lsq - 2.0 * self._l13 * math.cos(phi))
-        lever = self._l13 * math.sin(phi) / length                       # eq. (3)
-        xp = length - self._l2
-        v1 = self._v01 + self._a1 * xp
-        v2 = self._v02 - self._a2 * xp
-        dz = dq - friction_n(dq, self._fr) * z                           # eq. (7)
-        friction = self._s0 * z + self._s1 * dz + self._s2 * dq          # eq. (6)
-        d1 = self._d_amp * math.sin(self._d_w * t)
-        ddq = (lever * (p1 * self._a1 - p2 * self._a2) - self._mgl * math.cos(q + self._b0)
-               - friction + d1) / self._j                                 # eq. (5)
-        q1, q2 = self.flows(x_v, p1, p2)
-        leak = self._ct * (p1 - p2)
-        dp1 = self._beta / v1 * (-self._a1 * lever * dq - leak + q1)      # eq. (9)
-        dp2 = self._beta / v2 * (self._a2 * lever * dq + leak - q2)
-        return dq, ddq, dp1, dp2, dz
+        return kernels.derivatives(t, q, dq, p1, p2, z, x_v, self._params)
 
     # ------------------------------------------------------------------ integration
 
-    def _clamp_pressures(self, x: list[float]) -> None:
-        for i, key in ((2, "p1_pa"), (3, "p2_pa")):
-            if x[i] < self._pr:
-                x[i] = self._pr
-            elif x[i] > self._ps:
-                x[i] = self._ps
-            else:
-                continue
-            self.counters.pressure_clamps += 1
-            self.counters.clamped_states[key] += 1
+    def _count_clamps(self, n1: int, n2: int) -> None:
+        if n1 or n2:
+            counters = self.counters
+            counters.pressure_clamps += n1 + n2
+            counters.clamped_states["p1_pa"] += n1
+            counters.clamped_states["p2_pa"] += n2
 
     def advance(self, u: float, duration_s: float, substeps: int) -> None:
         """Integrate over ``duration_s`` with ``u`` held (zero-order hold), RK4 at ``substeps``.
@@ -210,56 +186,14 @@ class HydraulicArmPlant:
             self._advance_extended(u, duration_s, substeps)
             return
         self.u = u
-        h = duration_s / substeps
-        x = self.state
-        t = self.t
+        q, dq, p1, p2, z = self.state
         xv = self._ki * u                                                # eq. (19): x_v = k_i u
-        step = self._rk4_step
-        for _ in range(substeps):
-            x = step(t, x, xv, h)
-            t += h
-        self.state = x
+        t, q, dq, p1, p2, z, n1, n2 = kernels.rk4_substeps(self.t, q, dq, p1, p2, z, xv,
+                                                           duration_s / substeps, substeps,
+                                                           self._params)
+        self.state = [q, dq, p1, p2, z]
         self.t = t
-
-    def _rk4_step(self, t: float, x: list[float], xv: float, h: float) -> list[float]:
-        """One RK4 sub-step of the five states with the spool held at ``xv``, pressures
-        clamped into [Pr, Ps] (counted)."""
-        f = self.derivatives_at_spool
-        q, dq, p1, p2, z = x
-        a = f(t, x, xv)
-        b = f(t + 0.5 * h, (q + 0.5 * h * a[0], dq + 0.5 * h * a[1], p1 + 0.5 * h * a[2],
-                            p2 + 0.5 * h * a[3], z + 0.5 * h * a[4]), xv)
-        c = f(t + 0.5 * h, (q + 0.5 * h * b[0], dq + 0.5 * h * b[1], p1 + 0.5 * h * b[2],
-                            p2 + 0.5 * h * b[3], z + 0.5 * h * b[4]), xv)
-        d = f(t + h, (q + h * c[0], dq + h * c[1], p1 + h * c[2], p2 + h * c[3], z + h * c[4]), xv)
-        return self._rk4_combine(x, a, b, c, d, h)
-
-    def _rk4_combine(self, x, a, b, c, d, h: float) -> list[float]:
-        """The RK4 update of the five states from the stage derivatives a..d, pressures
-        clamped into [Pr, Ps] (counted)."""
-        q, dq, p1, p2, z = x
-        w = h / 6.0
-        x = [q + w * (a[0] + 2.0 * (b[0] + c[0]) + d[0]),
-             dq + w * (a[1] + 2.0 * (b[1] + c[1]) + d[1]),
-             p1 + w * (a[2] + 2.0 * (b[2] + c[2]) + d[2]),
-             p2 + w * (a[3] + 2.0 * (b[3] + c[3]) + d[3]),
-             z + w * (a[4] + 2.0 * (b[4] + c[4]) + d[4])]
-        if not (self._pr <= x[2] <= self._ps and self._pr <= x[3] <= self._ps):
-            self._clamp_pressures(x)
-        return x
-
-    def _spool_rates(self, x_v: float, v_v: float, x_c: float) -> tuple[float, float]:
-        """(dx_v/dt, dv_v/dt) of the spool: x_v'' = omega_n^2 (x_c - x_v) - 2 zeta omega_n x_v'.
-
-        The stroke rate is limited: x_v' = clip(v_v, +-max_rate), and v_v stops growing at the
-        limit (no wind-up). ``x_c = k_i u`` is the commanded spool position (eq. 19).
-        """
-        vmax = self._vmax
-        v = vmax if v_v > vmax else (-vmax if v_v < -vmax else v_v)
-        acc = self._wn2 * (x_c - x_v) - self._c_damp * v
-        if (v >= vmax and acc > 0.0) or (v <= -vmax and acc < 0.0):
-            acc = 0.0
-        return v, acc
+        self._count_clamps(n1, n2)
 
     def _advance_extended(self, u: float, duration_s: float, substeps: int) -> None:
         """:meth:`advance` with a transport delay, spool dynamics or a history (see the module).
@@ -279,55 +213,36 @@ class HydraulicArmPlant:
         else:
             ua = u
         ki = self._ki
-        f = self.derivatives_at_spool
-        step = self._rk4_step
-        combine = self._rk4_combine
+        params = self._params
         spool_on = self._spool_on
-        sr = self._spool_rates
-        vmax = self._vmax
+        wn2, c_damp, vmax = self._wn2, self._c_damp, self._vmax
+        substep = kernels.rk4_substeps
+        spool_substep = kernels.rk4_spool_substep
         xv, vv = self.spool_state
         hist = self.history
-        x = self.state
+        q, dq, p1, p2, z = self.state
+        n1 = n2 = 0
         for _ in range(substeps):
             while pending and pending[0][0] <= t + half:
                 ua = pending.popleft()[1]
             xc = ki * ua
-            q, dq, p1, p2, z = x
             if spool_on:
-                a = f(t, x, xv)
-                ax, av = sr(xv, vv, xc)
-                xv_b, vv_b = xv + half * ax, vv + half * av
-                b = f(t + half, (q + half * a[0], dq + half * a[1], p1 + half * a[2],
-                                 p2 + half * a[3], z + half * a[4]), xv_b)
-                bx, bv = sr(xv_b, vv_b, xc)
-                xv_c, vv_c = xv + half * bx, vv + half * bv
-                c = f(t + half, (q + half * b[0], dq + half * b[1], p1 + half * b[2],
-                                 p2 + half * b[3], z + half * b[4]), xv_c)
-                cx, cv = sr(xv_c, vv_c, xc)
-                xv_d, vv_d = xv + h * cx, vv + h * cv
-                d = f(t + h, (q + h * c[0], dq + h * c[1], p1 + h * c[2], p2 + h * c[3],
-                              z + h * c[4]), xv_d)
-                dx, dv = sr(xv_d, vv_d, xc)
-                w = h / 6.0
-                # Each stage's x_v' is within +-max_rate, so |x_v step| <= max_rate h.
-                xv = xv + w * (ax + 2.0 * (bx + cx) + dx)
-                vv = vv + w * (av + 2.0 * (bv + cv) + dv)
-                if vv > vmax:
-                    vv = vmax
-                elif vv < -vmax:
-                    vv = -vmax
-                x = combine(x, a, b, c, d, h)
+                q, dq, p1, p2, z, xv, vv, c1, c2 = spool_substep(t, q, dq, p1, p2, z, xv, vv, xc, h,
+                                                                  wn2, c_damp, vmax, params)
+                t += h
             else:
                 xv = xc
-                x = step(t, x, xv, h)
-            t += h
+                t, q, dq, p1, p2, z, c1, c2 = substep(t, q, dq, p1, p2, z, xv, h, 1, params)
+            n1 += c1
+            n2 += c2
             if hist is not None:
-                hist.append((t, x[0], x[1], x[2], x[3], xv))
+                hist.append((t, q, dq, p1, p2, xv))
                 self.history_count += 1
-        self.state = x
+        self.state = [q, dq, p1, p2, z]
         self.t = t
         self.applied_u_v = ua
         self.spool_state = [xv, vv]
+        self._count_clamps(n1, n2)
 
     def acceleration(self) -> float:
         """ddq at the current state under the held input (what an accelerometer would read)."""
@@ -347,6 +262,7 @@ class HydraulicArmPlant:
             raise ValueError(f"supply pressure {value!r} Pa must be finite and above the return "
                              f"pressure {self._pr:g} Pa")
         self._ps = float(value)
+        self._params = kernels.pack_parameters(self.scenario, self._ps)
 
     @property
     def spool_position_m(self) -> float:
