@@ -1,0 +1,55 @@
+"""The plant's compiled kernels against the model functions they stand for."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from controller.model import friction_n, valve_flows_piecewise_m3_s
+from plant_emulator import kernels
+
+
+@pytest.fixture(scope="module")
+def params(paper):
+    return kernels.pack_parameters(paper, paper.supply.supply_pressure_pa)
+
+
+def test_the_kernels_are_compiled():
+    assert kernels.COMPILED
+    assert type(kernels.rk4_substeps).__name__ == "CPUDispatcher"
+
+
+@pytest.mark.parametrize("x2", [0.0, 1e-9, -3e-8, 1e-6, -2e-4, 0.01, -0.3, 2.0])
+def test_friction_n_is_the_model_s_to_the_last_digit(paper, params, x2):
+    assert kernels.friction_n(x2, params) == friction_n(x2, paper.friction)
+
+
+@pytest.mark.parametrize("mode", ["backlash", "deadzone"])
+@pytest.mark.parametrize("x_v", [-2e-4, -1e-5, -3e-6, 0.0, 4e-6, 1e-5, 5e-4])
+def test_valve_flows_match_eq_10_region_by_region(paper, mode, x_v):
+    scenario = paper.with_valve(1e-5, mode)
+    p = kernels.pack_parameters(scenario, scenario.supply.supply_pressure_pa)
+    got = kernels.valve_flows(x_v, 8e6, 4e6, p)
+    want = valve_flows_piecewise_m3_s(x_v, 8e6, 4e6, 1e-5, mode,
+                                      scenario.valve.flow_gain_m2_per_s_sqrt_pa, scenario.supply)
+    assert got == pytest.approx(want, rel=1e-12, abs=1e-18)
+
+
+def test_rk4_substeps_is_n_single_substeps(params):
+    state = (0.1, 0.01, 8e6, 4e6, 1e-4)
+    many = kernels.rk4_substeps(0.0, *state, 2e-5, 1.25e-4, 4, params)
+    t, *x = 0.0, *state
+    x = list(state)
+    clamps = 0
+    for _ in range(4):
+        t, *x, n1, n2 = kernels.rk4_substeps(t, *x, 2e-5, 1.25e-4, 1, params)
+        clamps += n1 + n2
+    assert many[:6] == (t, *x) and many[6] + many[7] == clamps
+
+
+def test_pressures_are_clamped_and_counted(params):
+    # the arm rising at 1 rad/s with an empty forward chamber would pull P1 below Pr = 0
+    *_, p1, p2, _z, n1, n2 = kernels.rk4_substeps(0.0, 0.1, 1.0, 0.0, 4e6, 0.0, 0.0, 1.25e-4, 4,
+                                                 params)
+    assert p1 == params[kernels.P_PR] and n1 > 0 and n2 == 0 and not math.isnan(p2)
