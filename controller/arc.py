@@ -19,18 +19,17 @@ the rates computed at the previous step (explicit Euler) and clipped into their 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from controller.errors import MeasurementError
 from controller.model import (
     FlowTerms,
-    chamber_volumes_m3,
-    d2xp_dq2_m_per_rad2,
+    arm_geometry,
     dxp_dq_m_per_rad,
     flow_terms_from_roots,
-    orifice_roots,
     friction_n,
-    friction_n_derivative,
+    friction_n_and_derivative,
+    orifice_roots,
 )
 from controller.params import (
     ArcParams,
@@ -56,8 +55,7 @@ def project_rate(value: float, rate: float, lo: float, hi: float) -> float:
     return rate
 
 
-@dataclass(frozen=True, slots=True)
-class ArcSignals:
+class ArcSignals(NamedTuple):
     """Terms of the law at the last step (SI units), for telemetry and tests."""
 
     t: float
@@ -78,8 +76,7 @@ class ArcSignals:
     region: int
 
 
-@dataclass(frozen=True, slots=True)
-class _RegionModel:
+class _RegionModel(NamedTuple):
     """The law's pieces that depend on the spool region: f6, f7 and the affine map u -> rate."""
 
     region: int
@@ -186,8 +183,8 @@ class AdaptiveRobustController:
                 self.z_hat[i] = lo if v < lo else hi if v > hi else v
 
     def _check(self, m: Measurement) -> None:
-        values = (m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa)
-        if not all(math.isfinite(v) for v in values):
+        # the sum is finite only if every value is (and none is absurdly large)
+        if not math.isfinite(m.q_rad + m.dq_rad_s + m.ddq_rad_s2 + m.p1_pa + m.p2_pa):
             raise MeasurementError(f"{self.name}: measurement is not finite: {m}")
         if not self.arm.q_min_rad <= m.q_rad <= self.arm.q_max_rad:
             raise MeasurementError(
@@ -234,7 +231,8 @@ class AdaptiveRobustController:
                             f6_ua=f6_ua, us_total=us)
 
     def solve_input(self, x1: float, x2: float, p1: float, p2: float, alpha2_dot: float,
-                    e3: float) -> tuple[float, _RegionModel]:
+                    e3: float, geometry: tuple[float, float, float, float] | None = None,
+                    ) -> tuple[float, _RegionModel]:
         """The unsaturated input of the law (39) and the model of the region it lies in.
 
         The flow terms W1..W4 (so f6, f7) depend on the sign region of x_v +- eps, i.e.
@@ -245,10 +243,10 @@ class AdaptiveRobustController:
         falls in a jump between regions (the estimates make the pieces meet imperfectly),
         and never dividing by a zero slope (the deadzone band, where f6 = 0). The result
         is monotone in the target. u is +-inf when no region reaches the target.
+        ``geometry`` is :func:`controller.model.arm_geometry` at ``x1`` if the caller has it.
         """
-        arm, cyl = self.arm, self.cylinder
-        lever = dxp_dq_m_per_rad(x1, arm)
-        v1, v2 = chamber_volumes_m3(x1, arm, cyl)
+        cyl = self.cylinder
+        lever, _slope, v1, v2 = geometry or arm_geometry(x1, self.arm, cyl)
         motion = (cyl.area1_m2 / v1 + self._ac * cyl.area2_m2 / v2) * lever * x2
         f8 = (1.0 / v1 + self._ac / v2) * (p1 - p2)
         roots = orifice_roots(p1, p2, self.supply)
@@ -300,11 +298,12 @@ class AdaptiveRobustController:
         alpha1_dot = ref.ddq - k1 * (x2 - ref.dq)
         alpha1_ddot = ref.dddq - k1 * (acc - ref.ddq)
 
-        # f1..f5 of eq. (20) through D = A1 dx_p/dq.
-        lever = dxp_dq_m_per_rad(x1, arm)
+        # f1..f5 of eq. (20) through D = A1 dx_p/dq; N(x2) of eq. (8) and its slope.
+        geometry = arm_geometry(x1, arm, cyl)
+        lever, lever_slope = geometry[0], geometry[1]
         a1 = cyl.area1_m2
         inv = 1.0 / (a1 * lever)
-        n = friction_n(x2, self.friction)
+        n, n_slope = friction_n_and_derivative(x2, self.friction)
         f3, f4, f5 = inv, n * inv, x2 * inv
 
         # Dual observer (27) with learning functions (45), plus sign on eta_2 (erratum 1).
@@ -330,10 +329,10 @@ class AdaptiveRobustController:
         # alpha_2_dot exactly along the known flow (reading note 7): chain rule.
         big_g_dot = (arm.inertia_kg_m2 * alpha1_ddot - self._mgl * math.sin(phi) * x2
                      + th1_dot * z1 + th[0] * z1_dot
-                     - th2_dot * n * z2 - th[1] * friction_n_derivative(x2, self.friction) * acc * z2
+                     - th2_dot * n * z2 - th[1] * n_slope * acc * z2
                      - th[1] * n * z2_dot
                      + th3_dot * x2 + th[2] * acc)
-        d_dot = a1 * d2xp_dq2_m_per_rad2(x1, arm) * x2
+        d_dot = a1 * lever_slope * x2
         alpha2_dot = (big_g_dot - big_g * d_dot * inv) * inv - k2 * (acc - alpha1_dot)
         if g.robust.enabled:
             # alpha_2s2 of eq. (36); its rate by a central difference along the same flow.
@@ -348,7 +347,7 @@ class AdaptiveRobustController:
 
         # Step 2: e3 = P_L - alpha_2 and the law (39), solved in its own spool region.
         e3 = (p1 - self._ac * p2) - alpha2
-        u_unsat, model = self.solve_input(x1, x2, p1, p2, alpha2_dot, e3)
+        u_unsat, model = self.solve_input(x1, x2, p1, p2, alpha2_dot, e3, geometry)
         u = max(-self._u_max, min(self._u_max, u_unsat))
         saturated = u != u_unsat
         if saturated:                        # clipped on the side the target lies on

@@ -99,9 +99,8 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
 from operator import mul
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 
 from controller.errors import ConfigError, MeasurementError
 from controller.model import dxp_dq_m_per_rad, friction_n
@@ -118,8 +117,7 @@ _LEVER_SAMPLES = 257
 # --------------------------------------------------------------------------- signals
 
 
-@dataclass(frozen=True, slots=True)
-class EstimatorSignals:
+class EstimatorSignals(NamedTuple):
     """What the estimator computed at the last step (SI units), for telemetry and tests.
 
     Attributes:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from controller.params import ArmParams, CylinderParams, FrictionShape, SupplyParams
 
@@ -39,6 +40,19 @@ def d2xp_dq2_m_per_rad2(q_rad: float, arm: ArmParams) -> float:
     return (arm.l1_m * arm.l3_m * math.cos(phi) - lever * lever) / length
 
 
+def arm_geometry(q_rad: float, arm: ArmParams, cyl: CylinderParams) -> tuple[float, float, float, float]:
+    """(dx_p/dq, d^2x_p/dq^2, V1, V2) at q from one cosine law: what the law needs of eqs.
+    (2)-(3) and (9) each period, the same numbers as :func:`dxp_dq_m_per_rad`,
+    :func:`d2xp_dq2_m_per_rad2` and :func:`chamber_volumes_m3`."""
+    phi = q_rad + arm.q0_rad
+    l13 = arm.l1_m * arm.l3_m
+    length = math.sqrt(arm.l1_m ** 2 + arm.l3_m ** 2 - 2.0 * l13 * math.cos(phi))
+    lever = l13 * math.sin(phi) / length
+    xp = length - arm.l2_m
+    return ((lever, (l13 * math.cos(phi) - lever * lever) / length,
+             cyl.v01_m3 + cyl.area1_m2 * xp, cyl.v02_m3 - cyl.area2_m2 * xp))
+
+
 def chamber_volumes_m3(q_rad: float, arm: ArmParams, cyl: CylinderParams) -> tuple[float, float]:
     """V1(q) = V01 + A1 x_p, V2(q) = V02 - A2 x_p (below eq. 9)."""
     xp = piston_position_m(q_rad, arm)
@@ -58,8 +72,7 @@ def boolean_s(x: float) -> float:
     return 1.0 if x >= 0.0 else 0.0
 
 
-@dataclass(frozen=True, slots=True)
-class FlowTerms:
+class FlowTerms(NamedTuple):
     """W1..W4 of eqs. (15) and (18) at one spool position and chamber pressures."""
 
     w1: float
@@ -175,6 +188,20 @@ def friction_n_derivative(x2: float, fr: FrictionShape) -> float:
     dg = (d * (c1 * (1.0 - math.tanh(c1 * x2) ** 2) - c2 * (1.0 - math.tanh(c2 * x2) ** 2))
           + fr.fc_rad * c3 * (1.0 - math.tanh(c3 * x2) ** 2))
     return (g - x2 * dg) / (g * g)
+
+
+def friction_n_and_derivative(x2: float, fr: FrictionShape) -> tuple[float, float]:
+    """(N(x2), dN/dx2) together, from one evaluation of the three tanh: the same numbers as
+    :func:`friction_n` and :func:`friction_n_derivative`."""
+    if abs(x2) < _series_radius(fr):
+        g1, g3 = _n_series(fr)
+        return 1.0 / g1 - g3 * x2 * x2 / (g1 * g1), -2.0 * g3 * x2 / (g1 * g1)
+    d = fr.fs_rad - fr.fc_rad
+    c1, c2, c3 = fr.c1_s_per_rad, fr.c2_s_per_rad, fr.c3_s_per_rad
+    t1, t2, t3 = math.tanh(c1 * x2), math.tanh(c2 * x2), math.tanh(c3 * x2)
+    g = d * (t1 - t2) + fr.fc_rad * t3
+    dg = d * (c1 * (1.0 - t1 ** 2) - c2 * (1.0 - t2 ** 2)) + fr.fc_rad * c3 * (1.0 - t3 ** 2)
+    return x2 / g, (g - x2 * dg) / (g * g)
 
 
 def bristle_rate(x2: float, z: float, fr: FrictionShape) -> float:

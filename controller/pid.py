@@ -9,7 +9,7 @@ is clamped and frozen while the output is saturated in the direction of the erro
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from controller.errors import MeasurementError
 from controller.params import PidParams, ValveParams
@@ -17,8 +17,7 @@ from controller.trajectory import Reference, start_from
 from controller.types import Measurement, ValveCommand
 
 
-@dataclass(frozen=True, slots=True)
-class PidSignals:
+class PidSignals(NamedTuple):
     """Terms of the PID law at the last step (volts, radians)."""
 
     t: float

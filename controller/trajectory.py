@@ -12,16 +12,14 @@ stays C^3 and its first three derivatives are continuous at both ends of the ble
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 from controller.errors import TrajectoryError
 from controller.model import chamber_volumes_m3
 from controller.params import ArmParams, CylinderParams, TrajectoryParams
 
 
-@dataclass(frozen=True, slots=True)
-class ReferenceSample:
+class ReferenceSample(NamedTuple):
     """x_1d and its first three time derivatives at one instant (rad, rad/s, rad/s^2, rad/s^3)."""
 
     q: float

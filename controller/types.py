@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 
-@dataclass(frozen=True, slots=True)
-class Measurement:
+class Measurement(NamedTuple):
     """One sample of the arm's sensors, SI units.
 
     Attributes:
@@ -26,8 +25,7 @@ class Measurement:
     ps_pa: float
 
 
-@dataclass(frozen=True, slots=True)
-class ValveCommand:
+class ValveCommand(NamedTuple):
     """A valve command: input voltage u and whether it was clipped to the valve range."""
 
     u_v: float

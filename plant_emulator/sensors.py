@@ -93,6 +93,9 @@ class SensorModel:
         self._needs_history = params.needs_history
         self._history_s = params.history_s
         self._calibrated = params.pressure.accuracy_fs > 0.0
+        #: The paper's ideal set (every channel, no noise, quantisation, latency, lag or bias):
+        #: a sample is the plant's state as it is.
+        self._ideal = params == SensorParams(seed=params.seed)
         self.reset()
 
     def reset(self) -> None:
@@ -117,8 +120,10 @@ class SensorModel:
 
     def measure(self, plant: HydraulicArmPlant) -> Measurement:
         """Sample the plant now (see the module docstring for each channel)."""
-        p, rng = self.params, self._rng
         q, dq, p1, p2, _z = plant.state
+        if self._ideal:
+            return Measurement(q, dq, plant.acceleration(), p1, p2, plant.supply_pressure_pa)
+        p, rng = self.params, self._rng
         ps = plant.supply_pressure_pa
         if self._needs_history:
             if plant.history is None or plant.history_window_s < self._history_s:

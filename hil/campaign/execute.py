@@ -41,7 +41,8 @@ def execute_run(run: CampaignRun) -> dict[str, Any]:
     row.update(dict(run.values))
     try:
         scenario = load_scenario_mapping(run.mapping, f"run {run.run_id}")
-        result = run_offline(scenario, scenario.case(run.case), run.controller, run.duration_s)
+        result = run_offline(scenario, scenario.case(run.case), run.controller, run.duration_s,
+                             record=False)
     except (ArithmeticError, ArcHilError, ValueError) as exc:   # diverged, refused
         row.update(dict.fromkeys(METRIC_KEYS, math.nan), pressure_clamps=0,
                    saturated_fraction=math.nan, loop_wall_s=math.nan, status="failed",

@@ -11,14 +11,12 @@ transports import it, and it imports nothing of theirs.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 from controller.types import Measurement, ValveCommand
 
 
-@dataclass(frozen=True, slots=True)
-class PlantTruth:
+class PlantTruth(NamedTuple):
     """What only an emulator knows: the true bristle state z and the true theta, and the
     arm's true angle, rate and acceleration and the spool position at the sample's time
     (NaN where the link does not know them), against which a rig's sensors and estimates
@@ -32,8 +30,7 @@ class PlantTruth:
     spool_position_m: float = math.nan
 
 
-@dataclass(frozen=True, slots=True)
-class SensorSample:
+class SensorSample(NamedTuple):
     """A measurement with the plant time it was taken at; ``truth`` where the link knows it.
 
     ``spool_position_m`` is the valve's spool position x_v where the valve reports it (a

@@ -12,7 +12,7 @@ from controller.trajectory import PaperTrajectory, check_in_workspace
 from hil.loops.inprocess import InProcessLink
 from hil.loops.lockstep import run_lockstep
 from hil.loops.metrics import tracking_metrics
-from hil.loops.recording import Recorder, Recording
+from hil.loops.recording import Recorder, Recording, TrackingRecorder
 from hil.loops.telemetry_sink import TelemetrySink
 from plant_emulator.faults import FaultSchedule
 from plant_emulator.plant import HydraulicArmPlant
@@ -23,7 +23,8 @@ from plant_emulator.sensors import SensorModel
 class OfflineResult:
     """An offline run: its recording, metrics, and what the plant had to correct."""
 
-    recording: Recording
+    recording: Recording | None
+    """Every period's row (None when the run was asked for its metrics only)."""
     metrics: dict[str, float]
     wall_s: float
     pressure_clamps: int
@@ -33,13 +34,14 @@ class OfflineResult:
 def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
                 duration_s: float | None = None,
                 telemetry: TelemetrySink | None = None,
-                faults: FaultSchedule | None = None) -> OfflineResult:
+                faults: FaultSchedule | None = None, *, record: bool = True) -> OfflineResult:
     """Run ``controller_name`` on ``case`` against the truth plant of ``scenario``, in process.
 
     ``scenario.valve`` is the truth valve of the run (see :meth:`Scenario.with_valve`).
     ``telemetry`` (owned and closed by the caller) gets every period and the run's events.
     ``faults``: a fault schedule's value and plant faults, as the emulator plays them
-    (:class:`~hil.loops.inprocess.InProcessLink`).
+    (:class:`~hil.loops.inprocess.InProcessLink`). ``record=False`` keeps only what the
+    metrics need (:class:`~hil.loops.recording.TrackingRecorder`): the result has no recording.
 
     Raises:
         TrajectoryError: the case's trajectory leaves the workspace.
@@ -54,7 +56,7 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     link = InProcessLink(plant, SensorModel(scenario.sensors), period, scenario.timing.plant_substeps,
                          faults=faults)
     n_steps = int(round(duration_s / period)) + 1
-    recorder = Recorder()
+    recorder = Recorder() if record else TrackingRecorder()
     if telemetry is not None:
         telemetry.event(0.0, f"start: {controller_name} on {case.name}, valve {scenario.valve.mode} "
                              f"eps = {scenario.valve.eps_m:g} m, {duration_s:g} s offline")
@@ -67,11 +69,12 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
         raise
     wall = time.perf_counter() - start
     rec = recorder.finish()
-    metrics = tracking_metrics(rec["t_s"], rec.tracking_error_rad())
+    t_s, saturated = rec["t_s"], rec["saturated"]
+    metrics = tracking_metrics(t_s, rec.tracking_error_rad())
     if telemetry is not None:
-        telemetry.event(float(rec["t_s"][-1]), f"end: RMS e = {metrics['rms_deg']:.4g} deg, "
+        telemetry.event(float(t_s[-1]), f"end: RMS e = {metrics['rms_deg']:.4g} deg, "
                         f"max |e| = {metrics['max_abs_deg']:.4g} deg, "
                         f"{plant.counters.pressure_clamps} pressure clamps")
-    return OfflineResult(recording=rec, metrics=metrics,
+    return OfflineResult(recording=rec if record else None, metrics=metrics,
                          wall_s=wall, pressure_clamps=plant.counters.pressure_clamps,
-                         saturated_fraction=float(rec["saturated"].mean()) if len(rec) else math.nan)
+                         saturated_fraction=float(saturated.mean()) if len(saturated) else math.nan)

@@ -122,6 +122,47 @@ class Recorder:
         return Recording(data)
 
 
+class TrackingRecorder:
+    """The rows a run's metrics need and nothing more: time, the tracking error on the true and
+    on the measured angle, and saturation (a campaign's runs, which keep no recording; a
+    fifth of :class:`Recorder`'s cost a period). Same ``record`` as :class:`Recorder`;
+    :meth:`finish` returns itself, with the columns ``t_s``, ``e_rad``, ``e_true_rad`` and
+    ``saturated`` of a :class:`Recording`."""
+
+    COLUMNS = ("t_s", "e_rad", "e_true_rad", "saturated")
+
+    def __init__(self) -> None:
+        self.t_s: list[float] = []
+        self.e_rad: list[float] = []
+        self.e_true_rad: list[float] = []
+        self.saturated: list[bool] = []
+
+    def record(self, sample: SensorSample, command: ValveCommand, signals: Any,
+               law_input: Measurement | None = None) -> None:
+        q_d = signals.q_d if isinstance(signals, ArcSignals | PidSignals) else math.nan
+        truth = sample.truth
+        self.t_s.append(sample.t_s)
+        self.e_rad.append(sample.measurement.q_rad - q_d)
+        self.e_true_rad.append(truth.q_rad - q_d if truth is not None else math.nan)
+        self.saturated.append(command.saturated)
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self.COLUMNS:
+            raise KeyError(f"{name!r}: a TrackingRecorder keeps only {list(self.COLUMNS)}")
+        return np.array(getattr(self, name), dtype=float)
+
+    def finish(self) -> "TrackingRecorder":
+        return self
+
+    def tracking_error_rad(self) -> np.ndarray:
+        """As :meth:`Recording.tracking_error_rad`: on the true angle where every row knows it."""
+        e_true = self["e_true_rad"]
+        return e_true if len(e_true) and np.isfinite(e_true).all() else self["e_rad"]
+
+
 class Recording:
     """Columns of a run; ``rec["e_rad"]`` is a numpy view."""
 

@@ -76,3 +76,12 @@ def test_a_worker_killed_mid_campaign_loses_and_repeats_nothing(cluster_engine, 
 def test_no_scheduler_at_the_address_is_a_clear_error():
     with pytest.raises(CampaignError, match="no Dask scheduler answers at tcp://127.0.0.1:9"):
         DaskEngine("tcp://127.0.0.1:9", connect_timeout_s=1.0)
+
+
+def test_the_command_line_on_a_running_scheduler(cluster_engine, tmp_path, capsys):
+    from hil.cli import main
+    path = write_small(tmp_path, samples=2, duration=0.25)
+    assert main(["campaign", "run", str(path), "--out", str(tmp_path / "out"), "--engine", "dask",
+                 "--scheduler", cluster_engine.address]) == 0
+    assert "on the dask engine (2 workers)" in capsys.readouterr().out
+    assert cluster_engine.client.status == "running"          # the cluster is not the command's
