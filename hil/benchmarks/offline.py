@@ -28,8 +28,16 @@ def _percentile(sorted_values: list[float], q: float) -> float:
     return sorted_values[min(len(sorted_values) - 1, int(q * len(sorted_values)))]
 
 
+def _warm_plant(scenario) -> None:
+    """Load the plant's compiled kernels (0.3 s the first time in a process) outside the timing."""
+    plant = HydraulicArmPlant(scenario)
+    plant.advance(0.0, scenario.timing.control_period_s, scenario.timing.plant_substeps)
+    plant.acceleration()
+
+
 def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
     """Closed loop on Case 1 at the scenario's eps: per-step controller time and the RTF."""
+    _warm_plant(scenario)
     case = scenario.cases[0]
     trajectory = PaperTrajectory(case.trajectory)
     controller = make_controller(controller_name, scenario, trajectory)

@@ -1,7 +1,8 @@
 """``hil campaign bench``: what an engine costs against bare runs, and what a second worker gives.
 
 One command, one machine, ratios measured in the same run (absolute timings on a shared
-machine are noisy):
+machine are noisy, so the three are measured in turn, :data:`BENCH_ROUNDS` times, and each
+figure is the best of its rounds):
 
 * **bare**: the campaign's runs one after the other in this process
   (:func:`hil.campaign.execute.execute_run`, no pool, no table);
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hil.campaign.engines import DaskEngine, LocalEngine
-from hil.campaign.execute import execute_run
+from hil.campaign.execute import execute_run, warm_up
 from hil.campaign.runner import run_campaign
 from hil.campaign.spec import Campaign, load_campaign_mapping
 
@@ -32,7 +33,14 @@ AIMS = {"engine_overhead": (0.10, True), "two_worker_speedup": (1.8, False),
         "closed_loop_rtf_per_core": (20.0, False)}
 
 
-def bench_campaign(samples: int = 12, duration_s: float = 2.0) -> Campaign:
+#: The default benchmark: 16 runs of 5 s, about 4 s of work for one core here; the engines'
+#: one-off costs (a pool, the journal's first part, the table) are about 0.1 s of that.
+BENCH_SAMPLES, BENCH_DURATION_S = 16, 5.0
+#: Rounds of the benchmark: bare, 1 and 2 workers in turn, the best of each kept.
+BENCH_ROUNDS = 3
+
+
+def bench_campaign(samples: int = BENCH_SAMPLES, duration_s: float = BENCH_DURATION_S) -> Campaign:
     """The benchmark's campaign: ARCBF on Case 1 of the paper scenario over sampled truths."""
     data = {"campaign": {"name": "bench", "scenario": "paper", "cases": ["case1"],
                          "controllers": ["ARCBF"], "samples": samples, "seed": 7,
@@ -74,39 +82,54 @@ class BenchResult:
         return met
 
 
-def run_bench(campaign: Campaign, *, dask: bool = False,
+def run_bench(campaign: Campaign, *, dask: bool = False, rounds: int = BENCH_ROUNDS,
               emit: Callable[[str], None] = print) -> BenchResult:
-    """Measure ``campaign`` bare, on 1 and 2 local workers (and 2 Dask workers with ``dask``)."""
+    """Measure ``campaign`` bare, on 1 and 2 local workers (and 2 Dask workers with ``dask``),
+    ``rounds`` times in turn; each figure is the best of its rounds (the machine's noise only
+    ever adds time)."""
     quiet = lambda line: None                                      # noqa: E731
     runs = campaign.runs
-    emit(f"campaign bench: {len(runs)} runs of {runs[0].duration_s:g} s ({campaign.name})")
-    execute_run(runs[0])                                           # warm: imports, first-call costs
-    start = time.perf_counter()
-    rows = [execute_run(r) for r in runs]
-    bare = time.perf_counter() - start
-    loop = sum(r["loop_wall_s"] for r in rows)
-    simulated = sum(r["duration_s"] for r in rows)
-    emit(f"  bare, in this process:  {bare:7.2f} s  (closed loop {simulated / loop:.1f}x real time)")
-    walls = {}
-    for jobs in (1, 2):
+    emit(f"campaign bench: {len(runs)} runs of {runs[0].duration_s:g} s ({campaign.name}), "
+         f"{rounds} rounds, the best of each")
+    warm_up()                                                      # imports, the plant's kernels
+    bare, loop, walls = [], [], {"1 local": [], "2 local": [], "2 dask": []}
+
+    def through(name: str, engine) -> None:
         with tempfile.TemporaryDirectory(prefix="hil-campaign-bench-") as tmp:
             start = time.perf_counter()
-            run_campaign(campaign, Path(tmp), LocalEngine(jobs), emit=quiet)
-            walls[jobs] = time.perf_counter() - start
-        emit(f"  local engine, {jobs} worker{'s' if jobs > 1 else ' '}: {walls[jobs]:7.2f} s")
-    dask_wall = None
+            run_campaign(campaign, Path(tmp), engine, emit=quiet)
+            walls[name].append(time.perf_counter() - start)
+
+    for k in range(rounds):
+        start = time.perf_counter()
+        rows = [execute_run(r) for r in runs]
+        bare.append(time.perf_counter() - start)
+        loop.append(sum(r["loop_wall_s"] for r in rows))
+        through("1 local", LocalEngine(1))
+        through("2 local", LocalEngine(2))
+        emit(f"  round {k + 1}: bare {bare[-1]:.2f} s, 1 local worker {walls['1 local'][-1]:.2f} s, "
+             f"2 local workers {walls['2 local'][-1]:.2f} s")
     if dask:
+        # after the local rounds: the LocalCluster's scheduler runs in this process and would
+        # take its share of the GIL from the bare runs
         engine = DaskEngine(None, 2)
         try:
-            with tempfile.TemporaryDirectory(prefix="hil-campaign-bench-") as tmp:
-                start = time.perf_counter()
-                run_campaign(campaign, Path(tmp), engine, emit=quiet)
-                dask_wall = time.perf_counter() - start
+            for k in range(rounds):
+                through("2 dask", engine)
+                emit(f"  round {k + 1}: 2 Dask workers {walls['2 dask'][-1]:.2f} s")
         finally:
             engine.close()
-        emit(f"  dask LocalCluster, 2 workers: {dask_wall:7.2f} s  "
-             f"({dask_wall / walls[2]:.2f}x the local engine's)")
-    result = BenchResult(len(runs), simulated, bare, loop, walls[1], walls[2], dask_wall)
+    simulated = sum(r.duration_s for r in runs)
+    dask_wall = min(walls["2 dask"]) if dask else None
+    result = BenchResult(len(runs), simulated, min(bare), min(loop), min(walls["1 local"]),
+                         min(walls["2 local"]), dask_wall)
+    emit(f"  bare, in this process:  {result.bare_s:7.2f} s  (closed loop "
+         f"{result.closed_loop_rtf_per_core:.1f}x real time)")
+    emit(f"  local engine, 1 worker : {result.one_worker_s:7.2f} s")
+    emit(f"  local engine, 2 workers: {result.two_workers_s:7.2f} s")
+    if dask_wall is not None:
+        emit(f"  Dask LocalCluster, 2 workers: {dask_wall:7.2f} s ({dask_wall / result.two_workers_s:.2f}x "
+             f"the local engine's)")
     met = result.aims_met()
     for name, (limit, at_most) in AIMS.items():
         value = getattr(result, name)

@@ -24,7 +24,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol
 
-from hil.campaign.execute import execute_run, lost_row
+from hil.campaign.execute import execute_run, lost_row, warm_up
 from hil.campaign.spec import CampaignError, CampaignRun
 
 #: Executions of one run (the first and the retries after its worker died) before it is lost.
@@ -68,6 +68,8 @@ class LocalEngine:
     def run(self, runs: Sequence[CampaignRun], done: RowCallback) -> None:
         attempts = {r.run_id: 0 for r in runs}
         queue = list(reversed(runs))                      # pop() takes them in plan order
+        if queue:
+            warm_up()                                     # the forked workers start warm
         while queue:
             with ProcessPoolExecutor(max_workers=self.jobs) as pool:
                 in_flight: dict[Any, CampaignRun] = {}
@@ -139,6 +141,7 @@ class DaskEngine:
         except (OSError, TimeoutError) as exc:
             self.close()
             raise CampaignError(f"no Dask scheduler answers at {address}: {exc}") from exc
+        self.client.run(warm_up)                          # every worker there now starts warm
 
     @property
     def workers(self) -> int:

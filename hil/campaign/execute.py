@@ -60,6 +60,16 @@ def execute_run(run: CampaignRun) -> dict[str, Any]:
     return row
 
 
+def warm_up() -> None:
+    """Import and load everything a run needs (the plant's compiled kernels: about 0.3 s the
+    first time in a process), so that no run's wall time carries it. The local engine calls it
+    before its pool forks, the Dask engine on every worker."""
+    from controller.params import load_paper_scenario
+
+    scenario = load_paper_scenario()
+    run_offline(scenario, scenario.cases[0], "ARCBF", 0.005, record=False)
+
+
 def lost_row(run: CampaignRun, attempts: int, reason: str) -> dict[str, Any]:
     """The row of a run that no worker could finish (its worker died ``attempts`` times)."""
     row: dict[str, Any] = {"run_id": run.run_id, "sample": run.sample, "case": run.case,

@@ -16,7 +16,13 @@ import argparse
 import os
 from pathlib import Path
 
-from hil.campaign.bench import bench_campaign, run_bench
+from hil.campaign.bench import (
+    BENCH_DURATION_S,
+    BENCH_ROUNDS,
+    BENCH_SAMPLES,
+    bench_campaign,
+    run_bench,
+)
 from hil.campaign.engines import ENGINES, make_engine
 from hil.campaign.report import make_report
 from hil.campaign.rerun import rerun
@@ -58,8 +64,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     bench = sub.add_parser("bench", help="engine overhead, 2-worker scaling, closed-loop speed; "
                                          "exit 1 when an aim is missed")
-    bench.add_argument("--samples", type=int, default=12, help="runs (default 12)")
-    bench.add_argument("--duration-s", type=float, default=2.0, help="seconds per run (default 2)")
+    bench.add_argument("--samples", type=int, default=BENCH_SAMPLES,
+                       help=f"runs (default {BENCH_SAMPLES})")
+    bench.add_argument("--duration-s", type=float, default=BENCH_DURATION_S,
+                       help=f"seconds per run (default {BENCH_DURATION_S:g})")
+    bench.add_argument("--rounds", type=int, default=BENCH_ROUNDS,
+                       help=f"measure each engine this many times in turn, keep the best (default {BENCH_ROUNDS})")
     bench.add_argument("--dask", action="store_true", help="also on a LocalCluster of 2 Dask workers")
     bench.set_defaults(func=_bench)
 
@@ -91,5 +101,5 @@ def _rerun(args: argparse.Namespace) -> int:
 
 def _bench(args: argparse.Namespace) -> int:
     result = run_bench(bench_campaign(args.samples, args.duration_s), dask=args.dask,
-                       emit=lambda s: print(s, flush=True))
+                       rounds=args.rounds, emit=lambda s: print(s, flush=True))
     return 0 if all(result.aims_met().values()) else 1

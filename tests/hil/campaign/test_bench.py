@@ -22,10 +22,11 @@ def test_aims_are_judged_both_ways():
 
 def test_bench_measures_each_engine_in_one_run():
     lines = []
-    result = run_bench(bench_campaign(samples=2, duration_s=0.25), emit=lines.append)
+    result = run_bench(bench_campaign(samples=2, duration_s=0.25), rounds=2, emit=lines.append)
     assert result.runs == 2 and result.simulated_s == 0.5
     assert result.bare_s > 0 and result.one_worker_s > 0 and result.two_workers_s > 0
     assert 0 < result.loop_s <= result.bare_s
     text = "\n".join(lines)
+    assert "round 2:" in text
     for name in AIMS:
         assert name.replace("_", " ") in text
