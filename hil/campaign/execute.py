@@ -33,24 +33,29 @@ def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
+def _row_of(run: CampaignRun) -> dict[str, Any]:
+    """What a row says of its run before it ran: the ID, the sample and its values."""
+    return {"run_id": run.run_id, "sample": run.sample, "case": run.case,
+            "controller": run.controller, "duration_s": run.duration_s, **dict(run.values)}
+
+
+def _no_metrics(status: str, error: str) -> dict[str, Any]:
+    return {**dict.fromkeys(METRIC_KEYS, math.nan), "pressure_clamps": 0,
+            "saturated_fraction": math.nan, "loop_wall_s": math.nan, "status": status, "error": error}
+
+
 def execute_run(run: CampaignRun) -> dict[str, Any]:
     """Run ``run`` in this process and return its row (see :mod:`hil.campaign.store`)."""
     start = time.perf_counter()
-    row: dict[str, Any] = {"run_id": run.run_id, "sample": run.sample, "case": run.case,
-                           "controller": run.controller, "duration_s": run.duration_s}
-    row.update(dict(run.values))
+    row = _row_of(run)
     try:
         scenario = load_scenario_mapping(run.mapping, f"run {run.run_id}")
         result = run_offline(scenario, scenario.case(run.case), run.controller, run.duration_s,
                              record=False)
     except (ArithmeticError, ArcHilError, ValueError) as exc:   # diverged, refused
-        row.update(dict.fromkeys(METRIC_KEYS, math.nan), pressure_clamps=0,
-                   saturated_fraction=math.nan, loop_wall_s=math.nan, status="failed",
-                   error=f"{type(exc).__name__}: {exc}")
+        row.update(_no_metrics("failed", f"{type(exc).__name__}: {exc}"))
     except Exception as exc:     # noqa: BLE001 - a bug in one sample must not end the campaign
-        row.update(dict.fromkeys(METRIC_KEYS, math.nan), pressure_clamps=0,
-                   saturated_fraction=math.nan, loop_wall_s=math.nan, status="failed",
-                   error=f"unexpected {type(exc).__name__}: {exc}")
+        row.update(_no_metrics("failed", f"unexpected {type(exc).__name__}: {exc}"))
     else:
         row.update({k: float(result.metrics[k]) for k in METRIC_KEYS},
                    pressure_clamps=int(result.pressure_clamps),
@@ -72,10 +77,5 @@ def warm_up() -> None:
 
 def lost_row(run: CampaignRun, attempts: int, reason: str) -> dict[str, Any]:
     """The row of a run that no worker could finish (its worker died ``attempts`` times)."""
-    row: dict[str, Any] = {"run_id": run.run_id, "sample": run.sample, "case": run.case,
-                           "controller": run.controller, "duration_s": run.duration_s}
-    row.update(dict(run.values))
-    row.update(dict.fromkeys(METRIC_KEYS, math.nan), pressure_clamps=0,
-               saturated_fraction=math.nan, loop_wall_s=math.nan, status="lost",
-               error=reason, wall_s=math.nan, worker=None, attempts=attempts)
-    return row
+    return {**_row_of(run), **_no_metrics("lost", reason), "wall_s": math.nan, "worker": None,
+            "attempts": attempts}

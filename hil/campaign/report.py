@@ -224,6 +224,8 @@ def _figures(rows: list[dict[str, Any]], controllers: list[str],
                            color=COLORS.get(c, "k"), label=c)
             if categorical:
                 ax.set_xticks(range(len(cats)), cats)
+            elif dist.startswith("log-uniform"):
+                ax.set_xscale("log")
             ax.set_yscale("log")
             ax.set_xlabel(path_key)
             ax.set_ylabel("RMS error [deg]")

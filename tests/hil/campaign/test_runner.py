@@ -148,3 +148,32 @@ def test_fifty_runs_of_two_seconds_on_the_local_engine(tmp_path, quiet):
     assert summary.ok == 50 and summary.failed == summary.lost == 0
     table = pq.read_table(tmp_path / "out" / TABLE_NAME)
     assert table.num_rows == 50 and len(set(table.column("run_id").to_pylist())) == 50
+
+
+def test_a_killed_command_resumes_where_it_stopped(tmp_path):
+    """SIGKILL of ``hil campaign run`` itself (no chance to flush): the same command again
+    finishes the campaign; every run is in the table once."""
+    import subprocess
+    import sys
+    import time
+
+    path = write_small(tmp_path, samples=60, duration=0.5)      # 120 runs: a part after 50
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "hil.cli", "campaign", "run", str(path), "--out", str(out),
+               "--jobs", "2"]
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.monotonic() + 60.0
+    while not list((out / PARTS_DIR).glob("part-*.parquet")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)                 # the command and its workers
+    proc.wait()
+    journaled = read_journal(out).num_rows
+    campaign = load_campaign(path)
+    assert 0 < journaled < len(campaign.runs)
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert f"{journaled} done before" in done.stdout
+    table = pq.read_table(out / TABLE_NAME)
+    assert table.column("run_id").to_pylist() == [r.run_id for r in campaign.runs]
+    assert sorted(read_journal(out).column("run_id").to_pylist()) == sorted(r.run_id for r in campaign.runs)
