@@ -31,9 +31,16 @@ def cluster_engine():
 
 
 def test_the_cluster_listens_on_loopback_only(cluster_engine):
+    import psutil
+
     assert cluster_engine.address.startswith("tcp://127.0.0.1:")
     workers = cluster_engine.client.scheduler_info()["workers"]
     assert len(workers) == 2 and all(a.startswith("tcp://127.0.0.1:") for a in workers)
+    here = psutil.Process()
+    processes = [here, *here.children(recursive=True)]      # the nannies and their workers
+    listening = [c.laddr for p in processes for c in p.net_connections(kind="inet")
+                 if c.status == psutil.CONN_LISTEN]
+    assert len(listening) >= 4 and all(addr.ip == "127.0.0.1" for addr in listening), listening
 
 
 def test_same_table_as_the_local_engine_to_the_last_digit(cluster_engine, small_campaign_dir,
