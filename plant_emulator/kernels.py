@@ -207,3 +207,34 @@ def rk4_spool_substep(t, q, dq, p1, p2, z, x_v, v_v, x_c, h, wn2, c_damp, vmax, 
         v_v = -vmax
     q, dq, p1, p2, z, n1, n2 = rk4_combine(q, dq, p1, p2, z, a, b, c, d, h, P)
     return q, dq, p1, p2, z, x_v, v_v, n1, n2
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Compile every kernel for the argument types the plant passes, or load it from numba's
+    cache (about 0.3 s; a few seconds the first time after an install), so that it never
+    happens inside a running loop. Called by every plant's constructor; idempotent."""
+    global _warm
+    if _warm or not COMPILED:
+        return
+    from types import SimpleNamespace
+
+    s = SimpleNamespace
+    scenario = s(arm=s(inertia_kg_m2=1.0, mass_kg=1.0, gravity_m_s2=1.0, l4_m=1.0, beta0_rad=0.0,
+                       q0_rad=0.5, l1_m=1.6, l3_m=3.5, l2_m=2.0),
+                 cylinder=s(area1_m2=1e-2, area2_m2=1e-2, v01_m3=1e-3, v02_m3=1e-2),
+                 valve=s(flow_gain_m2_per_s_sqrt_pa=1e-3, signed_eps_m=1e-5),
+                 truth=s(sigma0_nm_per_rad=1.0, sigma1_nm_s_per_rad=1.0, sigma2_nm_s_per_rad=1.0,
+                         bulk_modulus_pa=1e9, leakage_m3_per_s_pa=0.0),
+                 friction=s(fs_rad=5e-3, fc_rad=3e-3, c1_s_per_rad=15.0, c2_s_per_rad=1.5,
+                            c3_s_per_rad=900.0),
+                 supply=s(return_pressure_pa=0.0), disturbance=s(amplitude_nm=0.0, angular_frequency_rad_s=1.0))
+    P = pack_parameters(scenario, 2e7)
+    rk4_substeps(0.0, 0.0, 0.0, 1e7, 1e7, 0.0, 0.0, 1e-4, 1, P)
+    rk4_spool_substep(0.0, 0.0, 0.0, 1e7, 1e7, 0.0, 0.0, 0.0, 0.0, 1e-4, 1.0, 1.0, math.inf, P)
+    derivatives(0.0, 0.0, 0.0, 1e7, 1e7, 0.0, 0.0, P)
+    valve_flows(0.0, 1e7, 1e7, P)
+    friction_n(0.0, P)
+    _warm = True

@@ -80,6 +80,7 @@ class HydraulicArmPlant:
         self._d_amp = scenario.disturbance.amplitude_nm
         self._d_w = scenario.disturbance.angular_frequency_rad_s
         self.true_theta = tr.theta(valve)
+        kernels.warm_up()                    # compiled or loaded now, never inside a loop
         #: The kernels' parameter tuple (:func:`plant_emulator.kernels.pack_parameters`).
         self._params = kernels.pack_parameters(scenario, self._ps)
         # Spool dynamics and transport delay ([spool], issue 10).
