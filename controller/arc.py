@@ -158,6 +158,11 @@ class AdaptiveRobustController:
         """The terms of the law at the last step (None before the first step)."""
         return self._signals
 
+    @property
+    def reference(self) -> Reference | None:
+        """The reference tracked since the first step (anchored there; None before it)."""
+        return self._reference
+
     # ------------------------------------------------------------------ law
 
     def _advance_estimates(self, t: float) -> None:

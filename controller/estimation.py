@@ -670,6 +670,11 @@ class EstimatingController:
         return self.controller.signals
 
     @property
+    def reference(self) -> object:
+        """The wrapped law's reference (anchored at its first step; None before it)."""
+        return self.controller.reference
+
+    @property
     def estimator_signals(self) -> EstimatorSignals | None:
         """The estimator's signals at the last step."""
         return self.estimator.signals

@@ -54,6 +54,11 @@ class PidController:
         self._signals: PidSignals | None = None
 
     @property
+    def reference(self) -> Reference | None:
+        """The reference tracked since the first step (anchored there; None before it)."""
+        return self._reference
+
+    @property
     def signals(self) -> PidSignals | None:
         """The terms of the law at the last step (None before the first step)."""
         return self._signals

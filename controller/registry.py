@@ -14,7 +14,7 @@ from controller.errors import ConfigError
 from controller.estimation import wrap as wrap_with_estimator
 from controller.params import Scenario
 from controller.pid import PidController
-from controller.trajectory import PaperTrajectory
+from controller.trajectory import Reference
 from controller.types import Measurement, ValveCommand
 
 
@@ -31,7 +31,7 @@ class Controller(Protocol):
     def signals(self) -> object: ...
 
 
-def _arc(name: str, scenario: Scenario, trajectory: PaperTrajectory, *, eps_known: bool,
+def _arc(name: str, scenario: Scenario, trajectory: Reference, *, eps_known: bool,
          friction: bool) -> AdaptiveRobustController:
     valve = scenario.valve
     return AdaptiveRobustController(
@@ -43,7 +43,7 @@ def _arc(name: str, scenario: Scenario, trajectory: PaperTrajectory, *, eps_know
 
 #: name -> factory(scenario, trajectory). ARCBF knows the valve's eps; ARCF assumes eps = 0;
 #: ARCB has no friction observer (Section 4).
-CONTROLLERS: dict[str, Callable[[Scenario, PaperTrajectory], Controller]] = {
+CONTROLLERS: dict[str, Callable[[Scenario, Reference], Controller]] = {
     "ARCBF": lambda s, tr: _arc("ARCBF", s, tr, eps_known=True, friction=True),
     "ARCF": lambda s, tr: _arc("ARCF", s, tr, eps_known=False, friction=True),
     "ARCB": lambda s, tr: _arc("ARCB", s, tr, eps_known=True, friction=False),
@@ -51,7 +51,7 @@ CONTROLLERS: dict[str, Callable[[Scenario, PaperTrajectory], Controller]] = {
 }
 
 
-def make_controller(name: str, scenario: Scenario, trajectory: PaperTrajectory) -> Controller:
+def make_controller(name: str, scenario: Scenario, trajectory: Reference) -> Controller:
     """Build controller ``name`` for ``scenario`` (whose valve is the truth valve of the run).
 
     With ``scenario.estimation.method`` other than "none" the law comes wrapped in the

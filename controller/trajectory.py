@@ -86,7 +86,7 @@ def check_in_workspace(trajectory: PaperTrajectory, duration_s: float, arm: ArmP
                 f"(V1 = {v1:.3e} m^3, V2 = {v2:.3e} m^3): the cylinder is out of stroke")
 
 
-def _smoothstep7(tau: float) -> tuple[float, float, float, float]:
+def smoothstep7(tau: float) -> tuple[float, float, float, float]:
     """s(tau) = 1 - (35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7) on [0, 1] and its first three
     derivatives in tau: s(0) = 1, s(1) = 0, and the three derivatives are zero at both ends."""
     if tau >= 1.0:
@@ -102,7 +102,7 @@ def _smoothstep7(tau: float) -> tuple[float, float, float, float]:
 
 class BlendedStart:
     """``reference`` shifted by ``offset_rad`` at ``t0_s``, the shift blended to zero over
-    ``blend_s``: x_r(t) = x_d(t) + offset s((t - t0) / blend_s), s of :func:`_smoothstep7`.
+    ``blend_s``: x_r(t) = x_d(t) + offset s((t - t0) / blend_s), s of :func:`smoothstep7`.
 
     The shift and its derivatives (offset s^(k) / blend_s^k) vanish with s, so x_r is C^3
     and equals x_d from t0 + blend_s on; it lies between x_d(t) and x_d(t) + offset.
@@ -119,16 +119,22 @@ class BlendedStart:
         tau = (t - self.t0_s) / self.blend_s
         if tau >= 1.0:
             return ref
-        s0, s1, s2, s3 = _smoothstep7(max(0.0, tau))
+        s0, s1, s2, s3 = smoothstep7(max(0.0, tau))
         d, T = self.offset_rad, self.blend_s
         return ReferenceSample(q=ref.q + d * s0, dq=ref.dq + d * s1 / T,
                                ddq=ref.ddq + d * s2 / (T * T), dddq=ref.dddq + d * s3 / (T * T * T))
 
 
 def start_from(reference: Reference, t0_s: float, q_rad: float, blend_s: float) -> Reference:
-    """The reference a controller activated at ``t0_s`` with the arm at ``q_rad`` tracks:
+    """The reference a controller activated at ``t0_s`` with the arm at ``q_rad`` tracks.
+
+    A reference that starts wherever the arm is (it has ``anchored(t0_s, q_rad)``: hold,
+    move-to, a motion sequence, :mod:`controller.motion`) is anchored there. Otherwise:
     ``reference`` itself when the arm is on it (or ``blend_s`` is 0), else a
     :class:`BlendedStart` from the measured angle (bumpless start)."""
+    anchored = getattr(reference, "anchored", None)
+    if anchored is not None:
+        return anchored(t0_s, q_rad)
     offset = q_rad - reference(t0_s).q
     if blend_s <= 0.0 or offset == 0.0 or not math.isfinite(offset):
         return reference

@@ -8,7 +8,8 @@ to Parquet as they finish and consolidates the table; :mod:`.runner` is ``hil ca
 (resume, retries, progress); :mod:`.report` is ``hil campaign report``; :mod:`.rerun` replays
 one run with its telemetry; :mod:`.bench` measures the engines' overhead and scaling.
 
-Imports allowed: controller.errors, controller.params, controller.trajectory, hil.loops.offline,
+Imports allowed: controller.errors, controller.params, controller.trajectory, controller.motion,
+    hil.loops.offline,
     hil.telemetry
 Imports forbidden: can, cantools, canopen
 """

@@ -53,7 +53,8 @@ from scipy.stats import qmc
 
 from controller.errors import ArcHilError, ConfigError, TrajectoryError
 from controller.params import Scenario, load_scenario_mapping
-from controller.trajectory import PaperTrajectory, check_in_workspace
+from controller.motion import check_motion
+from controller.trajectory import PaperTrajectory
 
 #: Controllers a campaign may name (those of the study).
 CONTROLLERS = ("ARCBF", "ARCF", "ARCB", "PID")
@@ -370,14 +371,15 @@ def check_sample(scenario: Scenario, cases: tuple[str, ...], duration_s: float |
     """What a sample's scenario must satisfy beyond its own ranges.
 
     Raises:
-        CampaignError: a case's trajectory leaves the workspace, or a truth lies outside
-            eq. (21)'s box with ``within_theta_bounds``.
+        CampaignError: a case's trajectory leaves the workspace or asks for more than the
+            valve and the cylinder give (:func:`controller.motion.check_motion`), or a truth
+            lies outside eq. (21)'s box with ``within_theta_bounds``.
     """
     for name in cases:
         case = scenario.case(name)
         try:
-            check_in_workspace(PaperTrajectory(case.trajectory), duration_s or case.duration_s,
-                               scenario.arm, scenario.cylinder)
+            check_motion(PaperTrajectory(case.trajectory), 0.0, duration_s or case.duration_s,
+                         scenario, "its trajectory")
         except TrajectoryError as exc:
             raise CampaignError(f"{where}: case {name!r}: {exc}") from exc
     if within_theta_bounds:

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from controller.errors import ArcHilError, MeasurementError
+from controller.errors import ArcHilError, MeasurementError, TrajectoryError
 from controller.registry import Controller
 from controller.types import ValveCommand
 from hil.errors import (
@@ -221,6 +221,8 @@ def run_lockstep_supervised(controller: Controller, link, supervisor: Supervisor
             fault = (FaultReason.VALVE_FAULT, str(exc))
         except MeasurementError as exc:
             fault = (FaultReason.MEASUREMENT_ERROR, str(exc))
+        except TrajectoryError as exc:                 # a motion anchored at activation
+            fault = (FaultReason.TRAJECTORY, str(exc))
         except DeviceFault as exc:
             fault = (FaultReason.DEVICE_FAULT, str(exc))
         except ImplausibleSample as exc:

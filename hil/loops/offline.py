@@ -8,7 +8,8 @@ from dataclasses import dataclass
 
 from controller.params import Scenario, StudyCase
 from controller.registry import make_controller
-from controller.trajectory import PaperTrajectory, check_in_workspace
+from controller.motion import check_motion
+from controller.trajectory import PaperTrajectory, Reference, start_from
 from hil.loops.inprocess import InProcessLink
 from hil.loops.lockstep import run_lockstep
 from hil.loops.metrics import tracking_metrics
@@ -34,7 +35,8 @@ class OfflineResult:
 def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
                 duration_s: float | None = None,
                 telemetry: TelemetrySink | None = None,
-                faults: FaultSchedule | None = None, *, record: bool = True) -> OfflineResult:
+                faults: FaultSchedule | None = None, *, record: bool = True,
+                trajectory: Reference | None = None, truth: Scenario | None = None) -> OfflineResult:
     """Run ``controller_name`` on ``case`` against the truth plant of ``scenario``, in process.
 
     ``scenario.valve`` is the truth valve of the run (see :meth:`Scenario.with_valve`).
@@ -42,18 +44,26 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     ``faults``: a fault schedule's value and plant faults, as the emulator plays them
     (:class:`~hil.loops.inprocess.InProcessLink`). ``record=False`` keeps only what the
     metrics need (:class:`~hil.loops.recording.TrackingRecorder`): the result has no recording.
+    ``trajectory`` replaces the case's (a hold, a move, a table, a sequence:
+    :mod:`controller.motion`); it is checked anchored where the arm starts. ``truth``: the
+    plant and its sensors are this scenario's while the controller keeps ``scenario`` as its
+    design model (an arm that differs from the one the controller was given).
 
     Raises:
-        TrajectoryError: the case's trajectory leaves the workspace.
+        TrajectoryError: the trajectory leaves the workspace, or asks for more rate or
+            acceleration than the valve and the cylinder give (:func:`controller.motion.check_motion`).
         ConfigError: unknown controller name.
     """
     duration_s = case.duration_s if duration_s is None else duration_s
-    trajectory = PaperTrajectory(case.trajectory)
-    check_in_workspace(trajectory, duration_s, scenario.arm, scenario.cylinder)
+    what = f"case {case.name}" if trajectory is None else "trajectory"
+    trajectory = PaperTrajectory(case.trajectory) if trajectory is None else trajectory
+    check_motion(start_from(trajectory, 0.0, scenario.initial.q_rad, scenario.start.blend_s), 0.0,
+                 duration_s, scenario, what)
     controller = make_controller(controller_name, scenario, trajectory)
-    plant = HydraulicArmPlant(scenario)
+    plant_side = scenario if truth is None else truth
+    plant = HydraulicArmPlant(plant_side)
     period = scenario.timing.control_period_s
-    link = InProcessLink(plant, SensorModel(scenario.sensors), period, scenario.timing.plant_substeps,
+    link = InProcessLink(plant, SensorModel(plant_side.sensors), period, scenario.timing.plant_substeps,
                          faults=faults)
     n_steps = int(round(duration_s / period)) + 1
     recorder = Recorder() if record else TrackingRecorder()

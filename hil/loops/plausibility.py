@@ -138,7 +138,8 @@ class PlausibilityMonitor:
 
     Args:
         limits: the run's limits.
-        reference: t -> q_d [rad] (the trajectory), for the tracking limit; None: not checked.
+        reference: t -> q_d [rad] (the trajectory), for the tracking limit; None: not checked
+            (nor a period where it gives NaN: a reference anchored at activation, not yet).
     """
 
     def __init__(self, limits: PlausibilityLimits, reference: Callable[[float], float] | None = None) -> None:
@@ -173,7 +174,7 @@ class PlausibilityMonitor:
                         f"the arm ({math.degrees(allowed):.4f} deg at {lim.max_rate_rad_s:.3g} rad/s)")
             self._last_q, self._last_t = q, t_s
             if self.reference is not None:
-                error = q - self.reference(t_s)
+                error = q - self.reference(t_s)            # NaN: no reference yet, not checked
                 if abs(error) > lim.tracking_limit_rad:
                     raise ImplausibleSample(
                         "tracking_limit", f"tracking error {math.degrees(error):+.3f} deg (q "

@@ -40,7 +40,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from controller.errors import ArcHilError, MeasurementError
+from controller.errors import ArcHilError, MeasurementError, TrajectoryError
 from controller.registry import Controller
 from controller.types import ValveCommand
 from hil.errors import DeviceFault, ProtocolError, SensorTimeoutError, TransportError
@@ -294,6 +294,9 @@ class RealtimeLoop:
                             except MeasurementError as exc:
                                 step_s.append(now() - t1)
                                 enter_fault(t_loop, FaultReason.MEASUREMENT_ERROR, str(exc))
+                            except TrajectoryError as exc:     # a motion anchored at activation
+                                step_s.append(now() - t1)
+                                enter_fault(t_loop, FaultReason.TRAJECTORY, str(exc))
                             else:
                                 t2 = now()
                                 step_s.append(t2 - t1)

@@ -58,6 +58,8 @@ class FaultReason(enum.StrEnum):
     """A noisy channel repeated one value longer than its noise makes likely."""
     TRACKING_LIMIT = "tracking_limit"
     """|q - q_d| beyond the limit: the arm does not follow."""
+    TRAJECTORY = "trajectory"
+    """The motion cannot be followed from where the arm was at activation (TrajectoryError)."""
 
 
 class SupervisorError(ArcHilError):

@@ -62,6 +62,20 @@ class NodeOptions:
     """The CAN log rotates into parts of this size (MB)."""
     disk_budget_mb: float = 20_000.0
     """The run directory's disk budget (MB): old CAN log parts go first, then the run stops."""
+    hold: bool = False
+    """Hold the arm where it is at activation instead of the case's trajectory."""
+    move_to_deg: float | None = None
+    """Move to this angle (deg) with the point-to-point profile at activation, then hold."""
+    v_max_deg_s: float | None = None
+    """The move's rate limit (deg/s; default half of what the valve gives)."""
+    a_max_deg_s2: float | None = None
+    """The move's acceleration limit (deg/s^2; default half of what the cylinder gives)."""
+    j_max_deg_s3: float | None = None
+    """The move's jerk limit (deg/s^3; default 10 times the acceleration limit per second)."""
+    motion: Path | None = None
+    """A motion file instead of the case's trajectory: a .csv table or a .toml sequence."""
+    excite: bool = False
+    """The identification excitation (``hil excite``'s motion) instead of the case's trajectory."""
 
     def check(self) -> None:
         """Raises ConfigError on an unusable option."""
@@ -84,6 +98,14 @@ class NodeOptions:
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {value!r}")
         if self.drain not in DRAIN_MODES:
             raise ConfigError(f"--drain must be one of {DRAIN_MODES}, got {self.drain!r}")
+        motions = [name for name, given in (("--hold", self.hold), ("--move-to", self.move_to_deg is not None),
+                                            ("--motion", self.motion is not None),
+                                            ("--excite", self.excite)) if given]
+        if len(motions) > 1:
+            raise ConfigError(f"{' and '.join(motions)}: give one motion")
+        limits = [v for v in (self.v_max_deg_s, self.a_max_deg_s2, self.j_max_deg_s3) if v is not None]
+        if limits and self.move_to_deg is None:
+            raise ConfigError("--v-max, --a-max and --j-max go with --move-to")
 
 
 def node_scenario(options: NodeOptions) -> Scenario:
@@ -140,6 +162,24 @@ def add_node_arguments(parser: argparse.ArgumentParser, defaults: NodeOptions = 
     parser.add_argument("--no-plausibility", action="store_true",
                         help="do not check samples for plausibility (angle steps, pressure range, "
                              "frozen channels, supply collapse, tracking limit)")
+    motion = parser.add_argument_group("motion (instead of the case's trajectory)")
+    motion.add_argument("--hold", action="store_true",
+                        help="hold the arm where it is when the controller is activated")
+    motion.add_argument("--move-to", type=float, default=None, metavar="DEG",
+                        help="move to this angle at activation (jerk-limited, smooth to the third "
+                             "derivative), then hold")
+    motion.add_argument("--v-max", type=float, default=None, metavar="DEG_S",
+                        help="--move-to's rate limit (default: half of what the valve gives)")
+    motion.add_argument("--a-max", type=float, default=None, metavar="DEG_S2",
+                        help="--move-to's acceleration limit (default: half of what the cylinder gives)")
+    motion.add_argument("--j-max", type=float, default=None, metavar="DEG_S3",
+                        help="--move-to's jerk limit (default: 10/s times the acceleration limit)")
+    motion.add_argument("--motion", type=Path, default=None, metavar="FILE",
+                        help="a motion file: a .csv table (t_s, q_deg) or a .toml sequence of moves, "
+                             "holds and tables (hil/loops/motion_files.py)")
+    motion.add_argument("--excite", action="store_true",
+                        help="the excitation for hil identify: a move to the middle of the workspace, "
+                             "then a multi-sine within the valve's and the cylinder's limits")
     add_telemetry_arguments(parser)
 
 
@@ -156,4 +196,8 @@ def options_from_args(args: argparse.Namespace) -> NodeOptions:
                        plausibility=not getattr(args, "no_plausibility", False),
                        can_log_part_mb=getattr(args, "can_log_part_mb", NodeOptions.can_log_part_mb),
                        telemetry_full_s=getattr(args, "telemetry_full_s", NodeOptions.telemetry_full_s),
-                       disk_budget_mb=getattr(args, "disk_budget_mb", NodeOptions.disk_budget_mb))
+                       disk_budget_mb=getattr(args, "disk_budget_mb", NodeOptions.disk_budget_mb),
+                       hold=getattr(args, "hold", False), move_to_deg=getattr(args, "move_to", None),
+                       v_max_deg_s=getattr(args, "v_max", None), a_max_deg_s2=getattr(args, "a_max", None),
+                       j_max_deg_s3=getattr(args, "j_max", None), motion=getattr(args, "motion", None),
+                       excite=getattr(args, "excite", False))

@@ -34,10 +34,11 @@ from typing import Any
 
 import can
 
-from controller.errors import ConfigError
+from controller.errors import ConfigError, TrajectoryError
+from controller.motion import Hold, check_motion, excitation_for
 from controller.params import Scenario
 from controller.registry import CONTROLLERS, make_controller
-from controller.trajectory import PaperTrajectory, check_in_workspace
+from controller.trajectory import PaperTrajectory, Reference, start_from
 from hil.can.busconfig import open_bus, safe_shutdown
 from hil.can.canlog import CanLog
 from hil.can.canopen.links import (
@@ -54,6 +55,7 @@ from hil.can.native.realtime_link import RealtimeCanLink
 from hil.can.native.sensor_set import sensor_set
 from hil.loops.clock import LoopClock, realtime_priority
 from hil.loops.lockstep import run_lockstep_supervised
+from hil.loops.motion_files import load_motion, move_to
 from hil.loops.plausibility import PlausibilityMonitor, limits_for
 from hil.loops.realtime import RealtimeLoop
 from hil.loops.recording import Recorder
@@ -132,8 +134,7 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
     case = scenario.case(options.case)
     if options.controller not in CONTROLLERS:
         raise ConfigError(f"unknown controller {options.controller!r}; choose one of {sorted(CONTROLLERS)}")
-    trajectory = PaperTrajectory(case.trajectory)
-    check_in_workspace(trajectory, options.duration_s, scenario.arm, scenario.cylinder)
+    trajectory = node_trajectory(options, scenario, case)
     controller = make_controller(options.controller, scenario, trajectory)
     rig = None
     if options.rig is not None:
@@ -162,8 +163,53 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
                         plausibility=(PlausibilityMonitor(
                             limits_for(scenario, node_period_s(options, scenario),
                                        sample_age_s=options.sensor_timeout_s if options.mode == "realtime" else 0.0),
-                            reference=lambda t: trajectory(t).q)
+                            reference=lambda t: _planned_q(controller, t))
                                       if options.plausibility else None))
+
+
+def node_trajectory(options: NodeOptions, scenario: Scenario, case) -> Reference:
+    """What the run tracks: the case's trajectory, or ``--hold``, ``--move-to``, ``--motion`` or
+    ``--excite``,
+    checked before any valve moves (:func:`controller.motion.check_motion`).
+
+    A hold and a move start where the arm is at activation. Before the run a move is checked
+    from both ends of the workspace (its target must lie inside, and its limits must be within
+    what the valve and the cylinder give all along), a sequence from the scenario's initial
+    angle; the controller anchors them at its first step.
+
+    Raises:
+        TrajectoryError: the motion cannot be followed (naming the time and the limit).
+    """
+    arm = scenario.arm
+    if options.hold:
+        return Hold()
+    if options.move_to_deg is not None:
+        move = move_to(options.move_to_deg, scenario, options.v_max_deg_s, options.a_max_deg_s2,
+                       options.j_max_deg_s3)
+        target = math.degrees(move.target_rad)
+        if not arm.q_min_rad <= move.target_rad <= arm.q_max_rad:
+            raise TrajectoryError(f"--move-to {target:g} deg is outside the workspace "
+                                  f"{math.degrees(arm.q_min_rad):.3f} .. {math.degrees(arm.q_max_rad):.3f} deg")
+        for q0 in (arm.q_min_rad, arm.q_max_rad):
+            anchored = move.anchored(0.0, q0)
+            check_motion(anchored, 0.0, anchored.duration_s, scenario,
+                         f"--move-to {target:g} deg from {math.degrees(q0):.1f} deg")
+        return move
+    if options.motion is not None or options.excite:
+        motion = excitation_for(scenario) if options.excite else load_motion(options.motion, scenario)
+        start = start_from(motion, 0.0, scenario.initial.q_rad, 0.0)
+        check_motion(start, 0.0, options.duration_s, scenario,
+                     "--excite" if options.excite else str(options.motion))
+        return motion
+    trajectory = PaperTrajectory(case.trajectory)
+    check_motion(trajectory, 0.0, options.duration_s, scenario, f"case {case.name}")
+    return trajectory
+
+
+def _planned_q(controller: Any, t: float) -> float:
+    """The controller's q_d at ``t`` (NaN before its first step anchored its reference)."""
+    reference = getattr(controller, "reference", None)
+    return reference(t).q if reference is not None else math.nan
 
 
 def node_period_s(options: NodeOptions, scenario: Scenario) -> float:

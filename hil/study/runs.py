@@ -18,7 +18,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Callable, TextIO
 
-from controller.errors import MeasurementError
+from controller.errors import MeasurementError, TrajectoryError
 from controller.params import Scenario
 from hil.loops.offline import run_offline
 from hil.loops.recording import Recording
@@ -95,7 +95,7 @@ def execute(scenario: Scenario, spec: RunSpec) -> RunOutcome:
     try:
         result = run_offline(run_scenario, run_scenario.case(spec.case), spec.controller,
                              spec.duration_s)
-    except (ArithmeticError, MeasurementError) as exc:   # a diverging run is a result, not a crash
+    except (ArithmeticError, MeasurementError, TrajectoryError) as exc:   # a result, not a crash
         nan = math.nan
         metrics = dict.fromkeys(("max_abs_deg", "mean_abs_deg", "rms_deg", "max_last10s_deg",
                                  "mean_abs_last10s_deg", "rms_last10s_deg"), nan)

@@ -1,0 +1,298 @@
+"""``hil identify``: the arm's inertia, gravity term, friction, flow gain, bulk modulus and leakage
+from recorded runs, by least squares on the model's own equations.
+
+From each run's recording only what a rig measures is used: the encoder angle q, the chamber
+pressures P1 and P2, the valve command u and, where the valve reports it, the spool position
+(CiA 408's spool actual value; else x_v = k_i u). dq and ddq come from a local polynomial of
+degree 5 through q, dP1 and dP2 the same through the pressures (Savitzky-Golay filters of
+degree 5 over :data:`DIFFERENTIATION_WINDOW_S`: offline, so centred, without lag). Known: the geometry, the supply,
+the spool gain, eps and mode, and the friction shape N (the catalogue side of the scenario).
+
+* **Mechanics, eq. (5), linear in its parameters.** With the bristles at their steady state
+  z = dq / N(dq) (eq. 7), the friction is sigma0 z + sigma2 dq, and
+  D(q)(P1 A1 - P2 A2) - d1(t) = J ddq + m g L4 cos(q + beta0) + sigma0 z_ss(dq) + sigma2 dq,
+  solved for (J, m, sigma0, sigma2).
+* **Hydraulics, eq. (9), linear in (beta, beta C_t, beta k_q).** V1 dP1 = beta (-A1 D dq) -
+  beta C_t (P1 - P2) + beta k_q f1 and V2 dP2 = beta A2 D dq + beta C_t (P1 - P2) - beta k_q f2,
+  with f1, f2 the flows of eqs. (14)-(19) per unit k_q at the spool position.
+
+Each value's standard deviation is the fit's (sigma^2 (A^T A)^-1 with the residual variance,
+through the ratios by the delta method). A parameter whose relative standard deviation exceeds
+:data:`IDENTIFIED_REL_STD` is reported as not identified (the excitation does not reach it),
+and sigma1 always is: the bristle damping acts in the microseconds around a velocity reversal
+that a recording at the control rate does not resolve.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from controller.errors import ConfigError
+from controller.params import Scenario
+from hil.node.rundir import read_recording
+
+#: A parameter with a larger relative standard deviation is not identified.
+IDENTIFIED_REL_STD = 0.05
+#: Seconds left out at each end of a run (the splines' ends, the start-up).
+EDGE_S = 1.0
+#: Samples per second the fit uses (the splines are evaluated on this grid).
+FIT_RATE_HZ = 200.0
+#: Fewest seconds of a run the fit accepts.
+MIN_RUN_S = 4.0
+#: Window of the Savitzky-Golay differentiation of q, P1 and P2 [s].
+DIFFERENTIATION_WINDOW_S = 0.05
+
+
+class IdentificationError(ConfigError):
+    """The runs cannot give the parameters (too short, no recording, nothing moved)."""
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One identified value: its scenario key, value, standard deviation and whether the
+    excitation was enough for it."""
+
+    key: str
+    value: float
+    std: float
+    identified: bool
+    note: str = ""
+
+    @property
+    def rel_std(self) -> float:
+        return abs(self.std / self.value) if self.value else math.inf
+
+
+@dataclass
+class Identification:
+    estimates: list[Estimate]
+    sources: list[str]
+    """Each run directory with the time range used."""
+    rms_torque_residual_nm: float = math.nan
+    rms_pressure_residual: float = math.nan
+    notes: list[str] = field(default_factory=list)
+
+    def estimate(self, key: str) -> Estimate:
+        return next(e for e in self.estimates if e.key == key)
+
+
+@dataclass(frozen=True)
+class _Samples:
+    t: np.ndarray
+    q: np.ndarray
+    dq: np.ndarray
+    ddq: np.ndarray
+    p1: np.ndarray
+    p2: np.ndarray
+    dp1: np.ndarray
+    dp2: np.ndarray
+    x_v: np.ndarray
+
+
+def _smoothed(t: np.ndarray, y: np.ndarray, window_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(y, dy/dt, d2y/dt2) by a Savitzky-Golay filter of degree 5 over ``window_s`` (the
+    recording's samples are equally spaced: one control period)."""
+    from scipy.signal import savgol_filter
+
+    dt = float(np.median(np.diff(t)))
+    n = max(7, int(round(window_s / dt)) | 1)
+    return tuple(savgol_filter(y, n, 5, deriv=k, delta=dt) for k in (0, 1, 2))
+
+
+def _samples(path: Path, scenario: Scenario, window_s: float = DIFFERENTIATION_WINDOW_S
+             ) -> tuple[_Samples, str]:
+    rec = read_recording(path)
+    t = np.asarray(rec["t_s"], dtype=float)
+    if len(t) < 10 or t[-1] - t[0] < MIN_RUN_S + 2 * EDGE_S:
+        raise IdentificationError(
+            f"{path}: {t[-1] - t[0] if len(t) else 0:.1f} s of recording; identification needs at "
+            f"least {MIN_RUN_S + 2 * EDGE_S:g} s (an excitation from hil excite)")
+    q, p1, p2 = (np.asarray(rec[k], dtype=float) for k in ("q_rad", "p1_pa", "p2_pa"))
+    u = np.asarray(rec["u_v"], dtype=float)
+    spool = np.asarray(rec["spool_position_m"], dtype=float)
+    x_v = spool if np.isfinite(spool).all() else scenario.valve.spool_gain_m_per_v * u
+    finite = np.isfinite(q) & np.isfinite(p1) & np.isfinite(p2) & np.isfinite(x_v)
+    if not finite.all():
+        raise IdentificationError(f"{path}: {int((~finite).sum())} periods without q, P1, P2 or u")
+    qs, dq, ddq = _smoothed(t, q, window_s)
+    p1s, dp1, _ = _smoothed(t, p1, window_s)
+    p2s, dp2, _ = _smoothed(t, p2, window_s)
+    keep = (t >= t[0] + EDGE_S) & (t <= t[-1] - EDGE_S)
+    step = max(1, int(round(1.0 / (FIT_RATE_HZ * float(np.median(np.diff(t)))))))
+    idx = np.flatnonzero(keep)[::step]
+    return _Samples(t[idx], qs[idx], dq[idx], ddq[idx], p1s[idx], p2s[idx], dp1[idx], dp2[idx],
+                    x_v[idx]), f"{path}: t = {t[idx[0]]:.2f} .. {t[idx[-1]]:.2f} s"
+
+
+def _geometry(q: np.ndarray, scenario: Scenario) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    arm, cyl = scenario.arm, scenario.cylinder
+    phi = q + arm.q0_rad
+    l13 = arm.l1_m * arm.l3_m
+    length = np.sqrt(arm.l1_m ** 2 + arm.l3_m ** 2 - 2.0 * l13 * np.cos(phi))
+    lever = l13 * np.sin(phi) / length                                   # eq. (3)
+    xp = length - arm.l2_m
+    return lever, cyl.v01_m3 + cyl.area1_m2 * xp, cyl.v02_m3 - cyl.area2_m2 * xp
+
+
+def _z_steady(dq: np.ndarray, scenario: Scenario) -> np.ndarray:
+    """dq / N(dq) of eq. (8): the bristle deflection at steady sliding."""
+    fr = scenario.friction
+    return ((fr.fs_rad - fr.fc_rad) * (np.tanh(fr.c1_s_per_rad * dq) - np.tanh(fr.c2_s_per_rad * dq))
+            + fr.fc_rad * np.tanh(fr.c3_s_per_rad * dq))
+
+
+def _unit_flows(x_v: np.ndarray, p1: np.ndarray, p2: np.ndarray, scenario: Scenario):
+    """(f1, f2): Q1, Q2 of eqs. (14)-(19) per unit k_q."""
+    eps = scenario.valve.signed_eps_m
+    ps, pr = scenario.supply.supply_pressure_pa, scenario.supply.return_pressure_pa
+    ssqrt = lambda v: np.sign(v) * np.sqrt(np.abs(v))        # noqa: E731
+    pos = (x_v + eps >= 0.0) * (x_v + eps)
+    neg = (-x_v + eps >= 0.0) * (-x_v + eps)
+    return pos * ssqrt(ps - p1) - neg * ssqrt(p1 - pr), pos * ssqrt(p2 - pr) - neg * ssqrt(ps - p2)
+
+
+def _least_squares(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """x, its covariance and the residual RMS of y ~ a x, columns scaled for conditioning."""
+    scale = np.linalg.norm(a, axis=0)
+    scale[scale == 0.0] = 1.0
+    x_s, *_ = np.linalg.lstsq(a / scale, y, rcond=None)
+    x = x_s / scale
+    r = y - a @ x
+    dof = max(1, len(y) - a.shape[1])
+    s2 = float(r @ r) / dof
+    cov_s = s2 * np.linalg.pinv((a / scale).T @ (a / scale))
+    return x, cov_s / np.outer(scale, scale), math.sqrt(float(r @ r) / len(y))
+
+
+def identify(runs: list[str | Path], scenario: Scenario) -> Identification:
+    """Fit the parameters from the run directories ``runs`` (see the module docstring);
+    ``scenario`` gives the known side (geometry, supply, valve spool, friction shape).
+
+    Raises:
+        IdentificationError: a run is too short, lacks a channel, or nothing moved.
+    """
+    if not runs:
+        raise IdentificationError("no run directories given")
+    parts = [_samples(Path(r), scenario) for r in runs]
+    s = _Samples(*(np.concatenate([getattr(p[0], f) for p in parts]) for f in _Samples.__dataclass_fields__))
+    sources = [p[1] for p in parts]
+    arm, cyl = scenario.arm, scenario.cylinder
+    lever, v1, v2 = _geometry(s.q, scenario)
+    if np.ptp(s.q) < 1e-4:
+        raise IdentificationError("the arm did not move in these runs: nothing to identify")
+
+    # eq. (5): D (P1 A1 - P2 A2) - d1 = J ddq + m g L4 cos(q + beta0) + sigma0 z_ss + sigma2 dq
+    d = scenario.disturbance
+    torque = lever * (s.p1 * cyl.area1_m2 - s.p2 * cyl.area2_m2) \
+        - d.amplitude_nm * np.sin(d.angular_frequency_rad_s * s.t)
+    a_mech = np.column_stack([s.ddq, arm.gravity_m_s2 * arm.l4_m * np.cos(s.q + arm.beta0_rad),
+                              _z_steady(s.dq, scenario), s.dq])
+    x_m, cov_m, rms_m = _least_squares(a_mech, torque)
+
+    # eq. (9): both chambers, linear in (beta, beta C_t, beta k_q)
+    f1, f2 = _unit_flows(s.x_v, s.p1, s.p2, scenario)
+    motion = lever * s.dq
+    dp = s.p1 - s.p2
+    a_hyd = np.vstack([np.column_stack([-cyl.area1_m2 * motion, -dp, f1]),
+                       np.column_stack([cyl.area2_m2 * motion, dp, -f2])])
+    y_hyd = np.concatenate([v1 * s.dp1, v2 * s.dp2])
+    x_h, cov_h, rms_h = _least_squares(a_hyd, y_hyd)
+    beta = x_h[0]
+    jac = np.array([[1.0, 0.0, 0.0], [-x_h[1] / beta ** 2, 1.0 / beta, 0.0],
+                    [-x_h[2] / beta ** 2, 0.0, 1.0 / beta]])
+    cov_d = jac @ cov_h @ jac.T
+    derived = (beta, x_h[1] / beta, x_h[2] / beta)
+
+    def est(key: str, value: float, var: float, note: str = "") -> Estimate:
+        std = math.sqrt(max(var, 0.0))
+        ok = value > 0.0 and std <= IDENTIFIED_REL_STD * abs(value)
+        return Estimate(key, float(value), std, ok,
+                        note or ("" if ok else "not excited enough: its standard deviation is "
+                                 f"{std / abs(value):.0%} of it" if value else "not excited enough"))
+
+    estimates = [
+        est("arm.inertia_kg_m2", x_m[0], cov_m[0, 0]),
+        est("arm.mass_kg", x_m[1], cov_m[1, 1]),
+        est("truth.sigma0_nm_per_rad", x_m[2], cov_m[2, 2]),
+        est("truth.sigma2_nm_s_per_rad", x_m[3], cov_m[3, 3]),
+        est("truth.bulk_modulus_pa", derived[0], cov_d[0, 0]),
+        est("truth.leakage_m3_per_s_pa", derived[1], cov_d[1, 1]),
+        est("valve.flow_gain_m2_per_s_sqrt_pa", derived[2], cov_d[2, 2]),
+        Estimate("truth.sigma1_nm_s_per_rad", math.nan, math.nan, False,
+                 "not identified: the bristle damping acts within a velocity reversal, faster "
+                 "than the recording resolves"),
+    ]
+    ident = Identification(estimates, sources, rms_m, rms_h)
+    for e in estimates:
+        if not e.identified:
+            ident.notes.append(f"{e.key}: {e.note}")
+    return ident
+
+
+def fragment(ident: Identification, scenario: Scenario) -> str:
+    """The scenario TOML fragment: each identified value with its standard deviation and the runs
+    it came from, the controller's design values that follow ([arc]), and what was not
+    identified."""
+    by_table: dict[str, list[str]] = {}
+    for e in ident.estimates:
+        table, key = e.key.split(".")
+        if e.identified:
+            by_table.setdefault(table, []).append(
+                f"{key} = {e.value!r}   # std {e.std:.3g} ({e.rel_std:.2%})")
+        else:
+            by_table.setdefault(table, []).append(f"# {key}: {e.note}")
+    lines = ["# hil identify: least squares on eqs. (5) and (9)", "# from:"]
+    lines += [f"#   {src}" for src in ident.sources]
+    lines.append(f"# residuals: torque {ident.rms_torque_residual_nm:.4g} N m RMS, chamber flow "
+                 f"{ident.rms_pressure_residual:.4g} m^3/s RMS")
+    for table in ("arm", "valve", "truth"):
+        if table in by_table:
+            lines += ["", f"[{table}]"] + by_table[table]
+    arc = design_values(ident, scenario)
+    if arc:
+        lines += ["", "[arc]                            # the controller's design model from the above"]
+        lines += [f"{k} = {v!r}" for k, v in arc.items()]
+    return "\n".join(lines) + "\n"
+
+
+def design_values(ident: Identification, scenario: Scenario) -> dict:
+    """The [arc] keys that follow from the identified values: the catalogue k_q and theta_hat(0)
+    (each within [theta_min, theta_max])."""
+    got = {e.key: e.value for e in ident.estimates if e.identified}
+    out: dict = {}
+    kq = got.get("valve.flow_gain_m2_per_s_sqrt_pa")
+    if kq is not None:
+        out["nominal_flow_gain_m2_per_s_sqrt_pa"] = kq
+    th = list(scenario.arc.theta_hat0)
+    beta = got.get("truth.bulk_modulus_pa")
+    values = {0: got.get("truth.sigma0_nm_per_rad"),
+              2: (scenario.truth.sigma1_nm_s_per_rad + got["truth.sigma2_nm_s_per_rad"])
+              if "truth.sigma2_nm_s_per_rad" in got else None,
+              3: kq * scenario.valve.spool_gain_m_per_v * beta if kq and beta else None,
+              4: beta,
+              5: got["truth.leakage_m3_per_s_pa"] * beta if beta and "truth.leakage_m3_per_s_pa" in got else None}
+    changed = False
+    for i, v in values.items():
+        if v is not None:
+            th[i] = min(max(v, scenario.arc.theta_min[i]), scenario.arc.theta_max[i])
+            changed = True
+    if changed:
+        out["theta_hat0"] = th
+    return out
+
+
+def apply(mapping: dict, ident: Identification, scenario: Scenario) -> dict:
+    """``mapping`` (a parsed scenario) with the identified values and their design values set."""
+    import copy
+
+    out = copy.deepcopy(mapping)
+    for e in ident.estimates:
+        if e.identified:
+            table, key = e.key.split(".")
+            out.setdefault(table, {})[key] = e.value
+    out.setdefault("arc", {}).update(design_values(ident, scenario))
+    return out
