@@ -5,6 +5,6 @@ directory; :mod:`.fit` reads run directories' recordings (only what a rig measur
 P2, the command and the spool position) and fits the design model's parameters by least
 squares on the project's own model equations, eqs. (5)-(9) and (14)-(19).
 
-Imports allowed: controller, hil.loops, hil.node.rundir
+Imports allowed: controller, hil.loops, hil.node.rundir, plant_emulator.kernels
 Imports forbidden: can, cantools, canopen, rerun
 """

@@ -81,6 +81,19 @@ class Identification:
 
 
 @dataclass(frozen=True)
+class _Record:
+    """A run's recording at its own rate: what the simulation-error refinement replays."""
+
+    t: np.ndarray
+    q: np.ndarray
+    dq: np.ndarray
+    p1: np.ndarray
+    p2: np.ndarray
+    x_v: np.ndarray
+    """The spool position over each period (row i -> [t_i, t_i+1])."""
+
+
+@dataclass(frozen=True)
 class _Samples:
     t: np.ndarray
     q: np.ndarray
@@ -104,7 +117,7 @@ def _smoothed(t: np.ndarray, y: np.ndarray, window_s: float) -> tuple[np.ndarray
 
 
 def _samples(path: Path, scenario: Scenario, window_s: float = DIFFERENTIATION_WINDOW_S
-             ) -> tuple[_Samples, str]:
+             ) -> tuple[_Samples, str, _Record]:
     rec = read_recording(path)
     t = np.asarray(rec["t_s"], dtype=float)
     if len(t) < 10 or t[-1] - t[0] < MIN_RUN_S + 2 * EDGE_S:
@@ -124,8 +137,12 @@ def _samples(path: Path, scenario: Scenario, window_s: float = DIFFERENTIATION_W
     keep = (t >= t[0] + EDGE_S) & (t <= t[-1] - EDGE_S)
     step = max(1, int(round(1.0 / (FIT_RATE_HZ * float(np.median(np.diff(t)))))))
     idx = np.flatnonzero(keep)[::step]
-    return _Samples(t[idx], qs[idx], dq[idx], ddq[idx], p1s[idx], p2s[idx], dp1[idx], dp2[idx],
-                    x_v[idx]), f"{path}: t = {t[idx[0]]:.2f} .. {t[idx[-1]]:.2f} s"
+    # the spool over [t_i, t_i+1]: the position reported at t_i+1 (the command of period i)
+    held = np.append(spool[1:], spool[-1]) if np.isfinite(spool).all() \
+        else scenario.valve.spool_gain_m_per_v * u
+    return (_Samples(t[idx], qs[idx], dq[idx], ddq[idx], p1s[idx], p2s[idx], dp1[idx], dp2[idx],
+                     x_v[idx]), f"{path}: t = {t[idx[0]]:.2f} .. {t[idx[-1]]:.2f} s",
+            _Record(t, q, dq, p1, p2, held))
 
 
 def _geometry(q: np.ndarray, scenario: Scenario) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -168,9 +185,102 @@ def _least_squares(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return x, cov_s / np.outer(scale, scale), math.sqrt(float(r @ r) / len(y))
 
 
-def identify(runs: list[str | Path], scenario: Scenario) -> Identification:
+#: The refinement's parameters. The friction stays the linear fit's: each window starts from an
+#: estimated bristle state (the steady one), whose error the refinement would put into sigma0
+#: and sigma2 (tried: sigma0 39 % off with a 0.4 % standard deviation).
+REFINED = ("arm.inertia_kg_m2", "arm.mass_kg", "truth.bulk_modulus_pa",
+           "truth.leakage_m3_per_s_pa", "valve.flow_gain_m2_per_s_sqrt_pa")
+#: Windows of the simulation-error refinement: this long, this many per run at most.
+WINDOW_S, WINDOWS_PER_RUN = 0.5, 24
+#: Residual scales: an angle error of this many rad weighs as a pressure error of this many Pa.
+ANGLE_SCALE_RAD, PRESSURE_SCALE_PA = 1e-5, 1e4
+
+
+def _with_values(scenario: Scenario, values: dict[str, float]) -> Scenario:
+    import dataclasses
+
+    tables: dict[str, dict[str, float]] = {}
+    for key, value in values.items():
+        table, name = key.split(".")
+        tables.setdefault(table, {})[name] = value
+    return dataclasses.replace(scenario, **{t: dataclasses.replace(getattr(scenario, t), **kv)
+                                            for t, kv in tables.items()})
+
+
+def _windows(records: list[_Record], scenario: Scenario) -> list[tuple[_Record, int, int]]:
+    period = scenario.timing.control_period_s
+    n = max(2, int(round(WINDOW_S / period)))
+    out = []
+    for rec in records:
+        usable = np.flatnonzero((rec.t >= rec.t[0] + EDGE_S) & (rec.t <= rec.t[-1] - EDGE_S - WINDOW_S))
+        if usable.size == 0:
+            continue
+        starts = usable[np.linspace(0, usable.size - 1, min(WINDOWS_PER_RUN, usable.size)).astype(int)]
+        out += [(rec, int(i0), n) for i0 in starts]
+    return out
+
+
+def _simulation_residuals(values: dict[str, float], scenario: Scenario,
+                          windows: list[tuple[_Record, int, int]]) -> np.ndarray:
+    """(q, P1, P2) simulated over each window from its measured start (the bristles at their
+    steady state), driven by the recorded spool, less the recorded ones, scaled."""
+    from plant_emulator import kernels
+
+    candidate = _with_values(scenario, values)
+    params = kernels.pack_parameters(candidate, candidate.supply.supply_pressure_pa)
+    period = scenario.timing.control_period_s
+    substeps = scenario.timing.plant_substeps
+    h = period / substeps
+    z_of = lambda v: float(_z_steady(np.array([v]), scenario)[0])   # noqa: E731
+    out = []
+    step = kernels.rk4_substeps
+    for rec, i0, n in windows:
+        t, q, dq, p1, p2 = rec.t[i0], rec.q[i0], rec.dq[i0], rec.p1[i0], rec.p2[i0]
+        z = z_of(dq)
+        sim = np.empty((n, 3))
+        for j in range(n):
+            t, q, dq, p1, p2, z, _n1, _n2 = step(t, q, dq, p1, p2, z, float(rec.x_v[i0 + j]), h,
+                                                 substeps, params)
+            sim[j] = (q, p1, p2)
+        k = slice(i0 + 1, i0 + 1 + n)
+        out.append((sim[:, 0] - rec.q[k]) / ANGLE_SCALE_RAD)
+        out.append((sim[:, 1] - rec.p1[k]) / PRESSURE_SCALE_PA)
+        out.append((sim[:, 2] - rec.p2[k]) / PRESSURE_SCALE_PA)
+    return np.concatenate(out)
+
+
+def refine(linear: dict[str, float], scenario: Scenario, records: list[_Record]
+           ) -> tuple[dict[str, float], dict[str, float], float, float]:
+    """The simulation-error refinement (``scipy.optimize.least_squares``) from the linear fit:
+    short windows of every run simulated from their measured start with the recorded spool,
+    in the logarithms of the parameters (they stay positive).
+
+    Returns (values, standard deviations, RMS scaled residual before, after)."""
+    from scipy.optimize import least_squares
+
+    windows = _windows(records, scenario)
+    keys = [k for k in REFINED if linear.get(k, 0.0) > 0.0]
+    x0 = np.log([linear[k] for k in keys])
+
+    fixed = {k: v for k, v in linear.items() if k not in keys}
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        return _simulation_residuals({**fixed, **dict(zip(keys, np.exp(x)))}, scenario, windows)
+
+    r0 = fun(x0)
+    sol = least_squares(fun, x0, method="trf", x_scale="jac", max_nfev=60)
+    r = sol.fun
+    dof = max(1, r.size - len(keys))
+    cov = (r @ r / dof) * np.linalg.pinv(sol.jac.T @ sol.jac)
+    values = dict(zip(keys, np.exp(sol.x)))
+    stds = {k: values[k] * math.sqrt(max(cov[i, i], 0.0)) for i, k in enumerate(keys)}
+    return values, stds, float(np.sqrt(np.mean(r0 ** 2))), float(np.sqrt(np.mean(r ** 2)))
+
+
+def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True) -> Identification:
     """Fit the parameters from the run directories ``runs`` (see the module docstring);
     ``scenario`` gives the known side (geometry, supply, valve spool, friction shape).
+    ``refined``: follow the linear fit with the simulation-error refinement (:func:`refine`).
 
     Raises:
         IdentificationError: a run is too short, lacks a channel, or nothing moved.
@@ -179,7 +289,7 @@ def identify(runs: list[str | Path], scenario: Scenario) -> Identification:
         raise IdentificationError("no run directories given")
     parts = [_samples(Path(r), scenario) for r in runs]
     s = _Samples(*(np.concatenate([getattr(p[0], f) for p in parts]) for f in _Samples.__dataclass_fields__))
-    sources = [p[1] for p in parts]
+    sources = [str(p[1]) for p in parts]
     arm, cyl = scenario.arm, scenario.cylinder
     lever, v1, v2 = _geometry(s.q, scenario)
     if np.ptp(s.q) < 1e-4:
@@ -214,19 +324,27 @@ def identify(runs: list[str | Path], scenario: Scenario) -> Identification:
                         note or ("" if ok else "not excited enough: its standard deviation is "
                                  f"{std / abs(value):.0%} of it" if value else "not excited enough"))
 
-    estimates = [
-        est("arm.inertia_kg_m2", x_m[0], cov_m[0, 0]),
-        est("arm.mass_kg", x_m[1], cov_m[1, 1]),
-        est("truth.sigma0_nm_per_rad", x_m[2], cov_m[2, 2]),
-        est("truth.sigma2_nm_s_per_rad", x_m[3], cov_m[3, 3]),
-        est("truth.bulk_modulus_pa", derived[0], cov_d[0, 0]),
-        est("truth.leakage_m3_per_s_pa", derived[1], cov_d[1, 1]),
-        est("valve.flow_gain_m2_per_s_sqrt_pa", derived[2], cov_d[2, 2]),
+    linear = {"arm.inertia_kg_m2": (x_m[0], cov_m[0, 0]), "arm.mass_kg": (x_m[1], cov_m[1, 1]),
+              "truth.sigma0_nm_per_rad": (x_m[2], cov_m[2, 2]),
+              "truth.sigma2_nm_s_per_rad": (x_m[3], cov_m[3, 3]),
+              "truth.bulk_modulus_pa": (derived[0], cov_d[0, 0]),
+              "truth.leakage_m3_per_s_pa": (derived[1], cov_d[1, 1]),
+              "valve.flow_gain_m2_per_s_sqrt_pa": (derived[2], cov_d[2, 2])}
+    notes = []
+    if refined:
+        values, stds, before, after = refine({k: v for k, (v, _var) in linear.items()}, scenario,
+                                             [p[2] for p in parts])
+        notes.append(f"simulation-error refinement: scaled residual RMS {before:.4g} -> {after:.4g}")
+        if after <= before:
+            linear.update({k: (values[k], stds[k] ** 2) for k in values})
+        else:
+            notes.append("the refinement did not improve on the linear fit; its values are kept")
+    estimates = [est(k, v, var) for k, (v, var) in linear.items()] + [
         Estimate("truth.sigma1_nm_s_per_rad", math.nan, math.nan, False,
                  "not identified: the bristle damping acts within a velocity reversal, faster "
                  "than the recording resolves"),
     ]
-    ident = Identification(estimates, sources, rms_m, rms_h)
+    ident = Identification(estimates, sources, rms_m, rms_h, notes)
     for e in estimates:
         if not e.identified:
             ident.notes.append(f"{e.key}: {e.note}")
