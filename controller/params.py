@@ -434,13 +434,16 @@ class TrajectoryParams:
 
 @dataclass(frozen=True)
 class StudyCase:
-    """One case of the paper's study: a trajectory and the valve widths it is run at."""
+    """One case: a trajectory (the paper's, or a motion file) and the valve widths it is run at."""
 
     name: str = _f()
-    trajectory: TrajectoryParams = _f()
     eps_m: tuple[float, ...] = _f(doc="valve epsilons to run")
     valve_mode: str = _f(choices=VALVE_MODES)
     duration_s: float = _f(0.0, lo_open=True)
+    trajectory: TrajectoryParams | None = _f(default=None, doc="the paper's q_d (Section 4)")
+    motion: str = _f(default="", doc=(
+        "instead of trajectory: a motion file, a .csv table or a .toml sequence "
+        "(hil/loops/motion_files.py), relative to the scenario file"))
 
 
 @dataclass(frozen=True)
@@ -557,6 +560,9 @@ def _check_number(value: Any, meta: Mapping[str, Any], where: str) -> None:
 
 
 def _convert(tp: Any, value: Any, meta: Mapping[str, Any], where: str) -> Any:
+    args = typing.get_args(tp)
+    if type(None) in args and len(args) == 2:                  # X | None: a given value is an X
+        tp = next(a for a in args if a is not type(None))
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
@@ -644,6 +650,8 @@ def _validate_relations(obj: Any, where: str) -> None:
             raise ConfigError(f"{where}.theta_min[3]: theta_4min must be > 0 (it divides u_s, eq. 39)")
         if not obj.z_min_rad <= obj.z_hat0_rad <= obj.z_max_rad:
             raise ConfigError(f"{where}.z_hat0_rad: must lie in [z_min_rad, z_max_rad]")
+    if isinstance(obj, StudyCase) and (obj.trajectory is None) == (not obj.motion):
+        raise ConfigError(f"{where}: give exactly one of trajectory and motion")
     if isinstance(obj, TimingParams) and obj.plant_substeps < 4:
         raise ConfigError(f"{where}.plant_substeps: must be >= 4")
     _validate_sensors_and_spool(obj, where)
@@ -663,9 +671,13 @@ def _validate_estimation(est: "EstimationParams", where: str) -> None:
                           f"'adaptive', got 'none'")
 
 
-def load_scenario_mapping(data: Mapping[str, Any], source: str = "<mapping>") -> Scenario:
-    """Build a :class:`Scenario` from a parsed TOML document (see ``scenarios/paper.toml``)."""
+def load_scenario_mapping(data: Mapping[str, Any], source: str = "<mapping>",
+                          base_dir: Path | None = None) -> Scenario:
+    """Build a :class:`Scenario` from a parsed TOML document (see ``scenarios/paper.toml``);
+    a case's relative ``motion`` path is taken relative to ``base_dir`` (default: as given)."""
     data = dict(data)
+    if base_dir is not None:
+        data = with_motion_paths_resolved(data, base_dir)
     required = ["scenario", "timing", "arm", "cylinder", "supply", "valve", "friction", "truth",
                 "disturbance", "initial", "arc", "pid", "case", "sweep"]
     optional = ["sensors", "start", "spool", "estimation"]
@@ -734,7 +746,21 @@ def load_scenario(path: str | Path) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-    return load_scenario_mapping(data, str(path))
+    return load_scenario_mapping(data, str(path), base_dir=path.resolve().parent)
+
+
+def with_motion_paths_resolved(data: Mapping[str, Any], base_dir: Path) -> dict[str, Any]:
+    """``data`` (a parsed scenario) with each case's relative ``motion`` path made absolute
+    against ``base_dir`` (the scenario file's directory)."""
+    data = dict(data)
+    cases = data.get("case")
+    if isinstance(cases, list):
+        data["case"] = [
+            {**c, "motion": str((Path(base_dir) / c["motion"]).resolve())}
+            if isinstance(c, Mapping) and isinstance(c.get("motion"), str) and c["motion"]
+            and not Path(c["motion"]).is_absolute() else c
+            for c in cases]
+    return data
 
 
 def paper_scenario_path() -> Path:

@@ -9,7 +9,7 @@ to Parquet as they finish and consolidates the table; :mod:`.runner` is ``hil ca
 one run with its telemetry; :mod:`.bench` measures the engines' overhead and scaling.
 
 Imports allowed: controller.errors, controller.params, controller.trajectory, controller.motion,
-    hil.loops.offline,
+    hil.loops.offline, hil.loops.motion_files,
     hil.telemetry
 Imports forbidden: can, cantools, canopen
 """

@@ -52,9 +52,10 @@ from scipy import stats
 from scipy.stats import qmc
 
 from controller.errors import ArcHilError, ConfigError, TrajectoryError
-from controller.params import Scenario, load_scenario_mapping
 from controller.motion import check_motion
-from controller.trajectory import PaperTrajectory
+from controller.params import Scenario, load_scenario_mapping, with_motion_paths_resolved
+from controller.trajectory import start_from
+from hil.loops.motion_files import case_reference
 
 #: Controllers a campaign may name (those of the study).
 CONTROLLERS = ("ARCBF", "ARCF", "ARCB", "PID")
@@ -378,8 +379,8 @@ def check_sample(scenario: Scenario, cases: tuple[str, ...], duration_s: float |
     for name in cases:
         case = scenario.case(name)
         try:
-            check_motion(PaperTrajectory(case.trajectory), 0.0, duration_s or case.duration_s,
-                         scenario, "its trajectory")
+            check_motion(start_from(case_reference(case, scenario), 0.0, scenario.initial.q_rad, 0.0),
+                         0.0, duration_s or case.duration_s, scenario, "its trajectory")
         except TrajectoryError as exc:
             raise CampaignError(f"{where}: case {name!r}: {exc}") from exc
     if within_theta_bounds:
@@ -432,7 +433,8 @@ def load_campaign_mapping(data: Mapping[str, Any], source: str, base_dir: Path,
     if scenario_path is None:
         scenario_path = (base_dir / scenario_ref).resolve()
     try:
-        base_mapping = tomllib.loads(scenario_path.read_text(encoding="utf-8"))
+        base_mapping = with_motion_paths_resolved(
+            tomllib.loads(scenario_path.read_text(encoding="utf-8")), scenario_path.parent)
     except OSError as exc:
         raise CampaignError(f"{where} scenario: cannot read {scenario_path}: {exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:

@@ -46,8 +46,8 @@ from controller.motion import (
     Segment,
     move_limits_for,
 )
-from controller.params import Scenario
-from controller.trajectory import Reference
+from controller.params import Scenario, StudyCase
+from controller.trajectory import PaperTrajectory, Reference
 
 #: Fewest rows of a table (a degree-5 spline needs 6).
 MIN_TABLE_ROWS = 6
@@ -198,6 +198,13 @@ def load_motion(path: str | Path, scenario: Scenario) -> Reference:
     if suffix == ".toml":
         return load_sequence(path, scenario)
     raise TrajectoryError(f"{path}: a motion file is a .csv table or a .toml sequence")
+
+
+def case_reference(case: StudyCase, scenario: Scenario) -> Reference:
+    """What a scenario case tracks: its motion file, or the paper's trajectory."""
+    if case.motion:
+        return load_motion(case.motion, scenario)
+    return PaperTrajectory(case.trajectory)
 
 
 def move_to(target_deg: float, scenario: Scenario, v_max_deg_s: float | None = None,

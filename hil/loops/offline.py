@@ -9,9 +9,10 @@ from dataclasses import dataclass
 from controller.params import Scenario, StudyCase
 from controller.registry import make_controller
 from controller.motion import check_motion
-from controller.trajectory import PaperTrajectory, Reference, start_from
+from controller.trajectory import Reference, start_from
 from hil.loops.inprocess import InProcessLink
 from hil.loops.lockstep import run_lockstep
+from hil.loops.motion_files import case_reference
 from hil.loops.metrics import tracking_metrics
 from hil.loops.recording import Recorder, Recording, TrackingRecorder
 from hil.loops.telemetry_sink import TelemetrySink
@@ -56,7 +57,7 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     """
     duration_s = case.duration_s if duration_s is None else duration_s
     what = f"case {case.name}" if trajectory is None else "trajectory"
-    trajectory = PaperTrajectory(case.trajectory) if trajectory is None else trajectory
+    trajectory = case_reference(case, scenario) if trajectory is None else trajectory
     check_motion(start_from(trajectory, 0.0, scenario.initial.q_rad, scenario.start.blend_s), 0.0,
                  duration_s, scenario, what)
     controller = make_controller(controller_name, scenario, trajectory)

@@ -38,7 +38,7 @@ from controller.errors import ConfigError, TrajectoryError
 from controller.motion import Hold, check_motion, excitation_for
 from controller.params import Scenario
 from controller.registry import CONTROLLERS, make_controller
-from controller.trajectory import PaperTrajectory, Reference, start_from
+from controller.trajectory import Reference, start_from
 from hil.can.busconfig import open_bus, safe_shutdown
 from hil.can.canlog import CanLog
 from hil.can.canopen.links import (
@@ -55,7 +55,7 @@ from hil.can.native.realtime_link import RealtimeCanLink
 from hil.can.native.sensor_set import sensor_set
 from hil.loops.clock import LoopClock, realtime_priority
 from hil.loops.lockstep import run_lockstep_supervised
-from hil.loops.motion_files import load_motion, move_to
+from hil.loops.motion_files import case_reference, load_motion, move_to
 from hil.loops.plausibility import PlausibilityMonitor, limits_for
 from hil.loops.realtime import RealtimeLoop
 from hil.loops.recording import Recorder
@@ -168,9 +168,9 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
 
 
 def node_trajectory(options: NodeOptions, scenario: Scenario, case) -> Reference:
-    """What the run tracks: the case's trajectory, or ``--hold``, ``--move-to``, ``--motion`` or
-    ``--excite``,
-    checked before any valve moves (:func:`controller.motion.check_motion`).
+    """What the run tracks: the case's trajectory (or its motion file), or ``--hold``,
+    ``--move-to``, ``--motion`` or ``--excite``, checked before any valve moves
+    (:func:`controller.motion.check_motion`).
 
     A hold and a move start where the arm is at activation. Before the run a move is checked
     from both ends of the workspace (its target must lie inside, and its limits must be within
@@ -201,8 +201,9 @@ def node_trajectory(options: NodeOptions, scenario: Scenario, case) -> Reference
         check_motion(start, 0.0, options.duration_s, scenario,
                      "--excite" if options.excite else str(options.motion))
         return motion
-    trajectory = PaperTrajectory(case.trajectory)
-    check_motion(trajectory, 0.0, options.duration_s, scenario, f"case {case.name}")
+    trajectory = case_reference(case, scenario)
+    start = start_from(trajectory, 0.0, scenario.initial.q_rad, 0.0)
+    check_motion(start, 0.0, options.duration_s, scenario, f"case {case.name}")
     return trajectory
 
 

@@ -53,3 +53,23 @@ def test_pressures_are_clamped_and_counted(params):
     *_, p1, p2, _z, n1, n2 = kernels.rk4_substeps(0.0, 0.1, 1.0, 0.0, 4e6, 0.0, 0.0, 1.25e-4, 4,
                                                  params)
     assert p1 == params[kernels.P_PR] and n1 > 0 and n2 == 0 and not math.isnan(p2)
+
+
+def test_a_plant_compiles_its_kernels_before_it_runs():
+    """Constructing a plant compiles (or loads) every kernel for the types it passes; a run
+    then compiles nothing more (a compilation inside a running loop took 3 s once)."""
+    from pathlib import Path
+
+    from controller.params import load_scenario
+    from plant_emulator.plant import HydraulicArmPlant
+
+    rig = load_scenario(Path(__file__).resolve().parents[2] / "controller" / "scenarios" / "rig.toml")
+    plant = HydraulicArmPlant(rig)                 # spool dynamics, a delay, a history
+    names = ("rk4_substeps", "rk4_spool_substep", "derivatives", "valve_flows", "friction_n")
+    before = {n: len(getattr(kernels, n).signatures) for n in names}
+    assert all(before.values())
+    for k in range(20):
+        plant.advance(0.5 if k % 2 else -0.5, 1e-3, 8)
+    plant.acceleration()
+    plant.flows(1e-5, 8e6, 4e6)
+    assert {n: len(getattr(kernels, n).signatures) for n in names} == before

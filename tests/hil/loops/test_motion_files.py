@@ -108,3 +108,39 @@ def test_bad_sequences_are_refused_by_segment(tmp_path, paper, text, message):
 def test_a_motion_file_of_another_kind_is_refused(tmp_path, paper):
     with pytest.raises(TrajectoryError, match="a .csv table or a .toml sequence"):
         load_motion(tmp_path / "x.json", paper)
+
+
+def _scenario_with_case(tmp_path, case_toml: str):
+    from controller.params import paper_scenario_path
+
+    text = paper_scenario_path().read_text() + "\n" + case_toml
+    path = tmp_path / "scenario.toml"
+    path.write_text(text)
+    return path
+
+
+def test_a_scenario_case_can_name_a_motion_file(tmp_path):
+    from controller.params import load_scenario
+    from hil.loops.offline import run_offline
+
+    (tmp_path / "job.toml").write_text('[[segment]]\nmove_to_deg = 2.0\n\n[[segment]]\nhold_s = 1.0\n')
+    path = _scenario_with_case(tmp_path, '[[case]]\nname = "job"\nmotion = "job.toml"\n'
+                                         'eps_m = [1.0e-5]\nvalve_mode = "backlash"\nduration_s = 6.0\n')
+    scenario = load_scenario(path)
+    case = scenario.case("job")
+    assert case.trajectory is None and case.motion == str((tmp_path / "job.toml").resolve())
+    result = run_offline(scenario, case, "ARCBF", 6.0)
+    assert result.recording["q_d_rad"][-1] == pytest.approx(math.radians(2.0))
+    assert result.metrics["max_abs_deg"] < 0.01
+
+
+@pytest.mark.parametrize("keys", ['motion = "job.toml"\ntrajectory = { amplitude_rad = 0.1, '
+                                  'omega_rad_s = 0.5, ramp_rate_per_s = 0.1 }\n', ''])
+def test_a_case_has_a_trajectory_or_a_motion_not_both_or_neither(tmp_path, keys):
+    from controller.errors import ConfigError
+    from controller.params import load_scenario
+
+    path = _scenario_with_case(tmp_path, '[[case]]\nname = "job"\neps_m = [1.0e-5]\n'
+                                         f'valve_mode = "backlash"\nduration_s = 6.0\n{keys}')
+    with pytest.raises(ConfigError, match="give exactly one of trajectory and motion"):
+        load_scenario(path)
