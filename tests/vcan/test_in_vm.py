@@ -86,7 +86,9 @@ def test_vcan_tier_in_vm(tmp_path: Path) -> None:
     # A VM that does not boot raises VmBootError / VmTimeoutError here: a failure, not a skip.
     result = vcan_vm.run_in_vm(
         command, workdir=REPO_ROOT, results_dir=results, timeout_s=VM_TIMEOUT_S,
-        extra_env={"PYTHONDONTWRITEBYTECODE": "1", "PYTEST_ADDOPTS": "",
+        # NUMBA_DISABLE_JIT: the plant's kernels as plain Python (the same numbers); under the
+        # VM's software emulation importing numba alone takes about 40 s per process
+        extra_env={"PYTHONDONTWRITEBYTECODE": "1", "PYTEST_ADDOPTS": "", "NUMBA_DISABLE_JIT": "1",
                    "PYTHONPATH": os.pathsep.join(
                        p for p in (str(REPO_ROOT), os.environ.get("PYTHONPATH")) if p)},
         on_output=stream)
