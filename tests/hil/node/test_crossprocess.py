@@ -270,7 +270,7 @@ def test_canopen_lockstep_over_the_hub_reproduces_the_offline_run(paper, tmp_pat
     m = result.metrics
     print(f"CANopen lockstep over the hub: {m['timing']['ticks_per_wall_s']:.0f} ticks/s, "
           f"RMS {m['rms_deg']:.6g} deg (offline {offline.metrics['rms_deg']:.6g})")
-    assert m["outcome"] == "completed" and m["samples_recorded"] == 6001
+    assert m["outcome"] == "completed" and m["samples_recorded"] == 6001, m["supervisor"]
     assert m["rms_deg"] == pytest.approx(offline.metrics["rms_deg"], rel=0.01)
     assert m["rig"]["stop"] == "valve DISABLED, nodes STOPPED"
     assert len(_read_log(result.rundir.can_log_path)) == m["can_log"]["frames"]
@@ -288,7 +288,7 @@ def test_canopen_realtime_over_the_hub_tracks_with_sync_from_the_producer(tmp_pa
     figures = bench(options, peer_rt_priority=40, command_timeout_s=0.5, emit=lambda text: None)
     print(f"CANopen real time over the hub: RMS {figures['rms_deg']:.3g} deg, misses "
           f"{figures['deadline_miss_rate']:.3%}")
-    assert figures["outcome"] == "completed" and figures["protocol"] == "canopen"
+    assert figures["outcome"] == "completed" and figures["protocol"] == "canopen", figures
     assert figures["rms_deg"] < REALTIME_RMS_BOUND_DEG
     metrics = json.loads((Path(figures["run_directory"]) / "metrics.json").read_text())
     assert metrics["rig"]["sync_source"] == "producer"

@@ -126,7 +126,7 @@ def test_canopen_lockstep_reproduces_the_offline_run_and_stops_the_rig(paper, tm
     m = result.metrics
     print(f"CANopen lockstep: RMS {m['rms_deg']:.6g} deg, offline {offline.metrics['rms_deg']:.6g} deg, "
           f"{m['timing']['ticks_per_wall_s']:.0f} ticks/s")
-    assert result.state is State.INACTIVE and m["outcome"] == "completed"
+    assert result.state is State.INACTIVE and m["outcome"] == "completed", m["supervisor"]
     assert m["samples_recorded"] == len(offline.recording) == 10001
     assert m["rms_deg"] == pytest.approx(offline.metrics["rms_deg"], rel=0.01)
     assert m["max_abs_deg"] == pytest.approx(offline.metrics["max_abs_deg"], rel=0.02)
@@ -154,7 +154,8 @@ def test_demo_rig_matches_the_native_demo(tmp_path):
     rig = run_demo(NodeOptions(mode="lockstep", duration_s=3.0, out=tmp_path / "rig",
                                rt_priority=None, rig=RIG), emit=lambda text: None)
     print(f"demo RMS: native {native.metrics['rms_deg']:.6g} deg, CANopen {rig.metrics['rms_deg']:.6g} deg")
-    assert rig.metrics["outcome"] == native.metrics["outcome"] == "completed"
+    assert rig.metrics["outcome"] == native.metrics["outcome"] == "completed", (
+        rig.metrics["supervisor"], native.metrics["supervisor"])
     assert rig.metrics["rms_deg"] == pytest.approx(native.metrics["rms_deg"], rel=0.02)
     assert {p.name for p in rig.rundir.path.iterdir()} == {p.name for p in native.rundir.path.iterdir()}
     assert rig.metrics["link"]["valve"]["status_word"] == 0x000F            # ACTIVE, last seen
@@ -191,7 +192,7 @@ def test_rig_scenario_over_canopen_reproduces_its_offline_run(tmp_path):
         pair.close()
     m = result.metrics
     print(f"rig scenario over CANopen: RMS {m['rms_deg']:.6g} deg, offline {offline.metrics['rms_deg']:.6g}")
-    assert m["outcome"] == "completed"
+    assert m["outcome"] == "completed", m["supervisor"]
     assert m["rms_deg"] == pytest.approx(offline.metrics["rms_deg"], rel=0.05)
     enabled = [p for node in m["rig"]["pdos"].values() for p in node if p["enabled"]]
     assert not any(p["mapping"] == ["0x20000020", "0x20010020"] for p in enabled)   # no rate, no accel
@@ -261,7 +262,7 @@ def _fault_run(paper, tmp_path, inject, *, duration_s: float = 3.0, at_s: float 
     m = result.metrics
     assert result.state is State.FAULT and m["outcome"] == "fault"
     assert result.exit_status == 1
-    assert at_s - 0.01 <= m["controller_time_s"] < duration_s
+    assert at_s - 0.01 <= m["controller_time_s"] < duration_s, m["supervisor"]
     frames = _read_blf(result.rundir.can_log_path)
     assert len(frames) == m["can_log"]["frames"]
     safe = [f for f in frames if f.arbitration_id == VALVE_RPDO

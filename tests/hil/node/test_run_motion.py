@@ -65,7 +65,7 @@ def test_move_to_over_the_bus_in_lockstep(tmp_path, rig):
     options = _options(out=tmp_path, move_to_deg=1.0, v_max_deg_s=2.0, duration_s=1.5,
                        rig=shipped_rig_path() if rig else None)
     result = run_demo(options, emit=lambda text: None)
-    assert result.metrics["outcome"] == "completed"
+    assert result.metrics["outcome"] == "completed", result.metrics["supervisor"]
     rec = read_recording(result.rundir.path)
     assert rec["q_d_rad"][-1] == pytest.approx(math.radians(1.0))
     assert abs(math.degrees(rec["q_rad"][-1]) - 1.0) < 0.01
@@ -76,7 +76,7 @@ def test_move_to_over_the_bus_in_lockstep(tmp_path, rig):
 def test_hold_in_real_time(tmp_path):
     result = run_demo(_options(out=tmp_path, mode="realtime", hold=True, duration_s=1.0),
                       emit=lambda text: None)
-    assert result.metrics["outcome"] == "completed"
+    assert result.metrics["outcome"] == "completed", result.metrics["supervisor"]
     rec = read_recording(result.rundir.path)
     assert np.all(rec["q_d_rad"] == rec["q_d_rad"][0])
     assert result.metrics["max_abs_deg"] < 0.01
