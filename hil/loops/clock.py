@@ -13,6 +13,7 @@ import ctypes
 import gc
 import os
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from typing import Protocol
@@ -99,9 +100,22 @@ def realtime_priority(priority: int | None) -> Iterator[int | None]:
             pass
 
 
+#: Depth of nested :func:`gc_paused` blocks (the outermost one unfreezes the heap).
+_gc_pause_depth = 0
+_gc_pause_lock = threading.Lock()
+
+
 @contextlib.contextmanager
 def gc_paused(enabled: bool = True) -> Iterator[None]:
-    """Collect, freeze and disable the garbage collector for the block; restore after."""
+    """Collect, freeze and disable the garbage collector for the block; restore after.
+
+    A full collection walks the whole heap: most of a second for a large one, longer than a
+    CANopen node's heartbeat consumer time. The controller node therefore pauses the collector
+    before its bring-up (:func:`hil.node.run.run_controller_node`), and the loop's own block,
+    nested in that one, collects only what was allocated since the heap was frozen. The
+    outermost block unfreezes the heap.
+    """
+    global _gc_pause_depth
     if not enabled:
         yield
         return
@@ -109,9 +123,15 @@ def gc_paused(enabled: bool = True) -> Iterator[None]:
     gc.collect()
     gc.freeze()
     gc.disable()
+    with _gc_pause_lock:
+        _gc_pause_depth += 1
     try:
         yield
     finally:
-        gc.unfreeze()
+        with _gc_pause_lock:
+            _gc_pause_depth -= 1
+            outermost = _gc_pause_depth == 0
+        if outermost:
+            gc.unfreeze()
         if was_enabled:
             gc.enable()

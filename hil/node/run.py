@@ -53,7 +53,7 @@ from hil.can.native.links import controller_can_filters
 from hil.can.native.lockstep_link import LockstepCanLink
 from hil.can.native.realtime_link import RealtimeCanLink
 from hil.can.native.sensor_set import sensor_set
-from hil.loops.clock import LoopClock, realtime_priority
+from hil.loops.clock import LoopClock, gc_paused, realtime_priority
 from hil.loops.lockstep import run_lockstep_supervised
 from hil.loops.motion_files import case_reference, load_motion, move_to
 from hil.loops.plausibility import PlausibilityMonitor, limits_for
@@ -274,6 +274,10 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
         timing_stats = None
         period = node_period_s(options, scenario)
         master = None
+        # the collector collected and frozen before the bring-up: a full collection of a large
+        # heap (most of a second) between the bring-up and the first SYNC outlasts the nodes'
+        # heartbeat consumer times; the loop's own collection is then of what came since
+        closing.enter_context(gc_paused())
         if prepared.rig is not None:
             master, link = _bring_up_rig(bus, prepared, log, period, stop, emit, info)
             closing.callback(master.close)

@@ -423,6 +423,7 @@ class CanopenLockstepLink(CanopenLinkBase):
         """
         if self._pending:
             raise ProtocolError("lockstep: a sample was read and not answered")
+        self._drain_queued(self._handle)            # the heartbeats queued since the last read
         self.supervise()
         start = self._monotonic()
         deadline = start + self.timeout_s

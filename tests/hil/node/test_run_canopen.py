@@ -11,6 +11,7 @@ CAN log holds every frame a sniffer on the same bus saw go to or from it.
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import threading
 import time
@@ -143,6 +144,74 @@ def test_canopen_lockstep_reproduces_the_offline_run_and_stops_the_rig(paper, tm
     assert int.from_bytes(rpdos[-1].data[:2], "little") == 0x0003
     on_disk = json.loads((result.rundir.path / "metrics.json").read_text())
     assert on_disk["rms_deg"] == pytest.approx(m["rms_deg"])
+
+
+def _large_heap(full_collection_s: float) -> list:
+    """Objects enough that a full garbage collection takes ``full_collection_s`` here (a long
+    test session's heap: a collection that took 0.78 s once faulted every CANopen run on its
+    heartbeat consumer time). Lists, which the collector always tracks, a million at a time."""
+    import gc
+    gc.disable()                                   # no collections while it is built
+    try:
+        heap = [[[i] for i in range(1_000_000)]]
+        start = time.perf_counter()
+        gc.collect()
+        per_million_s = time.perf_counter() - start
+        while len(heap) < 60:
+            while len(heap) < min(60, math.ceil(1.2 * full_collection_s / per_million_s)):
+                heap.append([[i] for i in range(1_000_000)])
+            start = time.perf_counter()
+            gc.collect()
+            took_s = time.perf_counter() - start
+            if took_s >= full_collection_s:
+                break
+            per_million_s = took_s / len(heap)
+    finally:
+        gc.enable()
+    return heap
+
+
+def test_a_large_heap_does_not_fault_the_bring_up_on_heartbeats(paper, tmp_path):
+    """The collector's full collection (it holds the interpreter: the rig's heartbeats wait)
+    comes before the bring-up, not between it and the first SYNC."""
+    rig = load_rig(RIG)
+    heap = _large_heap(1.5 * rig.valve.heartbeat_timeout_s)
+    pair = Pair(paper)
+    try:
+        result = _run(pair, _options(tmp_path, 0.5))
+    finally:
+        pair.close()
+        del heap
+    assert result.metrics["outcome"] == "completed", result.metrics["supervisor"]
+    # the controller never fell silent for a consumer time: NMT, SYNC, SDO requests, RPDOs
+    # and its heartbeat, from the bring-up's first frame to the run's last
+    sent_ids = {0x000, 0x080, 0x700 + rig.master.node_id} | {0x600 + n.node_id for n in rig.nodes} \
+        | {pdo.cob_id for n in rig.nodes for pdo in n.rpdos}
+    sent = [f.timestamp for f in pair.sniffed if f.arbitration_id in sent_ids]
+    assert len(sent) > 500 and max(np.diff(sent)) < rig.valve.heartbeat_timeout_s
+
+
+def test_heartbeats_queued_before_the_first_sync_count(paper, tmp_path, monkeypatch):
+    """A pause between the bring-up and the first SYNC while the devices go on (here the loop's
+    collection made to take 0.5 s, the consumer time 0.35 s): the heartbeats that came in it
+    are taken before their ages are judged."""
+    import gc as gc_module
+
+    import hil.loops.clock as clock
+
+    collect = gc_module.collect
+
+    def slow_collect(*args):
+        time.sleep(0.5)
+        return collect(*args)
+
+    monkeypatch.setattr(clock.gc, "collect", slow_collect)
+    pair = Pair(paper)
+    try:
+        result = _run(pair, _options(tmp_path, 0.5))
+    finally:
+        pair.close()
+    assert result.metrics["outcome"] == "completed", result.metrics["supervisor"]
 
 
 @pytest.mark.slow
