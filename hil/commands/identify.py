@@ -7,7 +7,8 @@ scenario's) and writes its run directory. ``hil identify RUN... [--scenario S] -
 fits inertia, gravity term, friction, flow gain, bulk modulus and leakage from run
 directories and writes a scenario TOML fragment (each value with its standard deviation and
 the runs it came from, and what could not be identified); ``--scenario-out FILE`` also writes
-the whole scenario with them, for ``hil run --scenario``.
+the whole scenario with them, for ``hil run --scenario``. ``hil identify-bench [--scenario S]
+[--seed N]`` measures the identification's aims on an arm drawn from a seed (exit 1: missed).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import tomllib
 from pathlib import Path
 
 from controller.params import load_scenario, load_scenario_mapping, paper_scenario_path
+from hil.identification import bench as identification_bench
 from hil.identification.excite import EXCITATION_S, run_excitation
 from hil.identification.fit import apply, fragment, identify
 
@@ -44,6 +46,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      help="also write the whole scenario with the identified values")
     idf.set_defaults(func=_identify)
 
+    bench = subparsers.add_parser(
+        "identify-bench", help="measure identification's aims on an arm drawn from a seed",
+        description=identification_bench.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    bench.add_argument("--scenario", type=Path, default=None,
+                       help="the scenario the arm is drawn about (default: the paper's; "
+                            "controller/scenarios/rig.toml for the rig's)")
+    bench.add_argument("--seed", type=int, nargs="+", default=[5], metavar="N",
+                       help="the draw (default 5); several: each in turn, then how many met the aims")
+    bench.add_argument("--duration-s", type=float, default=EXCITATION_S,
+                       help=f"length of the excitation's multi-sine (default {EXCITATION_S:g} s)")
+    bench.add_argument("--out", type=Path, default=None, help="keep the excitation run here")
+    bench.set_defaults(func=_bench)
+
 
 def _excite(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario or paper_scenario_path())
@@ -69,6 +84,19 @@ def _identify(args: argparse.Namespace) -> int:
         args.scenario_out.write_text(_to_toml(mapping))
         print(f"hil identify: wrote {args.scenario_out} (hil run --scenario {args.scenario_out})")
     return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    met = []
+    for seed in args.seed:
+        result = identification_bench.run_bench(args.scenario or paper_scenario_path(), seed,
+                                                out=args.out, excitation_s=args.duration_s)
+        print(result.table(), end="\n\n" if len(args.seed) > 1 else "\n", flush=True)
+        met.append((seed, not result.misses(), result.ratio))
+    if len(met) > 1:
+        print(f"identify-bench: aims met on {sum(ok for _s, ok, _r in met)} of {len(met)} draws; "
+              + ", ".join(f"seed {s} {'met' if ok else 'MISSED'} (RMS ratio {r:.3g})" for s, ok, r in met))
+    return 0 if all(ok for _s, ok, _r in met) else 1
 
 
 def _to_toml(mapping: dict) -> str:

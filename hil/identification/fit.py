@@ -5,22 +5,29 @@ From each run's recording only what a rig measures is used: the encoder angle q,
 pressures P1 and P2, the valve command u and, where the valve reports it, the spool position
 (CiA 408's spool actual value; else x_v = k_i u). dq and ddq come from a local polynomial of
 degree 5 through q, dP1 and dP2 the same through the pressures (Savitzky-Golay filters of
-degree 5 over :data:`DIFFERENTIATION_WINDOW_S`: offline, so centred, without lag). Known: the geometry, the supply,
-the spool gain, eps and mode, and the friction shape N (the catalogue side of the scenario).
+degree 5 over :data:`DIFFERENTIATION_WINDOW_S`: offline, so centred, without lag). Known (the
+catalogue side of the scenario): the geometry, the supply, the spool gain, eps and mode, the
+friction shape N, sigma1, the disturbance d1, and the sensors' dynamics: the encoder's latency
+is undone by Taylor's series (:func:`_angle_now`), the transducers' first-order lag by
+p = y + tau y' (:func:`_unlagged`).
 
-* **Mechanics, eq. (5), linear in its parameters.** With the bristles at their steady state
-  z = dq / N(dq) (eq. 7), the friction is sigma0 z + sigma2 dq, and
-  D(q)(P1 A1 - P2 A2) - d1(t) = J ddq + m g L4 cos(q + beta0) + sigma0 z_ss(dq) + sigma2 dq,
-  solved for (J, m, sigma0, sigma2).
+* **Mechanics, eq. (5), linear in (J, m, sigma0, sigma2).** The bristle state z follows eq. (7)
+  driven by the measured rate (:func:`_bristle_state`), and
+  D(q)(P1 A1 - P2 A2) + d1(t) - sigma1 dz = J ddq + m g L4 cos(q + beta0) + sigma0 z + sigma2 dq,
+  every term low-passed alike below :data:`MECHANICS_BAND_HZ` (:func:`_band_limited`).
 * **Hydraulics, eq. (9), linear in (beta, beta C_t, beta k_q).** V1 dP1 = beta (-A1 D dq) -
   beta C_t (P1 - P2) + beta k_q f1 and V2 dP2 = beta A2 D dq + beta C_t (P1 - P2) - beta k_q f2,
   with f1, f2 the flows of eqs. (14)-(19) per unit k_q at the spool position.
+* **Refinement** (:func:`refine`): J, m, beta, C_t and k_q by simulation error.
 
-Each value's standard deviation is the fit's (sigma^2 (A^T A)^-1 with the residual variance,
-through the ratios by the delta method). A parameter whose relative standard deviation exceeds
-:data:`IDENTIFIED_REL_STD` is reported as not identified (the excitation does not reach it),
-and sigma1 always is: the bristle damping acts in the microseconds around a velocity reversal
-that a recording at the control rate does not resolve.
+Each value's standard deviation is the fit's (sigma^2 (A^T A)^-1 with the residual variance
+scaled for the residual's correlation, :func:`correlation_factor`; through the ratios by the
+delta method). It measures the noise, not the sensors' static errors: on the rig scenario the
+transducers' offsets leave sigma2 5 % off at a 1 % standard deviation. A parameter whose
+relative standard deviation exceeds :data:`IDENTIFIED_REL_STD`, or that came out negative, is
+reported as not identified; so is sigma0 when the runs hold fewer than :data:`MIN_REVERSALS`
+velocity reversals, and sigma1 always (the bristle damping acts within a reversal, faster than
+a recording at the control rate resolves; the scenario's value is kept).
 """
 
 from __future__ import annotations
@@ -91,6 +98,16 @@ class _Record:
     p2: np.ndarray
     x_v: np.ndarray
     """The spool position over each period (row i -> [t_i, t_i+1])."""
+    p1_sensed: np.ndarray
+    p2_sensed: np.ndarray
+    """The smoothed measured pressures: the transducers' lag state a window starts from."""
+    p1_chamber: np.ndarray
+    p2_chamber: np.ndarray
+    """The chamber pressures under the transducers' lag (:func:`_unlagged`): a window's start."""
+    q_now: np.ndarray
+    """The smoothed angle at the sample instants (:func:`_angle_now`): a window's start."""
+    z: np.ndarray
+    """The bristle state driven by the measured rate (:func:`_bristle_state`): a window's start."""
 
 
 @dataclass(frozen=True)
@@ -104,16 +121,39 @@ class _Samples:
     dp1: np.ndarray
     dp2: np.ndarray
     x_v: np.ndarray
+    reversals: int
+    """Velocity reversals among the samples of the torque balance."""
+    mech_columns: np.ndarray
+    mech_torque: np.ndarray
+    """Eq. (5)'s regressors (ddq, g L4 cos(q + beta0), z, dz, dq) and its left side, each
+    band-limited (:func:`_band_limited`) over the whole run before the samples were taken."""
 
 
-def _smoothed(t: np.ndarray, y: np.ndarray, window_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(y, dy/dt, d2y/dt2) by a Savitzky-Golay filter of degree 5 over ``window_s`` (the
-    recording's samples are equally spaced: one control period)."""
+def _smoothed(t: np.ndarray, y: np.ndarray, window_s: float, derivatives: int = 2
+              ) -> tuple[np.ndarray, ...]:
+    """(y, dy/dt, ..., d^n y/dt^n), n = ``derivatives``, by a Savitzky-Golay filter of degree 5
+    over ``window_s`` (the recording's samples are equally spaced: one control period)."""
     from scipy.signal import savgol_filter
 
     dt = float(np.median(np.diff(t)))
     n = max(7, int(round(window_s / dt)) | 1)
-    return tuple(savgol_filter(y, n, 5, deriv=k, delta=dt) for k in (0, 1, 2))
+    return tuple(savgol_filter(y, n, 5, deriv=k, delta=dt) for k in range(derivatives + 1))
+
+
+def _angle_now(smoothed: tuple[np.ndarray, ...], scenario: Scenario) -> tuple[np.ndarray, ...]:
+    """(q, dq, ddq) at the sample instants from the encoder's smoothed y and its first three
+    derivatives.
+
+    The encoder reports q at t - latency (``[sensors.encoder] latency_s``, known like the
+    geometry), so q(t) = y(t + latency), by Taylor's series to the third derivative. Left in,
+    the rig scenario's 0.1 ms shifted J ddq by J latency omega^2 dq in the torque balance: at
+    the 27 Hz the rig's valve oscillated with, three times the viscous friction.
+    """
+    y, dy, ddy, dddy = smoothed
+    d = scenario.sensors.encoder.latency_s
+    if d == 0.0:
+        return y, dy, ddy
+    return y + d * dy + 0.5 * d * d * ddy, dy + d * ddy + 0.5 * d * d * dddy, ddy + d * dddy
 
 
 def _samples(path: Path, scenario: Scenario, window_s: float = DIFFERENTIATION_WINDOW_S
@@ -131,18 +171,103 @@ def _samples(path: Path, scenario: Scenario, window_s: float = DIFFERENTIATION_W
     finite = np.isfinite(q) & np.isfinite(p1) & np.isfinite(p2) & np.isfinite(x_v)
     if not finite.all():
         raise IdentificationError(f"{path}: {int((~finite).sum())} periods without q, P1, P2 or u")
-    qs, dq, ddq = _smoothed(t, q, window_s)
-    p1s, dp1, _ = _smoothed(t, p1, window_s)
-    p2s, dp2, _ = _smoothed(t, p2, window_s)
+    qs, dq, ddq = _angle_now(_smoothed(t, q, window_s, 3), scenario)
+    p1m, p2m = _smoothed(t, p1, window_s), _smoothed(t, p2, window_s)
+    (p1s, dp1), (p2s, dp2) = (_unlagged(sm, scenario) for sm in (p1m, p2m))
     keep = (t >= t[0] + EDGE_S) & (t <= t[-1] - EDGE_S)
     step = max(1, int(round(1.0 / (FIT_RATE_HZ * float(np.median(np.diff(t)))))))
     idx = np.flatnonzero(keep)[::step]
     # the spool over [t_i, t_i+1]: the position reported at t_i+1 (the command of period i)
     held = np.append(spool[1:], spool[-1]) if np.isfinite(spool).all() \
         else scenario.valve.spool_gain_m_per_v * u
+    z, dz, settled = _bristle_state(t, dq, scenario)
+    columns, torque = _mechanics(t, qs, dq, ddq, p1s, p2s, z, dz, scenario)
+    rate_hz = 1.0 / float(np.median(np.diff(t)))
+    columns, torque = _band_limited(columns, rate_hz), _band_limited(torque, rate_hz)
+    mech = idx[settled[idx]]
     return (_Samples(t[idx], qs[idx], dq[idx], ddq[idx], p1s[idx], p2s[idx], dp1[idx], dp2[idx],
-                     x_v[idx]), f"{path}: t = {t[idx[0]]:.2f} .. {t[idx[-1]]:.2f} s",
-            _Record(t, q, dq, p1, p2, held))
+                     x_v[idx], _reversals(dq[mech]), columns[mech], torque[mech]),
+            f"{path}: t = {t[idx[0]]:.2f} .. {t[idx[-1]]:.2f} s",
+            _Record(t, q, dq, p1, p2, held, p1m[0], p2m[0], p1s, p2s, qs, z))
+
+
+#: Velocity reversals the runs must hold for sigma0 (see :func:`_reversals`).
+MIN_REVERSALS = 4
+#: A reversal is a change of sign between rates of at least this size [rad/s].
+REVERSAL_RATE_RAD_S = 1e-3
+
+
+def _reversals(dq: np.ndarray) -> int:
+    """Changes of the rate's sign, counting only rates beyond +-REVERSAL_RATE_RAD_S (a rest
+    with noise on it reverses nothing)."""
+    signs = np.sign(dq[np.abs(dq) >= REVERSAL_RATE_RAD_S])
+    return int(np.count_nonzero(np.diff(signs)))
+
+
+def _mechanics(t, q, dq, ddq, p1, p2, z, dz, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (5) linear in (J, m, sigma0, sigma2):
+    D (P1 A1 - P2 A2) + d1 - sigma1 dz = J ddq + m g L4 cos(q + beta0) + sigma0 z + sigma2 dq,
+    with z from eq. (7) driven by the measured rate and sigma1 the scenario's (see
+    :func:`identify`). Returns (regressors, left side)."""
+    arm, cyl, d = scenario.arm, scenario.cylinder, scenario.disturbance
+    lever, _v1, _v2 = _geometry(q, scenario)
+    torque = lever * (p1 * cyl.area1_m2 - p2 * cyl.area2_m2) \
+        + d.amplitude_nm * np.sin(d.angular_frequency_rad_s * t) - scenario.truth.sigma1_nm_s_per_rad * dz
+    return np.column_stack([ddq, arm.gravity_m_s2 * arm.l4_m * np.cos(q + arm.beta0_rad), z, dq]), torque
+
+
+#: The bristle state is taken as known once its initial error has decayed this many times
+#: e (exp(-5): 0.7 %): the state at rest is a history nobody measured.
+BRISTLE_SETTLING = 5.0
+
+
+def _bristle_state(t: np.ndarray, dq: np.ndarray, scenario: Scenario
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(z, dz/dt, settled) of eq. (7), dz/dt = dq - N(dq) z, driven by the measured rate ``dq``.
+
+    The friction's shape N is known (the catalogue side), so the bristle state is a known
+    filter of the rate: each period solved exactly with dq held, z <- g + (z - g) exp(-N h),
+    g = dq / N(dq) its steady state. Taking z at that steady state instead (as the fit did)
+    missed its lag behind the rate, 1 / N = 0.06 .. 2.7 s against the excitation's 0.8 .. 20 s
+    periods, and put the viscous friction 15 .. 33 % off on most draws.
+
+    Its start is not known (at rest z keeps whatever the last motion left), so ``settled``
+    marks the samples after the integral of N dt since the start reached
+    :data:`BRISTLE_SETTLING`: a second of motion, or a quarter of a minute at rest. Only those
+    enter the torque balance (with the first ones in, sigma0 came out 17 % off on a run of one
+    move).
+    """
+    from controller.model import friction_n
+
+    fr = scenario.friction
+    z, dz, decay = np.empty_like(dq), np.empty_like(dq), np.empty_like(dq)
+    n0 = friction_n(float(dq[0]), fr)
+    zk = float(dq[0]) / n0
+    decayed = 0.0
+    last = len(dq) - 1
+    for k, v in enumerate(dq.tolist()):
+        nk = friction_n(v, fr)
+        z[k], dz[k], decay[k] = zk, v - nk * zk, decayed
+        if k < last:
+            steady = v / nk
+            h = t[k + 1] - t[k]
+            zk = steady + (zk - steady) * math.exp(-nk * h)
+            decayed += nk * h
+    return z, dz, decay >= BRISTLE_SETTLING
+
+
+def _unlagged(smoothed: tuple[np.ndarray, np.ndarray, np.ndarray], scenario: Scenario
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(p, dp/dt) of a chamber from its transducer's smoothed (y, dy/dt, d2y/dt2).
+
+    The transducers' sensing element is a first-order lag tau y' = p - y, tau from the data
+    sheet's rise time (``[sensors.pressure] rise_time_s``, known like the geometry), so
+    p = y + tau y' and p' = y' + tau y''. Left in, the 0.68 ms of the rig scenario's class put
+    the inertia 10 % and the mass 7 % off (the valve's spool makes the pressures fast).
+    """
+    y, dy, ddy = smoothed
+    tau = scenario.sensors.pressure.time_constant_s
+    return (y + tau * dy, dy + tau * ddy) if tau > 0.0 else (y, dy)
 
 
 def _geometry(q: np.ndarray, scenario: Scenario) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -155,13 +280,6 @@ def _geometry(q: np.ndarray, scenario: Scenario) -> tuple[np.ndarray, np.ndarray
     return lever, cyl.v01_m3 + cyl.area1_m2 * xp, cyl.v02_m3 - cyl.area2_m2 * xp
 
 
-def _z_steady(dq: np.ndarray, scenario: Scenario) -> np.ndarray:
-    """dq / N(dq) of eq. (8): the bristle deflection at steady sliding."""
-    fr = scenario.friction
-    return ((fr.fs_rad - fr.fc_rad) * (np.tanh(fr.c1_s_per_rad * dq) - np.tanh(fr.c2_s_per_rad * dq))
-            + fr.fc_rad * np.tanh(fr.c3_s_per_rad * dq))
-
-
 def _unit_flows(x_v: np.ndarray, p1: np.ndarray, p2: np.ndarray, scenario: Scenario):
     """(f1, f2): Q1, Q2 of eqs. (14)-(19) per unit k_q."""
     eps = scenario.valve.signed_eps_m
@@ -172,6 +290,28 @@ def _unit_flows(x_v: np.ndarray, p1: np.ndarray, p2: np.ndarray, scenario: Scena
     return pos * ssqrt(ps - p1) - neg * ssqrt(p1 - pr), pos * ssqrt(p2 - pr) - neg * ssqrt(ps - p2)
 
 
+#: The mechanics' regression is fitted below this frequency [Hz] (the excitation's five lie
+#: under 1.5 Hz), every term filtered alike (zero phase), so the equation still holds.
+MECHANICS_BAND_HZ = 5.0
+
+
+def _band_limited(columns: np.ndarray, rate_hz: float, cutoff_hz: float = MECHANICS_BAND_HZ
+                  ) -> np.ndarray:
+    """``columns`` (one run, sampled at ``rate_hz``) low-passed along time (a zero-phase
+    4th-order Butterworth), over the whole run so that its ends' transients fall in the edges
+    the fit leaves out.
+
+    Above the excitation, the torque balance holds less well than below it: the bristles are
+    not at their steady state z = dq / N(dq) in a valve's 27 Hz oscillation, and every sensor's
+    own dynamics weigh more. Filtering each term alike keeps the equation (it is linear in
+    the parameters) and drops those frequencies.
+    """
+    from scipy.signal import butter, sosfiltfilt
+
+    sos = butter(4, cutoff_hz, fs=rate_hz, output="sos")
+    return sosfiltfilt(sos, columns, axis=0)
+
+
 def _least_squares(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """x, its covariance and the residual RMS of y ~ a x, columns scaled for conditioning."""
     scale = np.linalg.norm(a, axis=0)
@@ -180,14 +320,41 @@ def _least_squares(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray
     x = x_s / scale
     r = y - a @ x
     dof = max(1, len(y) - a.shape[1])
-    s2 = float(r @ r) / dof
+    s2 = float(r @ r) / dof * correlation_factor(r)
     cov_s = s2 * np.linalg.pinv((a / scale).T @ (a / scale))
     return x, cov_s / np.outer(scale, scale), math.sqrt(float(r @ r) / len(y))
 
 
-#: The refinement's parameters. The friction stays the linear fit's: each window starts from an
-#: estimated bristle state (the steady one), whose error the refinement would put into sigma0
-#: and sigma2 (tried: sigma0 39 % off with a 0.4 % standard deviation).
+def _identified(value: float, variance: float) -> bool:
+    """Positive, and its standard deviation within :data:`IDENTIFIED_REL_STD` of it."""
+    return value > 0.0 and math.sqrt(max(variance, 0.0)) <= IDENTIFIED_REL_STD * value
+
+
+def correlation_factor(residual: np.ndarray, max_lag: int = 400) -> float:
+    """N / N_eff for a residual whose samples are correlated: 1 + 2 sum_k rho_k, over the lags
+    up to the first at which its autocorrelation rho_k stops being positive.
+
+    sigma^2 (A^T A)^-1 takes the residual as white. A filtered regression's residual (or a
+    simulation error, smooth by nature) is not, and without this factor the standard
+    deviations came out tens of times smaller than the errors (sigma1 "identified" at 4 %,
+    60 % off).
+    """
+    r = residual - residual.mean()
+    c0 = float(r @ r)
+    if c0 == 0.0:
+        return 1.0
+    factor = 1.0
+    for k in range(1, min(max_lag, len(r) - 1)):
+        rho = float(r[:-k] @ r[k:]) / c0
+        if rho <= 0.0:
+            break
+        factor += 2.0 * rho
+    return factor
+
+
+#: The refinement's parameters. The friction stays the linear fit's (tried with each window
+#: starting from the bristles' steady state: sigma0 went 39 % off; they now start from
+#: :func:`_bristle_state`, not tried again).
 REFINED = ("arm.inertia_kg_m2", "arm.mass_kg", "truth.bulk_modulus_pa",
            "truth.leakage_m3_per_s_pa", "valve.flow_gain_m2_per_s_sqrt_pa")
 #: Windows of the simulation-error refinement: this long, this many per run at most.
@@ -223,7 +390,8 @@ def _windows(records: list[_Record], scenario: Scenario) -> list[tuple[_Record, 
 def _simulation_residuals(values: dict[str, float], scenario: Scenario,
                           windows: list[tuple[_Record, int, int]]) -> np.ndarray:
     """(q, P1, P2) simulated over each window from its measured start (the bristles at their
-    steady state), driven by the recorded spool, less the recorded ones, scaled."""
+    steady state), driven by the recorded spool, through the sensors' known latency and lag,
+    less the recorded ones, scaled."""
     from plant_emulator import kernels
 
     candidate = _with_values(scenario, values)
@@ -231,17 +399,26 @@ def _simulation_residuals(values: dict[str, float], scenario: Scenario,
     period = scenario.timing.control_period_s
     substeps = scenario.timing.plant_substeps
     h = period / substeps
-    z_of = lambda v: float(_z_steady(np.array([v]), scenario)[0])   # noqa: E731
+    latency = scenario.sensors.encoder.latency_s
+    tau = scenario.sensors.pressure.time_constant_s
+    # the transducers' lag over one period, the pressure linear in it (as the emulator's sensors)
+    a = math.exp(-period / tau) if tau > 0.0 else 0.0
+    c = tau / period * (1.0 - a)
     out = []
     step = kernels.rk4_substeps
     for rec, i0, n in windows:
-        t, q, dq, p1, p2 = rec.t[i0], rec.q[i0], rec.dq[i0], rec.p1[i0], rec.p2[i0]
-        z = z_of(dq)
+        t, q, dq = rec.t[i0], rec.q_now[i0], rec.dq[i0]
+        p1, p2 = rec.p1_chamber[i0], rec.p2_chamber[i0]
+        y1, y2 = rec.p1_sensed[i0], rec.p2_sensed[i0]
+        z = rec.z[i0]
         sim = np.empty((n, 3))
         for j in range(n):
+            p10, p20 = p1, p2
             t, q, dq, p1, p2, z, _n1, _n2 = step(t, q, dq, p1, p2, z, float(rec.x_v[i0 + j]), h,
                                                  substeps, params)
-            sim[j] = (q, p1, p2)
+            y1 = p1 + (y1 - p10) * a - (p1 - p10) * c
+            y2 = p2 + (y2 - p20) * a - (p2 - p20) * c
+            sim[j] = (q - latency * dq, y1, y2)            # what the encoder reports
         k = slice(i0 + 1, i0 + 1 + n)
         out.append((sim[:, 0] - rec.q[k]) / ANGLE_SCALE_RAD)
         out.append((sim[:, 1] - rec.p1[k]) / PRESSURE_SCALE_PA)
@@ -271,7 +448,7 @@ def refine(linear: dict[str, float], scenario: Scenario, records: list[_Record]
     sol = least_squares(fun, x0, method="trf", x_scale="jac", max_nfev=60)
     r = sol.fun
     dof = max(1, r.size - len(keys))
-    cov = (r @ r / dof) * np.linalg.pinv(sol.jac.T @ sol.jac)
+    cov = (r @ r / dof) * correlation_factor(r) * np.linalg.pinv(sol.jac.T @ sol.jac)
     values = dict(zip(keys, np.exp(sol.x)))
     stds = {k: values[k] * math.sqrt(max(cov[i, i], 0.0)) for i, k in enumerate(keys)}
     return values, stds, float(np.sqrt(np.mean(r0 ** 2))), float(np.sqrt(np.mean(r ** 2)))
@@ -288,20 +465,22 @@ def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True
     if not runs:
         raise IdentificationError("no run directories given")
     parts = [_samples(Path(r), scenario) for r in runs]
-    s = _Samples(*(np.concatenate([getattr(p[0], f) for p in parts]) for f in _Samples.__dataclass_fields__))
+    s = _Samples(**{f: (sum(getattr(p[0], f) for p in parts) if f == "reversals" else
+                        np.concatenate([getattr(p[0], f) for p in parts]))
+                    for f in _Samples.__dataclass_fields__})
     sources = [str(p[1]) for p in parts]
     arm, cyl = scenario.arm, scenario.cylinder
     lever, v1, v2 = _geometry(s.q, scenario)
     if np.ptp(s.q) < 1e-4:
         raise IdentificationError("the arm did not move in these runs: nothing to identify")
 
-    # eq. (5): D (P1 A1 - P2 A2) - d1 = J ddq + m g L4 cos(q + beta0) + sigma0 z_ss + sigma2 dq
-    d = scenario.disturbance
-    torque = lever * (s.p1 * cyl.area1_m2 - s.p2 * cyl.area2_m2) \
-        - d.amplitude_nm * np.sin(d.angular_frequency_rad_s * s.t)
-    a_mech = np.column_stack([s.ddq, arm.gravity_m_s2 * arm.l4_m * np.cos(s.q + arm.beta0_rad),
-                              _z_steady(s.dq, scenario), s.dq])
-    x_m, cov_m, rms_m = _least_squares(a_mech, torque)
+    x_m, cov_m, rms_m = _least_squares(s.mech_columns, s.mech_torque)     # eq. (5)
+    notes_for: dict[str, str] = {}
+    if s.reversals < MIN_REVERSALS:
+        notes_for["truth.sigma0_nm_per_rad"] = (
+            f"not identified: the runs reverse the arm's motion {s.reversals} times; the bristle "
+            f"stiffness shows in the reversals, {MIN_REVERSALS} at least (between them it is one "
+            "with the Coulomb level)")
 
     # eq. (9): both chambers, linear in (beta, beta C_t, beta k_q)
     f1, f2 = _unit_flows(s.x_v, s.p1, s.p2, scenario)
@@ -319,10 +498,15 @@ def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True
 
     def est(key: str, value: float, var: float, note: str = "") -> Estimate:
         std = math.sqrt(max(var, 0.0))
-        ok = value > 0.0 and std <= IDENTIFIED_REL_STD * abs(value)
-        return Estimate(key, float(value), std, ok,
-                        note or ("" if ok else "not excited enough: its standard deviation is "
-                                 f"{std / abs(value):.0%} of it" if value else "not excited enough"))
+        ok = _identified(value, var) and not note
+        if note or ok:
+            pass
+        elif value <= 0.0:
+            note = (f"came out {value:.3g}, not positive: the model does not explain the runs "
+                    "there (not excited enough, or a sensor's error larger than its effect)")
+        else:
+            note = f"not excited enough: its standard deviation is {std / value:.0%} of it"
+        return Estimate(key, float(value), std, ok, note)
 
     linear = {"arm.inertia_kg_m2": (x_m[0], cov_m[0, 0]), "arm.mass_kg": (x_m[1], cov_m[1, 1]),
               "truth.sigma0_nm_per_rad": (x_m[2], cov_m[2, 2]),
@@ -332,17 +516,18 @@ def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True
               "valve.flow_gain_m2_per_s_sqrt_pa": (derived[2], cov_d[2, 2])}
     notes = []
     if refined:
-        values, stds, before, after = refine({k: v for k, (v, _var) in linear.items()}, scenario,
-                                             [p[2] for p in parts])
+        # what the linear fit did not identify stays the scenario's in the simulation
+        usable = {k: v for k, (v, var) in linear.items() if est(k, v, var).identified}
+        values, stds, before, after = refine(usable, scenario, [p[2] for p in parts])
         notes.append(f"simulation-error refinement: scaled residual RMS {before:.4g} -> {after:.4g}")
         if after <= before:
             linear.update({k: (values[k], stds[k] ** 2) for k in values})
         else:
             notes.append("the refinement did not improve on the linear fit; its values are kept")
-    estimates = [est(k, v, var) for k, (v, var) in linear.items()] + [
-        Estimate("truth.sigma1_nm_s_per_rad", math.nan, math.nan, False,
-                 "not identified: the bristle damping acts within a velocity reversal, faster "
-                 "than the recording resolves"),
+    estimates = [est(k, v, var, notes_for.get(k, "")) for k, (v, var) in linear.items()] + [
+        Estimate("truth.sigma1_nm_s_per_rad", scenario.truth.sigma1_nm_s_per_rad, math.nan, False,
+                 "not identified, the scenario's value kept: the bristle damping acts within a "
+                 "velocity reversal, faster than a recording at the control rate resolves"),
     ]
     ident = Identification(estimates, sources, rms_m, rms_h, notes)
     for e in estimates:
@@ -388,7 +573,8 @@ def design_values(ident: Identification, scenario: Scenario) -> dict:
     th = list(scenario.arc.theta_hat0)
     beta = got.get("truth.bulk_modulus_pa")
     values = {0: got.get("truth.sigma0_nm_per_rad"),
-              2: (scenario.truth.sigma1_nm_s_per_rad + got["truth.sigma2_nm_s_per_rad"])
+              2: (got.get("truth.sigma1_nm_s_per_rad", scenario.truth.sigma1_nm_s_per_rad)
+                  + got["truth.sigma2_nm_s_per_rad"])
               if "truth.sigma2_nm_s_per_rad" in got else None,
               3: kq * scenario.valve.spool_gain_m_per_v * beta if kq and beta else None,
               4: beta,

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import copy
-import random
 import tomllib
 
 import numpy as np
@@ -11,26 +9,15 @@ import pytest
 
 from controller.params import load_scenario, load_scenario_mapping, paper_scenario_path
 from hil.cli import main
+from hil.identification.bench import drawn_truth_mapping
 from hil.identification.excite import run_excitation
 from hil.identification.fit import Estimate, Identification, IdentificationError, apply, fragment, identify
 from hil.loops.offline import run_offline
 from hil.node.rundir import RecordingWriter, RunDirectory, read_recording
 
-#: key -> the paper's value; the truth of the test is each one 20-50 % up or down (seeded).
-DRAWN = {"arm.inertia_kg_m2": 1.5e5, "arm.mass_kg": 1.0e4, "truth.sigma0_nm_per_rad": 1.0e6,
-         "truth.sigma2_nm_s_per_rad": 2.5e5, "truth.bulk_modulus_pa": 7.0e8,
-         "truth.leakage_m3_per_s_pa": 5.0e-12,
-         "valve.flow_gain_m2_per_s_sqrt_pa": 1.4285714285714286e-3}
-
 
 def _truth_mapping(seed: int) -> dict:
-    rng = random.Random(seed)
-    mapping = copy.deepcopy(tomllib.loads(paper_scenario_path().read_text()))
-    for key, value in DRAWN.items():
-        table, name = key.split(".")
-        mapping[table][name] = value * (1.0 + rng.choice((-1.0, 1.0)) * rng.uniform(0.2, 0.5))
-    mapping["scenario"]["name"] = f"drawn-{seed}"
-    return mapping
+    return drawn_truth_mapping(tomllib.loads(paper_scenario_path().read_text()), seed)
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +41,8 @@ def test_identification_recovers_the_drawn_arm(excited):
         assert e.value == pytest.approx(value, rel=tolerance.get(key, 0.05)), key
         assert 0.0 < e.std < 0.05 * e.value
     assert not ident.estimate("truth.sigma1_nm_s_per_rad").identified
+    sigma0 = ident.estimate("truth.sigma0_nm_per_rad")          # the excitation reverses often
+    assert sigma0.identified and sigma0.value == pytest.approx(truth.truth.sigma0_nm_per_rad, rel=0.05)
 
 
 def test_arcbf_with_the_identified_scenario_tracks_as_with_the_true_one(excited, paper):
@@ -89,7 +78,9 @@ def test_a_short_run_says_what_it_cannot_give(excited, paper, tmp_path):
     writer.close()
     ident = identify([short.path], paper)
     missing = [e.key for e in ident.estimates if not e.identified]
-    assert "truth.sigma2_nm_s_per_rad" in missing and len(missing) >= 3
+    # one move reverses nothing: the bristle stiffness is one with the Coulomb level there
+    assert set(missing) == {"truth.sigma0_nm_per_rad", "truth.sigma1_nm_s_per_rad"}
+    assert "reverse the arm's motion 0 times" in ident.estimate("truth.sigma0_nm_per_rad").note
     assert all(key in "\n".join(ident.notes) for key in missing)
     text = fragment(ident, paper)
     for key in missing:
