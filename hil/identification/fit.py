@@ -125,7 +125,7 @@ class _Samples:
     """Velocity reversals among the samples of the torque balance."""
     mech_columns: np.ndarray
     mech_torque: np.ndarray
-    """Eq. (5)'s regressors (ddq, g L4 cos(q + beta0), z, dz, dq) and its left side, each
+    """Eq. (5)'s regressors (ddq, g L4 cos(q + beta0), z, dq) and its left side, each
     band-limited (:func:`_band_limited`) over the whole run before the samples were taken."""
 
 
@@ -146,8 +146,9 @@ def _angle_now(smoothed: tuple[np.ndarray, ...], scenario: Scenario) -> tuple[np
 
     The encoder reports q at t - latency (``[sensors.encoder] latency_s``, known like the
     geometry), so q(t) = y(t + latency), by Taylor's series to the third derivative. Left in,
-    the rig scenario's 0.1 ms shifted J ddq by J latency omega^2 dq in the torque balance: at
-    the 27 Hz the rig's valve oscillated with, three times the viscous friction.
+    the rig scenario's 0.1 ms would shift J ddq by J latency omega^2 dq in the torque balance,
+    a viscous-like term: at the 27 Hz the rig's valve oscillated with, of the size of sigma2 dq
+    itself (computed, not measured alone).
     """
     y, dy, ddy, dddy = smoothed
     d = scenario.sensors.encoder.latency_s
@@ -228,8 +229,9 @@ def _bristle_state(t: np.ndarray, dq: np.ndarray, scenario: Scenario
     The friction's shape N is known (the catalogue side), so the bristle state is a known
     filter of the rate: each period solved exactly with dq held, z <- g + (z - g) exp(-N h),
     g = dq / N(dq) its steady state. Taking z at that steady state instead (as the fit did)
-    missed its lag behind the rate, 1 / N = 0.06 .. 2.7 s against the excitation's 0.8 .. 20 s
-    periods, and put the viscous friction 15 .. 33 % off on most draws.
+    misses its lag behind the rate, 1 / N = 0.06 .. 2.7 s against the excitation's 0.8 .. 20 s
+    periods: on the paper's scenario, draws 1-3, sigma2 came out 24-52 % off and the inertia
+    15-20 % (measured with everything else as it is now).
 
     Its start is not known (at rest z keeps whatever the last motion left), so ``settled``
     marks the samples after the integral of N dt since the start reached
@@ -301,10 +303,11 @@ def _band_limited(columns: np.ndarray, rate_hz: float, cutoff_hz: float = MECHAN
     4th-order Butterworth), over the whole run so that its ends' transients fall in the edges
     the fit leaves out.
 
-    Above the excitation, the torque balance holds less well than below it: the bristles are
-    not at their steady state z = dq / N(dq) in a valve's 27 Hz oscillation, and every sensor's
-    own dynamics weigh more. Filtering each term alike keeps the equation (it is linear in
-    the parameters) and drops those frequencies.
+    Above the excitation the torque balance holds less well than below it: ddq and dq there
+    come from the edge of a 50 ms filter's band, and every sensor's own dynamics weigh more.
+    Filtering each term alike keeps the equation (it is linear in the parameters) and drops
+    those frequencies (on the rig scenario, seed 5, before the bristle state and the
+    disturbance's sign were right, it took sigma2 from +13.9 % to +5.4 %).
     """
     from scipy.signal import butter, sosfiltfilt
 
@@ -389,8 +392,8 @@ def _windows(records: list[_Record], scenario: Scenario) -> list[tuple[_Record, 
 
 def _simulation_residuals(values: dict[str, float], scenario: Scenario,
                           windows: list[tuple[_Record, int, int]]) -> np.ndarray:
-    """(q, P1, P2) simulated over each window from its measured start (the bristles at their
-    steady state), driven by the recorded spool, through the sensors' known latency and lag,
+    """(q, P1, P2) simulated over each window from its measured start (the bristles from
+    :func:`_bristle_state`), driven by the recorded spool, through the sensors' known latency and lag,
     less the recorded ones, scaled."""
     from plant_emulator import kernels
 
