@@ -441,6 +441,13 @@ class MultiSine:
 EXCITATION_HZ = (0.05, 0.13, 0.31, 0.7, 1.3)
 
 
+#: The law an excitation runs with unless told otherwise (``hil excite``, ``hil run --excite``).
+#: On an arm 20-50 % away from its scenario, the rig scenario's ARCBF limit-cycled at 27 Hz
+#: through the excitation (8 V RMS of command, saturated 42-67 % of the time on three draws);
+#: its PID, tuned with margins and no model, tracked within 0.1 deg and never saturated.
+EXCITATION_CONTROLLER = "PID"
+
+
 def excitation_for(scenario: Scenario, duration_s: float = 40.0, share: float = 0.35) -> MotionSequence:
     """``hil excite``'s motion: a move to the middle of the workspace, then a multi-sine about it
     that excites every parameter ``hil identify`` fits, within ``share`` of the valve's rate

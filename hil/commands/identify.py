@@ -32,6 +32,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="the emulator's arm, when it is not the scenario's (a scenario TOML)")
     ex.add_argument("--duration-s", type=float, default=EXCITATION_S,
                     help=f"length of the multi-sine (default {EXCITATION_S:g} s)")
+    ex.add_argument("--controller", default=None,
+                    help="the law that tracks the excitation (default PID: before identification "
+                         "the model-based laws are not to be trusted)")
     ex.add_argument("--out", type=Path, default=Path("runs"), help="root of run directories")
     ex.set_defaults(func=_excite)
 
@@ -63,7 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _excite(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario or paper_scenario_path())
     truth = load_scenario(args.truth) if args.truth else None
-    path = run_excitation(scenario, args.out, truth=truth, duration_s=args.duration_s)
+    path = run_excitation(scenario, args.out, truth=truth, duration_s=args.duration_s,
+                          **({"controller": args.controller} if args.controller else {}))
     print(f"hil excite: {path}")
     print(f"next: hil identify {path} --out identified.toml")
     return 0

@@ -2,8 +2,10 @@
 
 The motion is :func:`controller.motion.excitation_for`: a move to the middle of the workspace,
 then a multi-sine of five frequencies (0.05 .. 1.3 Hz) within 35 % of the valve's rate and the
-cylinder's acceleration, checked like any motion before it runs. ARCBF tracks it; the run
-directory holds the recording (``recording.arrows``) and ``metrics.json`` as ``hil run``'s do.
+cylinder's acceleration, checked like any motion before it runs. The PID tracks it
+(:data:`controller.motion.EXCITATION_CONTROLLER`: the model-based laws limit-cycled on arms far from
+their scenario); the run directory holds the recording (``recording.arrows``) and
+``metrics.json`` as ``hil run``'s do.
 
 Here the plant is the emulator's in process (offline, lockstep at the scenario's period), with
 ``truth`` standing for an arm other than the scenario's. On a rig the same motion runs with
@@ -16,7 +18,7 @@ import json
 import math
 from pathlib import Path
 
-from controller.motion import excitation_for
+from controller.motion import EXCITATION_CONTROLLER, excitation_for
 from controller.params import Scenario
 from hil.loops.offline import run_offline
 from hil.node.rundir import RecordingWriter, RunDirectory
@@ -26,7 +28,7 @@ EXCITATION_S = 40.0
 
 
 def run_excitation(scenario: Scenario, out: Path, *, truth: Scenario | None = None,
-                   duration_s: float = EXCITATION_S, controller: str = "ARCBF") -> Path:
+                   duration_s: float = EXCITATION_S, controller: str = EXCITATION_CONTROLLER) -> Path:
     """Run the excitation offline and write its run directory under ``out``; returns it.
 
     Raises:

@@ -18,7 +18,7 @@ p = y + tau y' (:func:`_unlagged`).
 * **Hydraulics, eq. (9), linear in (beta, beta C_t, beta k_q).** V1 dP1 = beta (-A1 D dq) -
   beta C_t (P1 - P2) + beta k_q f1 and V2 dP2 = beta A2 D dq + beta C_t (P1 - P2) - beta k_q f2,
   with f1, f2 the flows of eqs. (14)-(19) per unit k_q at the spool position.
-* **Refinement** (:func:`refine`): J, m, beta, C_t and k_q by simulation error.
+* **Refinement** (:func:`refine`): beta, C_t and k_q by simulation error.
 
 Each value's standard deviation is the fit's (sigma^2 (A^T A)^-1 with the residual variance
 scaled for the residual's correlation, :func:`correlation_factor`; through the ratios by the
@@ -355,11 +355,12 @@ def correlation_factor(residual: np.ndarray, max_lag: int = 400) -> float:
     return factor
 
 
-#: The refinement's parameters. The friction stays the linear fit's (tried with each window
-#: starting from the bristles' steady state: sigma0 went 39 % off; they now start from
-#: :func:`_bristle_state`, not tried again).
-REFINED = ("arm.inertia_kg_m2", "arm.mass_kg", "truth.bulk_modulus_pa",
-           "truth.leakage_m3_per_s_pa", "valve.flow_gain_m2_per_s_sqrt_pa")
+#: The refinement's parameters: the hydraulics'. The mechanics stay the linear fit's, which
+#: is within 0.3 % on the inertia on the rig scenario's draws 3-5 while the refinement, pulling
+#: the simulated windows onto the transducers' offsets, took it to -11 %, -5.8 % and +0.2 %
+#: (and ARCBF's RMS to 3.6 times on draw 3). The friction stays the linear fit's too (tried
+#: with each window starting from the bristles' steady state: sigma0 went 39 % off).
+REFINED = ("truth.bulk_modulus_pa", "truth.leakage_m3_per_s_pa", "valve.flow_gain_m2_per_s_sqrt_pa")
 #: Windows of the simulation-error refinement: this long, this many per run at most.
 WINDOW_S, WINDOWS_PER_RUN = 0.5, 24
 #: Residual scales: an angle error of this many rad weighs as a pressure error of this many Pa.

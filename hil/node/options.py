@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from controller.errors import ConfigError
+from controller.motion import EXCITATION_CONTROLLER
 from controller.params import VALVE_MODES, Scenario, load_paper_scenario, load_scenario
 from controller.registry import CONTROLLERS
 from hil.can.native.realtime_link import DRAIN_MODES
@@ -118,8 +119,9 @@ def add_node_arguments(parser: argparse.ArgumentParser, defaults: NodeOptions = 
     """The controller-node options shared by ``hil run`` and ``hil bench-hil``."""
     d = defaults
     parser.add_argument("--mode", choices=MODES, default=d.mode, help=f"timing mode (default {d.mode})")
-    parser.add_argument("--controller", default=d.controller, choices=sorted(CONTROLLERS),
-                        help=f"control law (default {d.controller})")
+    parser.add_argument("--controller", default=None, choices=sorted(CONTROLLERS),
+                        help=f"control law (default {d.controller}; with --excite, {EXCITATION_CONTROLLER}: "
+                             "before identification the model-based laws are not to be trusted)")
     parser.add_argument("--case", default=d.case, help=f"study case (default {d.case})")
     parser.add_argument("--eps", type=float, default=d.eps_m, metavar="M",
                         help=f"valve epsilon in metres (default {d.eps_m:g}); the emulator must match")
@@ -184,7 +186,9 @@ def add_node_arguments(parser: argparse.ArgumentParser, defaults: NodeOptions = 
 
 
 def options_from_args(args: argparse.Namespace) -> NodeOptions:
-    return NodeOptions(mode=args.mode, controller=args.controller, case=args.case, eps_m=args.eps,
+    excite = getattr(args, "excite", False)
+    controller = args.controller or (EXCITATION_CONTROLLER if excite else NodeOptions.controller)
+    return NodeOptions(mode=args.mode, controller=controller, case=args.case, eps_m=args.eps,
                        valve_mode=args.valve_mode, duration_s=args.duration_s, rate_hz=args.rate_hz,
                        period_s=args.period_s, sensor_timeout_s=args.sensor_timeout_s,
                        lockstep_timeout_s=args.lockstep_timeout_s,

@@ -80,3 +80,42 @@ def test_hold_in_real_time(tmp_path):
     rec = read_recording(result.rundir.path)
     assert np.all(rec["q_d_rad"] == rec["q_d_rad"][0])
     assert result.metrics["max_abs_deg"] < 0.01
+
+
+@pytest.mark.parametrize(("argv", "controller"), [
+    (["run", "--excite"], "PID"),                    # before identification: the model-free law
+    (["run", "--excite", "--controller", "ARCBF"], "ARCBF"),
+    (["run"], "ARCBF"),
+    (["run", "--move-to", "10"], "ARCBF"),
+])
+def test_an_excitation_runs_with_the_pid_unless_told(argv, controller):
+    from hil.cli import build_parser
+    from hil.node.options import options_from_args
+
+    assert options_from_args(build_parser().parse_args(argv)).controller == controller
+
+
+def test_the_rig_scenario_s_pid_excites_an_arm_far_from_it_without_limit_cycling():
+    """The excitation on an arm 20-50 % away from the rig scenario (the identification bench's
+    seed 5): ARCBF with the scenario as shipped saturates through a 27 Hz limit cycle, the PID
+    does not (why hil excite and hil run --excite default to it)."""
+    import tomllib
+
+    from controller.motion import excitation_for
+    from controller.params import load_scenario_mapping, paper_scenario_path
+    from hil.identification.bench import drawn_truth_mapping
+
+    path = paper_scenario_path().with_name("rig.toml")
+    mapping = tomllib.loads(path.read_text())
+    rig = load_scenario_mapping(mapping, "rig")
+    drawn = load_scenario_mapping(drawn_truth_mapping(mapping, 5), "drawn")
+    motion = excitation_for(rig, 10.0)
+    length = motion.duration_s(rig.initial.q_rad) + 0.5
+    saturated = {}
+    for name in ("ARCBF", "PID"):
+        result = run_offline(rig, rig.cases[0], name, length, trajectory=motion, truth=drawn)
+        saturated[name] = float(np.mean(result.recording["saturated"]))
+        if name == "PID":
+            assert result.metrics["max_abs_deg"] < 0.5
+    print("saturated share:", saturated)
+    assert saturated["PID"] == 0.0 and saturated["ARCBF"] > 0.1
