@@ -80,6 +80,29 @@ def friction_n(x2, P):
 
 
 @compiled
+def bristle_filter(t, dq, z, dz, decay, P):
+    """Eq. (7), dz/dt = dq - N(dq) z, driven by a recorded rate: each step solved exactly with
+    dq held, z <- g + (z - g) exp(-N h), g = dq / N(dq). Fills ``z``, ``dz`` and ``decay`` (the
+    integral of N dt since the first sample: how far the unknown start has decayed), from
+    z(0) = g(dq(0)). For ``hil identify`` (hil.identification.fit), where N's shape is fitted."""
+    n = t.shape[0]
+    nk = friction_n(dq[0], P)
+    zk = dq[0] / nk
+    decayed = 0.0
+    for k in range(n):
+        v = dq[k]
+        nk = friction_n(v, P)
+        z[k] = zk
+        dz[k] = v - nk * zk
+        decay[k] = decayed
+        if k + 1 < n:
+            h = t[k + 1] - t[k]
+            steady = v / nk
+            zk = steady + (zk - steady) * math.exp(-nk * h)
+            decayed += nk * h
+
+
+@compiled
 def valve_flows(x_v, p1, p2, P):
     """(Q1, Q2) of eqs. (14)-(19) at spool position ``x_v`` [m]."""
     eps = P[P_EPS]

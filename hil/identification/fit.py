@@ -108,6 +108,9 @@ class _Record:
     """The smoothed angle at the sample instants (:func:`_angle_now`): a window's start."""
     z: np.ndarray
     """The bristle state driven by the measured rate (:func:`_bristle_state`): a window's start."""
+    ddq: np.ndarray
+    idx: np.ndarray
+    """The samples the linear fits use (the edges left out, decimated to FIT_RATE_HZ)."""
 
 
 @dataclass(frozen=True)
@@ -181,15 +184,25 @@ def _samples(path: Path, scenario: Scenario, window_s: float = DIFFERENTIATION_W
     # the spool over [t_i, t_i+1]: the position reported at t_i+1 (the command of period i)
     held = np.append(spool[1:], spool[-1]) if np.isfinite(spool).all() \
         else scenario.valve.spool_gain_m_per_v * u
-    z, dz, settled = _bristle_state(t, dq, scenario)
-    columns, torque = _mechanics(t, qs, dq, ddq, p1s, p2s, z, dz, scenario)
-    rate_hz = 1.0 / float(np.median(np.diff(t)))
-    columns, torque = _band_limited(columns, rate_hz), _band_limited(torque, rate_hz)
-    mech = idx[settled[idx]]
+    record = _Record(t, q, dq, p1, p2, held, p1m[0], p2m[0], p1s, p2s, qs,
+                     _bristle_state(t, dq, scenario)[0], ddq, idx)
+    columns, torque, reversals = _mechanics_rows(record, scenario)
     return (_Samples(t[idx], qs[idx], dq[idx], ddq[idx], p1s[idx], p2s[idx], dp1[idx], dp2[idx],
-                     x_v[idx], _reversals(dq[mech]), columns[mech], torque[mech]),
-            f"{path}: t = {t[idx[0]]:.2f} .. {t[idx[-1]]:.2f} s",
-            _Record(t, q, dq, p1, p2, held, p1m[0], p2m[0], p1s, p2s, qs, z))
+                     x_v[idx], reversals, columns, torque),
+            f"{path}: t = {t[idx[0]]:.2f} .. {t[idx[-1]]:.2f} s", record)
+
+
+def _mechanics_rows(rec: _Record, scenario: Scenario) -> tuple[np.ndarray, np.ndarray, int]:
+    """Eq. (5)'s rows of one run with ``scenario``'s friction shape: (regressors, left side,
+    velocity reversals), band-limited over the whole run, at the kept samples where the
+    bristle state has settled."""
+    z, dz, settled = _bristle_state(rec.t, rec.dq, scenario)
+    columns, torque = _mechanics(rec.t, rec.q_now, rec.dq, rec.ddq, rec.p1_chamber, rec.p2_chamber,
+                                 z, dz, scenario)
+    rate_hz = 1.0 / float(np.median(np.diff(rec.t)))
+    columns, torque = _band_limited(columns, rate_hz), _band_limited(torque, rate_hz)
+    mech = rec.idx[settled[rec.idx]]
+    return columns[mech], torque[mech], _reversals(rec.dq[mech])
 
 
 #: Velocity reversals the runs must hold for sigma0 (see :func:`_reversals`).
@@ -239,22 +252,11 @@ def _bristle_state(t: np.ndarray, dq: np.ndarray, scenario: Scenario
     enter the torque balance (with the first ones in, sigma0 came out 17 % off on a run of one
     move).
     """
-    from controller.model import friction_n
+    from plant_emulator import kernels
 
-    fr = scenario.friction
     z, dz, decay = np.empty_like(dq), np.empty_like(dq), np.empty_like(dq)
-    n0 = friction_n(float(dq[0]), fr)
-    zk = float(dq[0]) / n0
-    decayed = 0.0
-    last = len(dq) - 1
-    for k, v in enumerate(dq.tolist()):
-        nk = friction_n(v, fr)
-        z[k], dz[k], decay[k] = zk, v - nk * zk, decayed
-        if k < last:
-            steady = v / nk
-            h = t[k + 1] - t[k]
-            zk = steady + (zk - steady) * math.exp(-nk * h)
-            decayed += nk * h
+    kernels.bristle_filter(np.ascontiguousarray(t, dtype=float), np.ascontiguousarray(dq, dtype=float),
+                           z, dz, decay, kernels.pack_parameters(scenario, scenario.supply.supply_pressure_pa))
     return z, dz, decay >= BRISTLE_SETTLING
 
 
@@ -355,6 +357,109 @@ def correlation_factor(residual: np.ndarray, max_lag: int = 400) -> float:
     return factor
 
 
+#: The LuGre static shape of eq. (8), fitted by :func:`fit_friction_shape`.
+SHAPE_KEYS = ("friction.fs_rad", "friction.fc_rad", "friction.c1_s_per_rad",
+              "friction.c2_s_per_rad", "friction.c3_s_per_rad")
+#: Torque residual scale of the shape fit [N m] (conditioning only).
+SHAPE_TORQUE_SCALE_NM = 1e3
+
+
+#: A tanh(c v) term of eq. (8) needs the runs' rates toward its knee, c v_99 >= this (v_99 the
+#: 99th percentile of |dq|; tanh(0.5) is 8 % below 0.5): below it the term is linear in v, one
+#: with the viscous sigma2 v. (c2 = 1.5 s/rad came out "identified" 53 % off before this.)
+KNEE_REACH = 0.5
+#: The shape's values are identified within this relative standard deviation (not
+#: IDENTIFIED_REL_STD): their deviations come from a linearisation of a nonlinear fit and hold
+#: no sensor's static error. On the rig scenario fc came out 18 % off at 3.8 %.
+SHAPE_IDENTIFIED_REL_STD = 0.01
+
+
+def _rate_reach(records: list[_Record]) -> float:
+    """The 99th percentile of |dq| over the samples the fits use [rad/s]."""
+    return float(np.percentile(np.abs(np.concatenate([rec.dq[rec.idx] for rec in records])), 99.0))
+
+
+class _ShapeCoordinates:
+    """The shape's free coordinates: log fc, log(fs - fc), then log c2, log(c1 - c2), log c3 for
+    each of c2, c1, c3 the runs reach (:data:`KNEE_REACH`); the others stay the scenario's.
+    So fs > fc > 0 and c1 > c2 > 0, as eq. (8)'s Stribeck hump needs."""
+
+    def __init__(self, scenario: Scenario, free_rates: set[str]) -> None:
+        self.fr, self.free = scenario.friction, free_rates
+
+    def start(self) -> np.ndarray:
+        fr = self.fr
+        x = [math.log(fr.fc_rad), math.log(fr.fs_rad - fr.fc_rad)]
+        if "c2" in self.free:
+            x.append(math.log(fr.c2_s_per_rad))
+        if "c1" in self.free:
+            x.append(math.log(fr.c1_s_per_rad - fr.c2_s_per_rad))
+        if "c3" in self.free:
+            x.append(math.log(fr.c3_s_per_rad))
+        return np.array(x)
+
+    def values(self, x: np.ndarray) -> dict[str, float]:
+        it = iter(x[2:])
+        fc = math.exp(x[0])
+        c2 = math.exp(next(it)) if "c2" in self.free else self.fr.c2_s_per_rad
+        c1 = c2 + math.exp(next(it)) if "c1" in self.free else self.fr.c1_s_per_rad
+        c3 = math.exp(next(it)) if "c3" in self.free else self.fr.c3_s_per_rad
+        return {"friction.fs_rad": fc + math.exp(x[1]), "friction.fc_rad": fc,
+                "friction.c1_s_per_rad": c1, "friction.c2_s_per_rad": c2, "friction.c3_s_per_rad": c3}
+
+
+def fit_friction_shape(records: list[_Record], scenario: Scenario
+                       ) -> tuple[dict[str, float], dict[str, float], float, float, dict[str, str]]:
+    """The LuGre static shape (fs, fc, c1, c2, c3 of eq. 8) by nonlinear least squares on the
+    torque balance, the linear parameters (J, m, sigma0, sigma2) solved for each candidate
+    shape (variable projection), the bristle state refiltered for each. A rate constant whose
+    knee the runs do not reach (:data:`KNEE_REACH`) stays the scenario's.
+
+    Returns (values, standard deviations, RMS torque residual before, after [N m], the reason
+    for each shape key left out)."""
+    from scipy.optimize import least_squares
+
+    fr = scenario.friction
+    reach = _rate_reach(records)
+    left_out = {}
+    for name, c in (("c1", fr.c1_s_per_rad), ("c2", fr.c2_s_per_rad), ("c3", fr.c3_s_per_rad)):
+        if c * reach < KNEE_REACH:
+            left_out[name] = (f"not identified, the scenario's value kept: the runs' rates (99 % "
+                              f"below {reach:.3g} rad/s) stay under its knee 1/{name} = {1.0 / c:.3g} "
+                              "rad/s, where the term is one with the viscous friction")
+    coords = _ShapeCoordinates(scenario, {"c1", "c2", "c3"} - set(left_out))
+    x0 = coords.start()
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        candidate = _with_values(scenario, coords.values(x))
+        rows = [_mechanics_rows(rec, candidate) for rec in records]
+        a = np.concatenate([r[0] for r in rows])
+        a = a / np.linalg.norm(a, axis=0)
+        y = np.concatenate([r[1] for r in rows])
+        theta, *_ = np.linalg.lstsq(a, y, rcond=None)
+        return (y - a @ theta) / SHAPE_TORQUE_SCALE_NM
+
+    r0 = fun(x0)
+    sol = least_squares(fun, x0, method="trf", x_scale="jac", max_nfev=80)
+    r = sol.fun
+    dof = max(1, r.size - len(x0))
+    cov_x = (r @ r / dof) * correlation_factor(r) * np.linalg.pinv(sol.jac.T @ sol.jac)
+    values = coords.values(sol.x)
+    # the shape's standard deviations through the coordinates' Jacobian (central differences)
+    keys = list(values)
+    jac = np.empty((len(keys), len(x0)))
+    for i in range(len(x0)):
+        dx = np.zeros_like(sol.x)
+        dx[i] = 1e-6
+        up, down = coords.values(sol.x + dx), coords.values(sol.x - dx)
+        jac[:, i] = [(up[k] - down[k]) / 2e-6 for k in keys]
+    cov = jac @ cov_x @ jac.T
+    stds = {k: math.sqrt(max(cov[i, i], 0.0)) for i, k in enumerate(keys)}
+    reasons = {f"friction.{name}_s_per_rad": why for name, why in left_out.items()}
+    return (values, stds, float(np.sqrt(np.mean(r0 ** 2))) * SHAPE_TORQUE_SCALE_NM,
+            float(np.sqrt(np.mean(r ** 2))) * SHAPE_TORQUE_SCALE_NM, reasons)
+
+
 #: The refinement's parameters: the hydraulics'. The mechanics stay the linear fit's, which
 #: is within 0.3 % on the inertia on the rig scenario's draws 3-5 while the refinement, pulling
 #: the simulated windows onto the transducers' offsets, took it to -11 %, -5.8 % and +0.2 %
@@ -439,11 +544,15 @@ def refine(linear: dict[str, float], scenario: Scenario, records: list[_Record]
     Returns (values, standard deviations, RMS scaled residual before, after)."""
     from scipy.optimize import least_squares
 
-    windows = _windows(records, scenario)
+    import dataclasses
+
     keys = [k for k in REFINED if linear.get(k, 0.0) > 0.0]
     x0 = np.log([linear[k] for k in keys])
-
     fixed = {k: v for k, v in linear.items() if k not in keys}
+    # the windows' bristles start from the state of the friction shape the fit found
+    shaped = _with_values(scenario, {k: v for k, v in fixed.items() if k.startswith("friction.")})
+    records = [dataclasses.replace(rec, z=_bristle_state(rec.t, rec.dq, shaped)[0]) for rec in records]
+    windows = _windows(records, scenario)
 
     def fun(x: np.ndarray) -> np.ndarray:
         return _simulation_residuals({**fixed, **dict(zip(keys, np.exp(x)))}, scenario, windows)
@@ -458,10 +567,12 @@ def refine(linear: dict[str, float], scenario: Scenario, records: list[_Record]
     return values, stds, float(np.sqrt(np.mean(r0 ** 2))), float(np.sqrt(np.mean(r ** 2)))
 
 
-def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True) -> Identification:
+def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True,
+             friction_shape: bool = True) -> Identification:
     """Fit the parameters from the run directories ``runs`` (see the module docstring);
     ``scenario`` gives the known side (geometry, supply, valve spool, friction shape).
-    ``refined``: follow the linear fit with the simulation-error refinement (:func:`refine`).
+    ``refined``: follow the linear fit with the simulation-error refinement (:func:`refine`);
+    ``friction_shape``: fit the LuGre static shape (:func:`fit_friction_shape`) first.
 
     Raises:
         IdentificationError: a run is too short, lacks a channel, or nothing moved.
@@ -478,13 +589,26 @@ def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True
     if np.ptp(s.q) < 1e-4:
         raise IdentificationError("the arm did not move in these runs: nothing to identify")
 
+    records = [p[2] for p in parts]
     x_m, cov_m, rms_m = _least_squares(s.mech_columns, s.mech_torque)     # eq. (5)
     notes_for: dict[str, str] = {}
+    shape: dict[str, tuple[float, float]] = {}
+    notes = []
     if s.reversals < MIN_REVERSALS:
-        notes_for["truth.sigma0_nm_per_rad"] = (
-            f"not identified: the runs reverse the arm's motion {s.reversals} times; the bristle "
-            f"stiffness shows in the reversals, {MIN_REVERSALS} at least (between them it is one "
-            "with the Coulomb level)")
+        reason = (f"not identified: the runs reverse the arm's motion {s.reversals} times; the "
+                  f"friction's bristle side shows in the reversals, {MIN_REVERSALS} at least "
+                  "(between them it is one with the Coulomb level)")
+        for key in ("truth.sigma0_nm_per_rad", *SHAPE_KEYS):
+            notes_for[key] = reason
+    elif friction_shape:
+        values, stds, before, after, reasons = fit_friction_shape(records, scenario)
+        notes.append(f"friction shape: torque residual RMS {before:.4g} -> {after:.4g} N m")
+        shape = {k: (values[k], stds[k] ** 2) for k in values}
+        notes_for.update(reasons)
+        shaped = _with_values(scenario, values)
+        rows = [_mechanics_rows(rec, shaped) for rec in records]
+        x_m, cov_m, rms_m = _least_squares(np.concatenate([r[0] for r in rows]),
+                                           np.concatenate([r[1] for r in rows]))
 
     # eq. (9): both chambers, linear in (beta, beta C_t, beta k_q)
     f1, f2 = _unit_flows(s.x_v, s.p1, s.p2, scenario)
@@ -502,6 +626,9 @@ def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True
 
     def est(key: str, value: float, var: float, note: str = "") -> Estimate:
         std = math.sqrt(max(var, 0.0))
+        if key in SHAPE_KEYS and not note and std > SHAPE_IDENTIFIED_REL_STD * abs(value):
+            note = (f"not identified: its standard deviation is {std / abs(value):.1%} of it, above "
+                    f"the {SHAPE_IDENTIFIED_REL_STD:.0%} a fitted shape value needs")
         ok = _identified(value, var) and not note
         if note or ok:
             pass
@@ -517,12 +644,11 @@ def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True
               "truth.sigma2_nm_s_per_rad": (x_m[3], cov_m[3, 3]),
               "truth.bulk_modulus_pa": (derived[0], cov_d[0, 0]),
               "truth.leakage_m3_per_s_pa": (derived[1], cov_d[1, 1]),
-              "valve.flow_gain_m2_per_s_sqrt_pa": (derived[2], cov_d[2, 2])}
-    notes = []
+              "valve.flow_gain_m2_per_s_sqrt_pa": (derived[2], cov_d[2, 2]), **shape}
     if refined:
         # what the linear fit did not identify stays the scenario's in the simulation
         usable = {k: v for k, (v, var) in linear.items() if est(k, v, var).identified}
-        values, stds, before, after = refine(usable, scenario, [p[2] for p in parts])
+        values, stds, before, after = refine(usable, scenario, records)
         notes.append(f"simulation-error refinement: scaled residual RMS {before:.4g} -> {after:.4g}")
         if after <= before:
             linear.update({k: (values[k], stds[k] ** 2) for k in values})

@@ -73,3 +73,23 @@ def test_a_plant_compiles_its_kernels_before_it_runs():
     plant.acceleration()
     plant.flows(1e-5, 8e6, 4e6)
     assert {n: len(getattr(kernels, n).signatures) for n in names} == before
+
+
+def test_bristle_filter_is_eq_7_solved_step_by_step(paper, params):
+    """z <- g + (z - g) exp(-N h) with the rate held over each step, from z(0) = g(dq(0))."""
+    import numpy as np
+
+    t = np.arange(0.0, 2.0, 1e-3)
+    dq = 0.05 * np.sin(2.0 * np.pi * 0.7 * t)
+    z, dz, decay = (np.empty_like(t) for _ in range(3))
+    kernels.bristle_filter(t, dq, z, dz, decay, params)
+    zk, decayed = dq[0] / friction_n(dq[0], paper.friction), 0.0
+    for k in range(len(t)):
+        n = friction_n(dq[k], paper.friction)
+        assert z[k] == pytest.approx(zk, rel=1e-12, abs=1e-18)
+        assert dz[k] == pytest.approx(dq[k] - n * zk, rel=1e-9, abs=1e-15)
+        assert decay[k] == pytest.approx(decayed, rel=1e-12)
+        if k + 1 < len(t):
+            g = dq[k] / n
+            zk = g + (zk - g) * math.exp(-n * 1e-3)
+            decayed += n * 1e-3

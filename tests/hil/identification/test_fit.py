@@ -122,3 +122,27 @@ def test_the_excitation_stays_within_the_limits_it_was_made_for(excited, paper):
     run, _truth, _ident = excited
     rec = read_recording(run)
     assert np.ptp(rec["q_rad"]) > 0.3 and rec["saturated"].mean() < 0.001     # the first periods
+
+
+def test_the_friction_shape_is_fitted_from_a_catalogue_off_by_20_to_40_percent(excited):
+    """The known side's eq. (8) shape off per parameter; the fit finds fc and c3 within 1 %, fs and
+    c1 within 5 %, and says c2 (a knee at 0.67 rad/s, beyond the excitation's rates) is not
+    identified. The other parameters stay within the issue's aims."""
+    import copy
+
+    run, truth, _ident = excited
+    known = copy.deepcopy(tomllib.loads(paper_scenario_path().read_text()))
+    for key, factor in (("fs_rad", 1.25), ("fc_rad", 0.8), ("c1_s_per_rad", 1.3),
+                        ("c2_s_per_rad", 0.7), ("c3_s_per_rad", 1.4)):
+        known["friction"][key] *= factor
+    ident = identify([run], load_scenario_mapping(known, "off catalogue"))
+    fr = truth.friction
+    for key, true, tolerance in (("fc_rad", fr.fc_rad, 0.01), ("c3_s_per_rad", fr.c3_s_per_rad, 0.01),
+                                 ("fs_rad", fr.fs_rad, 0.05), ("c1_s_per_rad", fr.c1_s_per_rad, 0.05)):
+        e = ident.estimate(f"friction.{key}")
+        assert e.identified and e.value == pytest.approx(true, rel=tolerance), e
+    assert not ident.estimate("friction.c2_s_per_rad").identified
+    assert "stay under its knee 1/c2" in ident.estimate("friction.c2_s_per_rad").note
+    for key, true in (("arm.inertia_kg_m2", truth.arm.inertia_kg_m2), ("arm.mass_kg", truth.arm.mass_kg),
+                      ("truth.sigma2_nm_s_per_rad", truth.truth.sigma2_nm_s_per_rad)):
+        assert ident.estimate(key).value == pytest.approx(true, rel=0.05), key
