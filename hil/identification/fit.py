@@ -6,15 +6,17 @@ pressures P1 and P2, the valve command u and, where the valve reports it, the sp
 (CiA 408's spool actual value; else x_v = k_i u). dq and ddq come from a local polynomial of
 degree 5 through q, dP1 and dP2 the same through the pressures (Savitzky-Golay filters of
 degree 5 over :data:`DIFFERENTIATION_WINDOW_S`: offline, so centred, without lag). Known (the
-catalogue side of the scenario): the geometry, the supply, the spool gain, eps and mode, the
-friction shape N, sigma1, the disturbance d1, and the sensors' dynamics: the encoder's latency
-is undone by Taylor's series (:func:`_angle_now`), the transducers' first-order lag by
-p = y + tau y' (:func:`_unlagged`).
+catalogue side of the scenario): the geometry, the supply, the spool gain, eps and mode,
+sigma1, the disturbance d1, the friction shape's starting values, and the sensors' dynamics:
+the encoder's latency is undone by Taylor's series (:func:`_angle_now`), the transducers'
+first-order lag by p = y + tau y' (:func:`_unlagged`).
 
 * **Mechanics, eq. (5), linear in (J, m, sigma0, sigma2).** The bristle state z follows eq. (7)
   driven by the measured rate (:func:`_bristle_state`), and
   D(q)(P1 A1 - P2 A2) + d1(t) - sigma1 dz = J ddq + m g L4 cos(q + beta0) + sigma0 z + sigma2 dq,
   every term low-passed alike below :data:`MECHANICS_BAND_HZ` (:func:`_band_limited`).
+* **The friction's static shape** (fs, fc, c1, c2, c3 of eq. 8, :func:`fit_friction_shape`):
+  nonlinear least squares on the same balance, the four above solved for each candidate.
 * **Hydraulics, eq. (9), linear in (beta, beta C_t, beta k_q).** V1 dP1 = beta (-A1 D dq) -
   beta C_t (P1 - P2) + beta k_q f1 and V2 dP2 = beta A2 D dq + beta C_t (P1 - P2) - beta k_q f2,
   with f1, f2 the flows of eqs. (14)-(19) per unit k_q at the spool position.
