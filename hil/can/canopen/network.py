@@ -9,6 +9,7 @@ calls :meth:`canopen.Network.connect`: the caller owns the bus, and which thread
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Callable
@@ -21,17 +22,25 @@ from hil.errors import TransportError
 
 
 class LockedLog:
-    """A python-can writer behind a lock (the Notifier thread and the loop both write to it)."""
+    """A python-can writer behind a lock (the Notifier thread and the loop both write to it).
+
+    :meth:`ordered` is the lock itself: a frame sent and logged under it is in the log before
+    any answer the Notifier thread received meanwhile (an emulated device answers within the
+    send call; the answer was once logged before the NMT command it answered).
+    """
 
     def __init__(self, writer) -> None:
         self.writer = writer
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
 
     def on_message_received(self, msg: can.Message) -> None:
         if self.writer is None:
             return
         with self._lock:
             self.writer.on_message_received(msg)
+
+    def ordered(self) -> threading.RLock:
+        return self._lock
 
     __call__ = on_message_received
 
@@ -58,16 +67,19 @@ class LoggedNetwork(canopen.Network):
 
     def send(self, msg: can.Message) -> float:
         """Send one frame now (stamped with ``clock``), log and count it; return the send time."""
-        now = self.clock()
-        msg.timestamp = now
-        msg.is_rx = False
-        with self.send_lock:
-            try:
-                self.send_retries += send_retrying(self.bus, msg)
-            except TRANSPORT_ERRORS + (ValueError,) as exc:
-                raise TransportError(f"sending {msg.arbitration_id:#x} on the CAN bus failed: {exc}") from exc
-            self.frames_sent += 1
-            self.last_send_s = now
-        if self.log is not None:
-            self.log.on_message_received(msg)
+        log = self.log
+        ordered = log.ordered() if hasattr(log, "ordered") else contextlib.nullcontext()
+        with ordered:                      # logged before any answer to it (LockedLog.ordered)
+            now = self.clock()
+            msg.timestamp = now
+            msg.is_rx = False
+            with self.send_lock:
+                try:
+                    self.send_retries += send_retrying(self.bus, msg)
+                except TRANSPORT_ERRORS + (ValueError,) as exc:
+                    raise TransportError(f"sending {msg.arbitration_id:#x} on the CAN bus failed: {exc}") from exc
+                self.frames_sent += 1
+                self.last_send_s = now
+            if log is not None:
+                log.on_message_received(msg)
         return now
