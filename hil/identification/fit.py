@@ -25,7 +25,7 @@ first-order lag by p = y + tau y' (:func:`_unlagged`).
 Each value's standard deviation is the fit's (sigma^2 (A^T A)^-1 with the residual variance
 scaled for the residual's correlation, :func:`correlation_factor`; through the ratios by the
 delta method). It measures the noise, not the sensors' static errors: on the rig scenario the
-transducers' offsets leave sigma2 5 % off at a 1 % standard deviation. A parameter whose
+transducers' offsets leave the leakage 12 % off at a 1.7 % standard deviation (draw 3). A parameter whose
 relative standard deviation exceeds :data:`IDENTIFIED_REL_STD`, or that came out negative, is
 reported as not identified; so is sigma0 when the runs hold fewer than :data:`MIN_REVERSALS`
 velocity reversals, and sigma1 always (the bristle damping acts within a reversal, faster than
@@ -372,7 +372,7 @@ SHAPE_TORQUE_SCALE_NM = 1e3
 KNEE_REACH = 0.5
 #: The shape's values are identified within this relative standard deviation (not
 #: IDENTIFIED_REL_STD): their deviations come from a linearisation of a nonlinear fit and hold
-#: no sensor's static error. On the rig scenario fc came out 18 % off at 3.8 %.
+#: no sensor's static error. On the rig scenario fc came out 15 % off at 4.7 % (draw 5).
 SHAPE_IDENTIFIED_REL_STD = 0.01
 
 
