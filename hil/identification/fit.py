@@ -572,7 +572,8 @@ def refine(linear: dict[str, float], scenario: Scenario, records: list[_Record]
 def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True,
              friction_shape: bool = True) -> Identification:
     """Fit the parameters from the run directories ``runs`` (see the module docstring);
-    ``scenario`` gives the known side (geometry, supply, valve spool, friction shape).
+    ``scenario`` gives the known side (geometry, supply, valve spool, the friction shape to
+    start from).
     ``refined``: follow the linear fit with the simulation-error refinement (:func:`refine`);
     ``friction_shape``: fit the LuGre static shape (:func:`fit_friction_shape`) first.
 
@@ -586,7 +587,7 @@ def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True
                         np.concatenate([getattr(p[0], f) for p in parts]))
                     for f in _Samples.__dataclass_fields__})
     sources = [str(p[1]) for p in parts]
-    arm, cyl = scenario.arm, scenario.cylinder
+    cyl = scenario.cylinder
     lever, v1, v2 = _geometry(s.q, scenario)
     if np.ptp(s.q) < 1e-4:
         raise IdentificationError("the arm did not move in these runs: nothing to identify")
@@ -602,6 +603,7 @@ def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True
                   "(between them it is one with the Coulomb level)")
         for key in ("truth.sigma0_nm_per_rad", *SHAPE_KEYS):
             notes_for[key] = reason
+        shape = {k: (float(getattr(scenario.friction, k.split(".")[1])), 0.0) for k in SHAPE_KEYS}
     elif friction_shape:
         values, stds, before, after, reasons = fit_friction_shape(records, scenario)
         notes.append(f"friction shape: torque residual RMS {before:.4g} -> {after:.4g} N m")
@@ -649,7 +651,8 @@ def identify(runs: list[str | Path], scenario: Scenario, *, refined: bool = True
               "valve.flow_gain_m2_per_s_sqrt_pa": (derived[2], cov_d[2, 2]), **shape}
     if refined:
         # what the linear fit did not identify stays the scenario's in the simulation
-        usable = {k: v for k, (v, var) in linear.items() if est(k, v, var).identified}
+        usable = {k: v for k, (v, var) in linear.items()
+                  if est(k, v, var, notes_for.get(k, "")).identified}
         values, stds, before, after = refine(usable, scenario, records)
         notes.append(f"simulation-error refinement: scaled residual RMS {before:.4g} -> {after:.4g}")
         if after <= before:
@@ -682,9 +685,9 @@ def fragment(ident: Identification, scenario: Scenario) -> str:
             by_table.setdefault(table, []).append(f"# {key}: {e.note}")
     lines = ["# hil identify: least squares on eqs. (5) and (9)", "# from:"]
     lines += [f"#   {src}" for src in ident.sources]
-    lines.append(f"# residuals: torque {ident.rms_torque_residual_nm:.4g} N m RMS, chamber flow "
-                 f"{ident.rms_pressure_residual:.4g} m^3/s RMS")
-    for table in ("arm", "valve", "truth"):
+    lines.append(f"# residuals: torque {ident.rms_torque_residual_nm:.4g} N m RMS, chamber balance "
+                 f"V dP/dt {ident.rms_pressure_residual:.4g} Pa m^3/s RMS")
+    for table in ("arm", "valve", "friction", "truth"):
         if table in by_table:
             lines += ["", f"[{table}]"] + by_table[table]
     arc = design_values(ident, scenario)

@@ -79,7 +79,9 @@ def test_a_short_run_says_what_it_cannot_give(excited, paper, tmp_path):
     ident = identify([short.path], paper)
     missing = [e.key for e in ident.estimates if not e.identified]
     # one move reverses nothing: the bristle stiffness is one with the Coulomb level there
-    assert set(missing) == {"truth.sigma0_nm_per_rad", "truth.sigma1_nm_s_per_rad"}
+    assert set(missing) == {"truth.sigma0_nm_per_rad", "truth.sigma1_nm_s_per_rad",
+                            "friction.fs_rad", "friction.fc_rad", "friction.c1_s_per_rad",
+                            "friction.c2_s_per_rad", "friction.c3_s_per_rad"}
     assert "reverse the arm's motion 0 times" in ident.estimate("truth.sigma0_nm_per_rad").note
     assert all(key in "\n".join(ident.notes) for key in missing)
     text = fragment(ident, paper)
