@@ -108,8 +108,6 @@ class _Record:
     """The chamber pressures under the transducers' lag (:func:`_unlagged`): a window's start."""
     q_now: np.ndarray
     """The smoothed angle at the sample instants (:func:`_angle_now`): a window's start."""
-    z: np.ndarray
-    """The bristle state driven by the measured rate (:func:`_bristle_state`): a window's start."""
     ddq: np.ndarray
     idx: np.ndarray
     """The samples the linear fits use (the edges left out, decimated to FIT_RATE_HZ)."""
@@ -117,10 +115,8 @@ class _Record:
 
 @dataclass(frozen=True)
 class _Samples:
-    t: np.ndarray
     q: np.ndarray
     dq: np.ndarray
-    ddq: np.ndarray
     p1: np.ndarray
     p2: np.ndarray
     dp1: np.ndarray
@@ -186,10 +182,9 @@ def _samples(path: Path, scenario: Scenario, window_s: float = DIFFERENTIATION_W
     # the spool over [t_i, t_i+1]: the position reported at t_i+1 (the command of period i)
     held = np.append(spool[1:], spool[-1]) if np.isfinite(spool).all() \
         else scenario.valve.spool_gain_m_per_v * u
-    record = _Record(t, q, dq, p1, p2, held, p1m[0], p2m[0], p1s, p2s, qs,
-                     _bristle_state(t, dq, scenario)[0], ddq, idx)
+    record = _Record(t, q, dq, p1, p2, held, p1m[0], p2m[0], p1s, p2s, qs, ddq, idx)
     columns, torque, reversals = _mechanics_rows(record, scenario)
-    return (_Samples(t[idx], qs[idx], dq[idx], ddq[idx], p1s[idx], p2s[idx], dp1[idx], dp2[idx],
+    return (_Samples(qs[idx], dq[idx], p1s[idx], p2s[idx], dp1[idx], dp2[idx],
                      x_v[idx], reversals, columns, torque),
             f"{path}: t = {t[idx[0]]:.2f} .. {t[idx[-1]]:.2f} s", record)
 
@@ -485,7 +480,9 @@ def _with_values(scenario: Scenario, values: dict[str, float]) -> Scenario:
                                             for t, kv in tables.items()})
 
 
-def _windows(records: list[_Record], scenario: Scenario) -> list[tuple[_Record, int, int]]:
+def _windows(records: list[_Record], scenario: Scenario) -> list[tuple[_Record, int, int, float]]:
+    """(record, first sample, samples, bristle state there) of each window; the bristle state
+    follows ``scenario``'s friction shape (:func:`_bristle_state`)."""
     period = scenario.timing.control_period_s
     n = max(2, int(round(WINDOW_S / period)))
     out = []
@@ -494,12 +491,13 @@ def _windows(records: list[_Record], scenario: Scenario) -> list[tuple[_Record, 
         if usable.size == 0:
             continue
         starts = usable[np.linspace(0, usable.size - 1, min(WINDOWS_PER_RUN, usable.size)).astype(int)]
-        out += [(rec, int(i0), n) for i0 in starts]
+        z = _bristle_state(rec.t, rec.dq, scenario)[0]
+        out += [(rec, int(i0), n, float(z[i0])) for i0 in starts]
     return out
 
 
 def _simulation_residuals(values: dict[str, float], scenario: Scenario,
-                          windows: list[tuple[_Record, int, int]]) -> np.ndarray:
+                          windows: list[tuple[_Record, int, int, float]]) -> np.ndarray:
     """(q, P1, P2) simulated over each window from its measured start (the bristles from
     :func:`_bristle_state`), driven by the recorded spool, through the sensors' known latency and lag,
     less the recorded ones, scaled."""
@@ -517,11 +515,10 @@ def _simulation_residuals(values: dict[str, float], scenario: Scenario,
     c = tau / period * (1.0 - a)
     out = []
     step = kernels.rk4_substeps
-    for rec, i0, n in windows:
+    for rec, i0, n, z in windows:
         t, q, dq = rec.t[i0], rec.q_now[i0], rec.dq[i0]
         p1, p2 = rec.p1_chamber[i0], rec.p2_chamber[i0]
         y1, y2 = rec.p1_sensed[i0], rec.p2_sensed[i0]
-        z = rec.z[i0]
         sim = np.empty((n, 3))
         for j in range(n):
             p10, p20 = p1, p2
@@ -546,15 +543,12 @@ def refine(linear: dict[str, float], scenario: Scenario, records: list[_Record]
     Returns (values, standard deviations, RMS scaled residual before, after)."""
     from scipy.optimize import least_squares
 
-    import dataclasses
-
     keys = [k for k in REFINED if linear.get(k, 0.0) > 0.0]
     x0 = np.log([linear[k] for k in keys])
     fixed = {k: v for k, v in linear.items() if k not in keys}
     # the windows' bristles start from the state of the friction shape the fit found
-    shaped = _with_values(scenario, {k: v for k, v in fixed.items() if k.startswith("friction.")})
-    records = [dataclasses.replace(rec, z=_bristle_state(rec.t, rec.dq, shaped)[0]) for rec in records]
-    windows = _windows(records, scenario)
+    windows = _windows(records, _with_values(
+        scenario, {k: v for k, v in fixed.items() if k.startswith("friction.")}))
 
     def fun(x: np.ndarray) -> np.ndarray:
         return _simulation_residuals({**fixed, **dict(zip(keys, np.exp(x)))}, scenario, windows)
