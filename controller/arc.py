@@ -74,6 +74,16 @@ class ArcSignals(NamedTuple):
     u: float
     saturated: bool
     region: int
+    d1n_hat: float = 0.0
+    """Beyond the paper: the adapted lumped disturbance of the mechanical channel (Pa, [arc.disturbance])."""
+    d2n_hat: float = 0.0
+    """... and of the pressure channel (Pa/s)."""
+    x_vd: float = math.nan
+    """The valve-aware law ([arc.valve]): the spool position the flow law asks for (m)."""
+    x_c: float = math.nan
+    """... the command filter's x_c, the spool position commanded (m)."""
+    x_v_hat: float = math.nan
+    """... the spool observer's x_v at the sample's time (m)."""
 
 
 class _RegionModel(NamedTuple):
@@ -136,6 +146,9 @@ class AdaptiveRobustController:
         p_margin = 0.5 * supply.supply_pressure_pa
         self._p_lo = supply.return_pressure_pa - p_margin
         self._p_hi = supply.supply_pressure_pa + p_margin
+        dist = gains.disturbance
+        self._d1n_on = dist.gamma_d1n_pa_per_rad > 0.0
+        self._d2n_on = dist.gamma_d2n_per_s2 > 0.0
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -148,10 +161,18 @@ class AdaptiveRobustController:
         self.z_hat = [z0, z0]
         self._rates_theta = [0.0] * 6
         self._rates_z = [0.0, 0.0]
+        #: Beyond the paper: the adapted lumped disturbances (D1n_hat Pa, D2n_hat Pa/s).
+        self.d_hat = [0.0, 0.0]
+        self._rates_d = [0.0, 0.0]
+        #: Compensating signals of the valve-aware law's command filter (0 in the paper's law):
+        #: the adaptation runs on the compensated errors e2 - xi2, e3 - xi3.
+        self._xi2 = 0.0
+        self._xi3 = 0.0
         self._t_prev: float | None = None
         self._reference: Reference | None = None     # set at the first step (bumpless start)
         self._signals: ArcSignals | None = None
         self._side_model: _RegionModel | None = None
+        self._last_model: _RegionModel | None = None   # the region model of the last input
 
     @property
     def signals(self) -> ArcSignals | None:
@@ -186,6 +207,11 @@ class AdaptiveRobustController:
             for i in range(2):
                 v = self.z_hat[i] + dt * self._rates_z[i]
                 self.z_hat[i] = lo if v < lo else hi if v > hi else v
+        if self._d1n_on or self._d2n_on:
+            dist = g.disturbance
+            for i, bound in enumerate((dist.d1n_max_pa, dist.d2n_max_pa_per_s)):
+                v = self.d_hat[i] + dt * self._rates_d[i]
+                self.d_hat[i] = -bound if v < -bound else bound if v > bound else v
 
     def _check(self, m: Measurement) -> None:
         # the sum is finite only if every value is (and none is absurdly large)
@@ -285,6 +311,10 @@ class AdaptiveRobustController:
                 workspace, a pressure is far outside [Pr, Ps], or time went backwards.
         """
         self._check(measurement)
+        return self._law(t, measurement)
+
+    def _law(self, t: float, measurement: Measurement) -> ValveCommand:
+        """The law of :meth:`step` on a measurement already checked."""
         if self._reference is None:
             self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
         self._advance_estimates(t)
@@ -311,10 +341,14 @@ class AdaptiveRobustController:
         n, n_slope = friction_n_and_derivative(x2, self.friction)
         f3, f4, f5 = inv, n * inv, x2 * inv
 
+        # The adaptation's error: e2 (the paper), less the command filter's share (xi2) in the
+        # valve-aware law (Farrell et al. 2009: compensated tracking errors).
+        e2a = e2 - self._xi2
+
         # Dual observer (27) with learning functions (45), plus sign on eta_2 (erratum 1).
         if self.friction_compensation:
-            eta1 = x2 - n * z1 - self._gamma1 * f3 * e2
-            eta2 = x2 - n * z2 + self._gamma2 * f4 * e2
+            eta1 = x2 - n * z1 - self._gamma1 * f3 * e2a
+            eta2 = x2 - n * z2 + self._gamma2 * f4 * e2a
             z1_dot = project_rate(z1, eta1, g.z_min_rad, g.z_max_rad)
             z2_dot = project_rate(z2, eta2, g.z_min_rad, g.z_max_rad)
         else:
@@ -322,9 +356,9 @@ class AdaptiveRobustController:
 
         # theta_1..3 adapt on tau = phi2 e2 (phi3 is 0 there), phi2 of eq. (35); eq. (25).
         gam = g.gamma_rates
-        th1_dot = project_rate(th[0], gam[0] * (-z1 * f3) * e2, g.theta_min[0], g.theta_max[0])
-        th2_dot = project_rate(th[1], gam[1] * (z2 * f4) * e2, g.theta_min[1], g.theta_max[1])
-        th3_dot = project_rate(th[2], gam[2] * (-f5) * e2, g.theta_min[2], g.theta_max[2])
+        th1_dot = project_rate(th[0], gam[0] * (-z1 * f3) * e2a, g.theta_min[0], g.theta_max[0])
+        th2_dot = project_rate(th[1], gam[1] * (z2 * f4) * e2a, g.theta_min[1], g.theta_max[1])
+        th3_dot = project_rate(th[2], gam[2] * (-f5) * e2a, g.theta_min[2], g.theta_max[2])
 
         # alpha_2 of eq. (33) as G / D - k2 e2 with G = J alpha1_dot + m g L4 cos + friction model.
         phi = x1 + arm.beta0_rad
@@ -349,14 +383,34 @@ class AdaptiveRobustController:
             bwd = self._alpha2_robust(x1 - h * x2, x2 - h * acc, z1 - h * z1_dot, z2 - h * z2_dot,
                                       e2 - h * e2_dot)
             alpha2_dot += (fwd - bwd) / (2.0 * h)
+        d1n, d2n = self.d_hat
+        dist = g.disturbance
+        if self._d1n_on:
+            # Beyond the paper: alpha_2 less the adapted lumped disturbance of eq. (34), its rate
+            # the adaptation's own (theta7_hat' = gamma_d1n e2, projected).
+            d1n_dot = project_rate(d1n, dist.gamma_d1n_pa_per_rad * e2, -dist.d1n_max_pa, dist.d1n_max_pa)
+            alpha2 -= d1n
+            alpha2_dot -= d1n_dot
+        else:
+            d1n_dot = 0.0
 
         # Step 2: e3 = P_L - alpha_2 and the law (39), solved in its own spool region.
         e3 = (p1 - self._ac * p2) - alpha2
-        u_unsat, model = self.solve_input(x1, x2, p1, p2, alpha2_dot, e3, geometry)
+        e3a = e3 - self._xi3
+        if self._d2n_on:
+            # Beyond the paper: the pressure rate the law asks for, less the adapted lumped
+            # disturbance of eq. (40) (theta8_hat' = gamma_d2n e3, projected).
+            d2n_dot = project_rate(d2n, dist.gamma_d2n_per_s2 * e3, -dist.d2n_max_pa_per_s,
+                                   dist.d2n_max_pa_per_s)
+            u_unsat, model = self.solve_input(x1, x2, p1, p2, alpha2_dot - d2n, e3, geometry)
+        else:
+            d2n_dot = 0.0
+            u_unsat, model = self.solve_input(x1, x2, p1, p2, alpha2_dot, e3, geometry)
         u = max(-self._u_max, min(self._u_max, u_unsat))
         saturated = u != u_unsat
         if saturated:                        # clipped on the side the target lies on
             model = self._side_model
+        self._last_model = model
         if model.f6 > 0.0:
             u_a = model.f6_ua / model.f6
             u_s = model.us_total / (g.theta_min[3] * model.f6)
@@ -364,14 +418,16 @@ class AdaptiveRobustController:
             u_a, u_s = 0.0, 0.0
 
         # theta_4..6 adapt on tau = phi3 e3, phi3 of eq. (41).
-        th4_dot = project_rate(th[3], gam[3] * model.f6_ua * e3, g.theta_min[3], g.theta_max[3])
-        th5_dot = project_rate(th[4], gam[4] * model.f7 * e3, g.theta_min[4], g.theta_max[4])
-        th6_dot = project_rate(th[5], gam[5] * (-model.f8) * e3, g.theta_min[5], g.theta_max[5])
+        th4_dot = project_rate(th[3], gam[3] * model.f6_ua * e3a, g.theta_min[3], g.theta_max[3])
+        th5_dot = project_rate(th[4], gam[4] * model.f7 * e3a, g.theta_min[4], g.theta_max[4])
+        th6_dot = project_rate(th[5], gam[5] * (-model.f8) * e3a, g.theta_min[5], g.theta_max[5])
         self._rates_theta = [th1_dot, th2_dot, th3_dot, th4_dot, th5_dot, th6_dot]
         self._rates_z = [z1_dot, z2_dot]
+        self._rates_d = [d1n_dot, d2n_dot]
 
         self._signals = ArcSignals(
             t=t, q_d=ref.q, e1=e1, e2=e2, e3=e3, alpha2=alpha2, alpha2_dot=alpha2_dot,
             theta_hat=tuple(th), z_hat1=z1, z_hat2=z2, u_a=u_a, u_s=u_s,
-            u_unsat=u_unsat, u=u, saturated=saturated, region=model.region)
+            u_unsat=u_unsat, u=u, saturated=saturated, region=model.region,
+            d1n_hat=d1n, d2n_hat=d2n)
         return ValveCommand(u_v=u, saturated=saturated)

@@ -105,7 +105,9 @@ from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 from controller.errors import ConfigError, MeasurementError
 from controller.model import dxp_dq_m_per_rad, friction_n
 from controller.params import EstimationParams, Scenario
+from controller.pressure_observer import PressureObserver
 from controller.types import Measurement, ValveCommand
+from controller.valve import SpoolObserver
 
 if TYPE_CHECKING:
     from controller.registry import Controller
@@ -323,6 +325,17 @@ class Estimator:
         self._p_hi = supply.supply_pressure_pa + margin
         self._ps = supply.supply_pressure_pa
         self._fr = scenario.friction
+        #: The model-based pressure observer ([estimation] pressure_observer_hz; None: off) and
+        #: the spool model it runs on where the valve does not report x_v: the law's own
+        #: ([arc.valve]), or the static valve x_v = k_i u of eq. (19).
+        self.pressure_observer = (PressureObserver(scenario, params.pressure_observer_hz)
+                                  if params.pressure_observer_hz > 0.0 else None)
+        valve = scenario.arc.valve
+        self._spool_model = (SpoolObserver(scenario.valve.spool_gain_m_per_v, valve.natural_frequency_hz,
+                                           valve.damping_ratio, valve.transport_delay_periods,
+                                           self.period_s)
+                             if self.pressure_observer is not None and valve.dynamic else None)
+        self._law: Any = None                # whose theta_hat the pressure observer takes
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -337,12 +350,19 @@ class Estimator:
         self._innovation = 0.0
         self._signal_values: tuple | None = None       # built into EstimatorSignals on demand
         self._signals: EstimatorSignals | None = None
+        self._x_v_prev = math.nan
+        if self.pressure_observer is not None:
+            self.pressure_observer.reset()
+        if self._spool_model is not None:
+            self._spool_model.reset()
 
     def use_estimates_of(self, controller: Any) -> bool:
         """Take theta_hat and z_hat from ``controller`` (an ARC) for the 'adaptive' model.
 
-        Returns whether it has them; without (PID), the nominal model stays in use.
+        Returns whether it has them; without (PID), the nominal model stays in use. The
+        pressure observer takes the controller's theta_hat wherever it has one.
         """
+        self._law = controller if hasattr(controller, "theta_hat") else None
         if (self.params.acceleration_model == "adaptive" and hasattr(controller, "theta_hat")
                 and hasattr(controller, "z_hat")):
             self._estimates = controller
@@ -400,6 +420,8 @@ class Estimator:
         """One sample in, the law's Measurement out (see the class docstring)."""
         q, p1, p2 = raw.q_rad, raw.p1_pa, raw.p2_pa
         dt = self._check(t, q, p1, p2)
+        if self.pressure_observer is not None:
+            p1, p2 = self._observe_pressures(dt, q, raw, u_prev_v)
         model = self._model
         if dt is None:                                   # first sample: start at rest
             a_now = (self._model_acceleration(q, 0.0, friction_n(0.0, self._fr), p1, p2)
@@ -434,7 +456,31 @@ class Estimator:
                                self._innovation, dq_fill, ddq_fill)
         return Measurement(q_rad=q, dq_rad_s=dq_hat if dq_fill else dq_meas,
                            ddq_rad_s2=ddq_hat if ddq_fill else ddq_meas, p1_pa=p1, p2_pa=p2,
-                           ps_pa=ps if math.isfinite(ps) else self._ps)
+                           ps_pa=ps if math.isfinite(ps) else self._ps, x_v_m=raw.x_v_m)
+
+    def _observe_pressures(self, dt: float | None, q: float, raw: Measurement,
+                           u_prev_v: float) -> tuple[float, float]:
+        """(P1_hat, P2_hat) of the pressure observer, advanced over ``dt`` at the arm's last
+        estimated state, with the spool measured where the valve reports it (else the spool
+        model's, or k_i u)."""
+        spool = self._spool_model
+        if spool is not None:
+            x0 = spool.x_m
+            if dt is not None and dt > 0.0:
+                spool.push(u_prev_v)
+                spool.advance(max(1, round(dt / self.period_s)))
+            x1 = spool.x_m
+        else:
+            x0 = x1 = self.scenario.valve.spool_gain_m_per_v * u_prev_v
+        x_v = raw.x_v_m
+        if math.isfinite(x_v):
+            x0 = self._x_v_prev if math.isfinite(self._x_v_prev) else x_v
+            x1 = x_v
+        self._x_v_prev = x_v
+        law = self._law
+        theta = law.theta_hat if law is not None else self.scenario.arc.theta_hat0
+        return self.pressure_observer.update(0.0 if dt is None else dt, self._q, self._v, x0, x1,
+                                             raw.p1_pa, raw.p2_pa, theta)
 
     # ------------------------------------------------------------------ per method
 

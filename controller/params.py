@@ -376,6 +376,77 @@ class RobustTerms:
 
 
 @dataclass(frozen=True)
+class DisturbanceAdaptation:
+    """Beyond the paper: the lumped disturbances of eq. (20) adapted as two more parameters.
+
+    Yao's ARC (Yao, Bu, Reedy, Chiu, IEEE/ASME TMech 5(1), 2000) adapts the nominal value of
+    the lumped modelling error of each channel with the other parameters; the paper leaves it
+    to the robust feedback. Here D1n (in Pa of load pressure: the mechanical channel, eq. 34:
+    the disturbance d1, friction and inertia errors) and D2n (in Pa/s: the pressure channel,
+    eq. 40: flow-gain, bulk-modulus and leakage errors) are adapted with the projection of
+    eq. (24) into [-max, max] by the rules theta7_hat' = gamma_d1n e2 and theta8_hat' = gamma_d2n e3
+    (the regressors of the two channels, phi2 and phi3, each extended by 1). A slowly varying
+    disturbance is then followed like an integral action follows it, so the gains k1..k3 need
+    not be high: what lets them stay below a real valve's bandwidth. 0 (the default) turns a
+    channel off: the paper's law, unchanged.
+    """
+
+    gamma_d1n_pa_per_rad: float = _f(0.0, default=0.0, doc=(
+        "rate of D1n_hat per e2 [Pa/s per rad/s = Pa/rad] (0: off, the paper)"))
+    d1n_max_pa: float = _f(0.0, default=5.0e6, doc="|D1n_hat| <= d1n_max_pa (projection, eq. 24)")
+    gamma_d2n_per_s2: float = _f(0.0, default=0.0, doc=(
+        "rate of D2n_hat per e3 [Pa/s^2 per Pa = 1/s^2] (0: off, the paper)"))
+    d2n_max_pa_per_s: float = _f(0.0, default=5.0e7, doc="|D2n_hat| <= d2n_max_pa_per_s")
+
+    @property
+    def active(self) -> bool:
+        """Whether either channel adapts."""
+        return self.gamma_d1n_pa_per_rad > 0.0 or self.gamma_d2n_per_s2 > 0.0
+
+
+#: The law's valve model ([arc.valve] model): the paper's static valve, or a spool that lags.
+VALVE_MODELS = ("static", "second_order")
+
+
+@dataclass(frozen=True)
+class ValveModelParams:
+    """The valve as the law designs for it ([arc.valve]; beyond the paper, which has x_v = k_i u).
+
+    ``model = "second_order"`` selects the valve-aware law (:mod:`controller.valve_aware`):
+    the spool x_v'' = omega_n^2 (k_i u(t - tau) - x_v) - 2 zeta omega_n x_v' becomes a step of
+    the backstepping, with the delay tau = ``transport_delay_periods`` control periods. These
+    are the law's beliefs; the truth's valve is ``[spool]``, so a run can give the truth
+    another valve than the law was designed for. "static" (the default) is the paper's law.
+    """
+
+    model: str = _f(choices=VALVE_MODELS, default="static", doc=(
+        "'static': x_v = k_i u (eq. 19, the paper); 'second_order': the valve-aware law"))
+    natural_frequency_hz: float = _f(0.0, 1.0e4, lo_open=True, default=50.0, doc=(
+        "f_n of the law's spool model [Hz] (the catalogue's -90 deg frequency)"))
+    damping_ratio: float = _f(0.0, 10.0, lo_open=True, default=0.7, doc="zeta of the law's spool model")
+    transport_delay_periods: int = _f(0, 100, default=0, doc=(
+        "control periods between a command and the valve acting on it, as the law predicts them"))
+    max_rate_m_s: float = _f(0.0, default=0.0, doc=(
+        "the spool's stroke-rate limit the command filter respects [m/s] (0: none)"))
+    filter_frequency_hz: float = _f(0.0, 1.0e4, default=0.0, doc=(
+        "natural frequency of the command filter that turns the flow law's x_vd into the spool "
+        "command [Hz]; the spool law inverts the spool model up to it (0: the spool's own f_n, "
+        "no inversion boost)"))
+    filter_damping: float = _f(0.0, 10.0, lo_open=True, default=1.0, doc="damping of the command filter")
+    spool_observer_hz: float = _f(0.0, 1.0e4, default=100.0, doc=(
+        "bandwidth of the spool observer's correction by a measured spool position [Hz] "
+        "(0: the model alone, even where the valve reports x_v)"))
+    spool_feedback: float = _f(0.0, 10.0, default=0.0, doc=(
+        "proportional correction of the predicted spool error in the spool law (0: inversion only)"))
+    prediction_substeps: int = _f(1, 100, default=2, doc="Euler sub-steps per period of the delay predictor")
+
+    @property
+    def dynamic(self) -> bool:
+        """Whether the law models the spool (the valve-aware law)."""
+        return self.model != "static"
+
+
+@dataclass(frozen=True)
 class ArcParams:
     """Gains, bounds and adaptation rates of the adaptive robust controller (Section 4)."""
 
@@ -394,6 +465,10 @@ class ArcParams:
     nominal_flow_gain_m2_per_s_sqrt_pa: float = _f(
         0.0, lo_open=True, doc="k_q the controller uses in W2, W4 (eq. 15, 18); catalogue value")
     robust: RobustTerms = field(default_factory=RobustTerms)
+    disturbance: DisturbanceAdaptation = field(default_factory=DisturbanceAdaptation)
+    """Beyond the paper: the lumped disturbances adapted (default: off)."""
+    valve: ValveModelParams = field(default_factory=ValveModelParams)
+    """Beyond the paper: the valve the law designs for (default: the paper's static valve)."""
 
 
 @dataclass(frozen=True)
@@ -501,6 +576,10 @@ class EstimationParams:
     savgol_window_s: float = _f(0.0, lo_open=True, default=0.01,
                                 doc="causal Savitzky-Golay window length")
     savgol_order: int = _f(2, 5, default=2, doc="causal Savitzky-Golay polynomial order")
+    pressure_observer_hz: float = _f(0.0, 1.0e4, default=0.0, doc=(
+        "bandwidth of a model-based observer of P1 and P2 (eq. 9 with the spool position and "
+        "the law's theta_hat, each chamber with an extended state for what the model leaves out) "
+        "whose estimates replace the measured pressures [Hz] (0: the measured pressures)"))
     rate_margin: float = _f(1.0, default=2.0,
                             doc="a jump of q above rate_margin * (the valve's full-flow rate) * dt "
                                 "plus jump_margin_counts counts is refused")
@@ -662,6 +741,9 @@ def _validate_relations(obj: Any, where: str) -> None:
 def _validate_estimation(est: "EstimationParams", where: str) -> None:
     """The [estimation] keys that only make sense together (issue 10)."""
     if est.method == "none":
+        if est.pressure_observer_hz:
+            raise ConfigError(f"{where}.pressure_observer_hz: the pressure observer is part of the "
+                              f"estimator; give a method other than 'none'")
         return
     if est.encoder_bits == 0:
         raise ConfigError(f"{where}.encoder_bits: required when method is {est.method!r} "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 
@@ -15,6 +16,10 @@ class Measurement(NamedTuple):
         p1_pa: forward (cap-side) chamber pressure P1 = x3.
         p2_pa: return (rod-side) chamber pressure P2 = x4.
         ps_pa: supply pressure.
+        x_v_m: the valve's spool position x_v where the valve reports it (CiA 408 0x6301
+            spool actual value, the native ValveSpool frame); NaN where it does not. The
+            paper's laws do not read it; the valve-aware law ([arc.valve]) corrects its spool
+            observer with it.
     """
 
     q_rad: float
@@ -23,6 +28,7 @@ class Measurement(NamedTuple):
     p1_pa: float
     p2_pa: float
     ps_pa: float
+    x_v_m: float = math.nan
 
 
 class ValveCommand(NamedTuple):

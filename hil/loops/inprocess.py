@@ -25,9 +25,11 @@ class InProcessLink:
     bias, drift, spike, out of range), a stuck spool and a supply loss act as on the emulator;
     kinds that need frames or a bus are refused.
 
-    Each sample carries the plant's truth: z and theta, q and dq, the spool position, and
-    ddq where the sensor set does not measure it exactly (an ideal accelerometer's reading
-    is the truth; the plant's ddq costs a model evaluation per period otherwise).
+    The measurement has the spool position (``x_v_m``) where the valve reports it ([spool]
+    enabled, as the emulator sends it). Each sample carries the plant's truth: z and theta,
+    q and dq, the spool position, and ddq where the sensor set does not measure it exactly
+    (an ideal accelerometer's reading is the truth; the plant's ddq costs a model evaluation
+    per period otherwise).
     """
 
     def __init__(self, plant: HydraulicArmPlant, sensors: SensorModel, period_s: float,
@@ -47,6 +49,9 @@ class InProcessLink:
         p = getattr(sensors, "params", None)          # another sensor model: no such promise
         self._accel_is_truth = (p is not None and "ddq" in p.channels
                                 and p.accel_noise_rad_s2 == 0.0 and p.accel_step_rad_s2 == 0.0)
+        # the valve reports its spool position where the emulator's does (a ValveSpool frame
+        # with [spool] enabled, hil.can.native.sensor_set)
+        self._spool_reported = plant.scenario.spool.enabled
 
     def read(self) -> SensorSample:
         plant = self.plant
@@ -57,6 +62,8 @@ class InProcessLink:
             self.injector.measurement(plant.t, values)
             m = Measurement(q_rad=values["q"], dq_rad_s=values["dq"], ddq_rad_s2=values["ddq"],
                             p1_pa=values["p1"], p2_pa=values["p2"], ps_pa=values["ps"])
+        if self._spool_reported:
+            m = m._replace(x_v_m=plant.spool_position_m)
         q, dq = plant.state[0], plant.state[1]
         ddq = m.ddq_rad_s2 if self._accel_is_truth else plant.acceleration()
         return SensorSample(t_s=plant.t, measurement=m, spool_position_m=plant.spool_position_m,

@@ -473,6 +473,11 @@ def test_bad_estimation_settings_name_the_key(table, message):
 # ---------------------------------------------------------------- numpy and scipy stay out of the steps
 
 
+#: The controller's modules that design something once with numpy/scipy (an estimator's gains,
+#: the spool model's discretisation); nothing else in controller/ may import them.
+DESIGN_MODULES = ("estimation.py", "valve.py")
+
+
 def test_only_estimation_imports_numpy_or_scipy_and_only_inside_functions():
     root = Path(__file__).resolve().parents[2] / "controller"
     for path in sorted(root.glob("*.py")):
@@ -486,7 +491,7 @@ def test_only_estimation_imports_numpy_or_scipy_and_only_inside_functions():
             else:
                 continue
             if any(n.split(".")[0] in ("numpy", "scipy") for n in names):
-                assert path.name == "estimation.py", f"{path.name} imports {names}"
+                assert path.name in DESIGN_MODULES, f"{path.name} imports {names}"
                 assert id(node) not in top_level, f"{path.name}: module-level import of {names}"
 
 

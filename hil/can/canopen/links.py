@@ -358,7 +358,7 @@ class CanopenLinkBase:
         return Measurement(q_rad=get("q", nan), dq_rad_s=get("dq", nan) if "dq" in ch else nan,
                            ddq_rad_s2=get("ddq", nan) if "ddq" in ch else nan,
                            p1_pa=get("p1", nan), p2_pa=get("p2", nan),
-                           ps_pa=get("ps", nan) if "ps" in ch else nan)
+                           ps_pa=get("ps", nan) if "ps" in ch else nan, x_v_m=self.spool_position_m)
 
     # ---------------------------------------------------------------- life cycle
 

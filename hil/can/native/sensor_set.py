@@ -33,7 +33,7 @@ from hil.errors import ProtocolError
 
 #: The channels of a Measurement, in its field order.
 CHANNELS = ("q", "dq", "ddq", "p1", "p2", "ps")
-#: (signal, channel) of each sensor frame; "x_v" is the spool position (not in a Measurement).
+#: (signal, channel) of each sensor frame; "x_v" is the spool position (a Measurement's x_v_m).
 MESSAGE_CHANNELS: Mapping[str, tuple[tuple[str, str], ...]] = {
     "ArmEncoder": (("angle_rad", "q"), ("rate_rad_s", "dq")),
     "ArmAngle": (("angle_rad", "q"),),
@@ -92,7 +92,7 @@ class SensorSet:
 
     def measurement(self, frames: Mapping[str, Decoded]) -> Measurement:
         """The Measurement of one sample set's frames (by message name); NaN where the set
-        has no channel.
+        has no channel (its spool position ``x_v_m`` where the valve reports it).
 
         Raises:
             ProtocolError: a frame of the set is missing.
@@ -107,7 +107,8 @@ class SensorSet:
                 if channel in values:
                     values[channel] = float(frame[signal])
         return Measurement(q_rad=values["q"], dq_rad_s=values["dq"], ddq_rad_s2=values["ddq"],
-                           p1_pa=values["p1"], p2_pa=values["p2"], ps_pa=values["ps"])
+                           p1_pa=values["p1"], p2_pa=values["p2"], ps_pa=values["ps"],
+                           x_v_m=self.spool_position_m(frames))
 
     def spool_position_m(self, frames: Mapping[str, Decoded]) -> float:
         """x_v of the set's ValveSpool frame, NaN if the valve does not report it."""

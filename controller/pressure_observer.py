@@ -1,0 +1,114 @@
+"""A model-based observer of the chamber pressures (beyond the paper; ``[estimation]
+pressure_observer_hz``).
+
+A rig's transducers resolve 0.1 % of their range (40 kPa on a 40 MPa HYDAC HDA 4000) with
+noise of a few kPa. The ARC law feeds the load pressure back with the gain of its pressure
+loop, and the model acceleration of eq. (5) that the estimator gives the law carries the
+same pressures into alpha_2_dot: each 40 kPa step of P1 moves the rig scenario's command by
+tens of mV. The chambers' own dynamics, eq. (9) with the flows of eqs. (14)-(19) at the spool
+position, predict the pressures between samples; this observer runs them and corrects them
+by the transducers, each chamber with an extended state d_i for what the model leaves out
+(flow-gain, bulk-modulus and leakage errors, d_21 and d_22 of eq. 9)::
+
+    P1' = theta4 W1 x_v / (k_i V1) + theta5 W2 / V1 - theta5 A1 dx_p/dq dq / V1
+          - theta6 (P1 - P2) / V1 + d1                                             (O1)
+    P2' = -theta4 W3 x_v / (k_i V2) - theta5 W4 / V2 + theta5 A2 dx_p/dq dq / V2
+          + theta6 (P1 - P2) / V2 + d2
+
+with the law's theta_hat (eq. 20 with x_v = k_i u). Predict-correct, per chamber on
+(P_i, d_i): both error poles at exp(-2 pi f_o T), so l1 = 1 - p^2 and l2 = (1 - p)^2 / T.
+The spool position over the period is the measured one where the valve reports it
+(interpolated between its two samples), else what the caller's spool model says.
+
+Pure: plain floats per step, no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+
+from controller.model import arm_geometry, flow_terms
+from controller.params import Scenario
+
+
+class ChamberModel:
+    """The chambers' pressure rates of (O1) at one state, with a given theta: eq. (9) with the
+    flows of eqs. (14)-(19) at the spool position, as eq. (20) writes them.
+
+    Args:
+        scenario: the design model (geometry, supply, k_i).
+        kq: the flow gain k_q of W2, W4 (the law's nominal one).
+        signed_eps: the valve's +eps (backlash) or -eps (deadzone) as the model takes it.
+    """
+
+    def __init__(self, scenario: Scenario, kq: float, signed_eps: float):
+        self.arm, self.cyl, self.supply = scenario.arm, scenario.cylinder, scenario.supply
+        self.k_i = scenario.valve.spool_gain_m_per_v
+        self.kq, self.signed_eps = kq, signed_eps
+
+    def rates(self, q: float, dq: float, p1: float, p2: float, x_v: float,
+              theta: tuple[float, ...] | list[float]) -> tuple[float, float]:
+        """(P1', P2') in Pa/s, without the extended states."""
+        cyl = self.cyl
+        lever, _slope, v1, v2 = arm_geometry(q, self.arm, cyl)
+        w = flow_terms(x_v, p1, p2, self.signed_eps, self.kq, self.supply)
+        th5 = theta[4]
+        spool = theta[3] / self.k_i * x_v
+        motion = th5 * lever * dq
+        leak = theta[5] * (p1 - p2)
+        return ((spool * w.w1 + th5 * w.w2 - motion * cyl.area1_m2 - leak) / v1,
+                (-spool * w.w3 - th5 * w.w4 + motion * cyl.area2_m2 + leak) / v2)
+
+
+class PressureObserver:
+    """(P1_hat, P2_hat) from (O1) and the transducers; see the module docstring.
+
+    Args:
+        scenario: the design model (geometry, supply, valve, k_q) and the control period.
+        bandwidth_hz: f_o, where both error poles of each chamber sit.
+        substeps: Euler sub-steps of (O1) per period.
+    """
+
+    def __init__(self, scenario: Scenario, bandwidth_hz: float, substeps: int = 2):
+        self.period_s = scenario.timing.control_period_s
+        self.bandwidth_hz = bandwidth_hz
+        pole = math.exp(-2.0 * math.pi * bandwidth_hz * self.period_s)
+        self.l1 = 1.0 - pole * pole
+        self.l2 = (1.0 - pole) ** 2 / self.period_s
+        self.substeps = substeps
+        self.model = ChamberModel(scenario, scenario.arc.nominal_flow_gain_m2_per_s_sqrt_pa,
+                                  scenario.valve.signed_eps_m)
+        self.reset()
+
+    def reset(self) -> None:
+        """The next sample starts the observer on the measured pressures."""
+        self.p1 = self.p2 = math.nan
+        self.d1 = self.d2 = 0.0
+        self.started = False
+
+    def update(self, dt: float, q: float, dq: float, x_v0: float, x_v1: float, p1_meas: float,
+               p2_meas: float, theta: tuple[float, ...] | list[float]) -> tuple[float, float]:
+        """Advance over ``dt`` (s) with the arm at (q, dq) and the spool from ``x_v0`` to ``x_v1``
+        (m), then correct by the measured pressures; returns (P1_hat, P2_hat) in Pa."""
+        if not self.started:
+            self.p1, self.p2 = p1_meas, p2_meas
+            self.started = True
+            return self.p1, self.p2
+        p1, p2, d1, d2 = self.p1, self.p2, self.d1, self.d2
+        if dt > 0.0:
+            n = self.substeps
+            h = dt / n
+            rates = self.model.rates
+            for j in range(n):
+                x_v = x_v0 + (x_v1 - x_v0) * (j + 0.5) / n
+                r1, r2 = rates(q, dq, p1, p2, x_v, theta)
+                p1 += h * (r1 + d1)
+                p2 += h * (r2 + d2)
+            e1, e2 = p1_meas - p1, p2_meas - p2
+            l1, l2 = self.l1, self.l2                 # fixed gains, as the Kalman filter's
+            p1 += l1 * e1
+            p2 += l1 * e2
+            d1 += l2 * e1
+            d2 += l2 * e2
+        self.p1, self.p2, self.d1, self.d2 = p1, p2, d1, d2
+        return p1, p2

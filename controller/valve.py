@@ -1,0 +1,229 @@
+"""The valve spool as the valve-aware law models it: its lag, its delay, its observer, and
+the command filter of the spool step (beyond the paper, whose eq. 19 has x_v = k_i u).
+
+The spool of a proportional valve with on-board electronics answers its command as a
+second-order lag, late by a transport delay (CiA 301: a synchronous RPDO received after SYNC
+k acts at SYNC k + 1)::
+
+    x_v'' = omega_n^2 (k_i u(t - tau) - x_v) - 2 zeta omega_n x_v'         (S1)
+
+Over one control period T with the command held (zero-order hold), (S1) is exact in discrete
+time: s(k + 1) = Phi s(k) + Gamma k_i u, s = (x_v, x_v'), Phi = exp(A T) and Gamma from the
+matrix exponential of the augmented system (computed once, :func:`discrete_second_order`).
+
+* :class:`SpoolObserver` runs (S1) on the commands the law sent, through the delay line, and
+  corrects it by the spool position where the valve reports it (CiA 408 0x6301, the native
+  ValveSpool frame): a predict-correct observer whose error poles sit at
+  exp(-2 pi f_o T). It predicts the spool over the delay from the commands already sent.
+* :class:`CommandFilter` is the command filter of command-filtered backstepping (Farrell,
+  Polycarpou, Sharma, Dong, IEEE TAC 54(6), 2009): x_c'' = omega_f^2 (x_vd - x_c) - 2 zeta_f
+  omega_f x_c', magnitude- and rate-limited to what the spool can do; it gives x_c and its
+  first two derivatives without differentiating the flow law's x_vd.
+* :func:`spool_command` inverts (S1) for the command that makes the spool follow x_c.
+
+Pure: no clock, no I/O; plain floats per step (numpy and scipy only in the design, once).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import NamedTuple
+
+from controller.errors import ConfigError
+
+
+def discrete_second_order(omega_rad_s: float, zeta: float,
+                          period_s: float) -> tuple[tuple[float, float, float, float], tuple[float, float]]:
+    """(Phi, Gamma) of x'' = omega^2 (r - x) - 2 zeta omega x' over ``period_s`` with r held.
+
+    Phi is (phi11, phi12, phi21, phi22) and Gamma (gamma1, gamma2): s(k+1) = Phi s(k) + Gamma r.
+    Exact (matrix exponential of the system augmented by the held input), computed once.
+
+    Raises:
+        ConfigError: a frequency, damping or period that is not positive and finite.
+    """
+    if not (omega_rad_s > 0.0 and zeta > 0.0 and period_s > 0.0
+            and math.isfinite(omega_rad_s * zeta * period_s)):
+        raise ConfigError(f"second-order model: omega {omega_rad_s!r}, zeta {zeta!r} and period "
+                          f"{period_s!r} must be positive and finite")
+    import numpy as np
+    from scipy.linalg import expm
+
+    aug = np.zeros((3, 3))
+    aug[0, 1] = 1.0
+    aug[1, 0] = -omega_rad_s ** 2
+    aug[1, 1] = -2.0 * zeta * omega_rad_s
+    aug[1, 2] = omega_rad_s ** 2
+    e = expm(aug * period_s)
+    return ((float(e[0, 0]), float(e[0, 1]), float(e[1, 0]), float(e[1, 1])),
+            (float(e[0, 2]), float(e[1, 2])))
+
+
+def observer_gains(phi: tuple[float, float, float, float], pole: float) -> tuple[float, float]:
+    """Gains (l1, l2) of the predict-correct observer s <- s + l (y - x) of a system with
+    transition ``phi`` measured in its first state: both error poles at ``pole`` (in (0, 1)).
+
+    The error dynamics are (I - l h) Phi, h = (1, 0): its trace is (1 - l1) phi11 + phi22
+    - l2 phi12 and its determinant (1 - l1) det(Phi) - ... solved for a double pole.
+    """
+    p11, p12, p21, p22 = phi
+    det = p11 * p22 - p12 * p21
+    # M = (I - l h) Phi = [[(1 - l1) p11, (1 - l1) p12], [p21 - l2 p11, p22 - l2 p12]]
+    # det M = (1 - l1) det Phi = pole^2;  trace M = (1 - l1) p11 + p22 - l2 p12 = 2 pole
+    one_minus_l1 = pole * pole / det
+    l1 = 1.0 - one_minus_l1
+    l2 = (one_minus_l1 * p11 + p22 - 2.0 * pole) / p12
+    return l1, l2
+
+
+class SpoolObserver:
+    """The spool (S1) run on the commands sent, corrected by a measured spool position.
+
+    Args:
+        spool_gain_m_per_v: k_i.
+        natural_frequency_hz, damping_ratio: the law's spool model.
+        delay_periods: whole control periods between a command and the valve acting on it.
+        period_s: the control period T.
+        correction_hz: bandwidth of the correction by a measured x_v (0: the model alone).
+
+    The command u(k) given at step k acts over [t(k + d), t(k + d + 1)). At each step the
+    observer first advances over the period that ended (:meth:`advance`), then takes the
+    measurement (:meth:`correct`); :meth:`predicted` gives the spool at t(k), ..., t(k + d)
+    from the commands already sent, and :meth:`push` queues the new command.
+    """
+
+    def __init__(self, spool_gain_m_per_v: float, natural_frequency_hz: float, damping_ratio: float,
+                 delay_periods: int, period_s: float, correction_hz: float = 0.0):
+        self.k_i = spool_gain_m_per_v
+        self.omega_rad_s = 2.0 * math.pi * natural_frequency_hz
+        self.zeta = damping_ratio
+        self.delay_periods = int(delay_periods)
+        self.period_s = period_s
+        self.phi, self.gamma = discrete_second_order(self.omega_rad_s, damping_ratio, period_s)
+        self.correction_hz = correction_hz
+        if correction_hz > 0.0:
+            self.gains = observer_gains(self.phi, math.exp(-2.0 * math.pi * correction_hz * period_s))
+        else:
+            self.gains = (0.0, 0.0)
+        self.reset()
+
+    def reset(self) -> None:
+        """The spool at rest in neutral, no command in flight (the valve holds 0 V)."""
+        self.x_m = 0.0
+        self.v_m_s = 0.0
+        #: commands in flight, oldest first: the next period's command is the oldest
+        self._queue: deque[float] = deque([0.0] * self.delay_periods)
+        self._acting = 0.0
+        self.measured = False
+
+    def _step(self, x: float, v: float, u: float) -> tuple[float, float]:
+        p11, p12, p21, p22 = self.phi
+        g1, g2 = self.gamma
+        c = self.k_i * u
+        return p11 * x + p12 * v + g1 * c, p21 * x + p22 * v + g2 * c
+
+    def advance(self, periods: int = 1) -> None:
+        """Over the ``periods`` that ended, each under the command that acted over it (out of
+        the queue; a period without a new command in flight holds the last one, as a valve does)."""
+        for _ in range(periods):
+            if len(self._queue) > self.delay_periods:       # the oldest command came due
+                self._acting = self._queue.popleft()
+            self.x_m, self.v_m_s = self._step(self.x_m, self.v_m_s, self._acting)
+
+    def correct(self, x_v_m: float) -> None:
+        """Take a measured spool position (NaN: none; the model goes on alone)."""
+        if not math.isfinite(x_v_m) or self.correction_hz <= 0.0:
+            self.measured = False
+            return
+        e = x_v_m - self.x_m
+        l1, l2 = self.gains
+        self.x_m += l1 * e
+        self.v_m_s += l2 * e
+        self.measured = True
+
+    def predicted(self) -> list[tuple[float, float]]:
+        """(x_v, x_v') at t(k), t(k + 1), ..., t(k + d): the commands in flight played out
+        (the last one held where fewer than d are in flight, after a skipped period)."""
+        x, v = self.x_m, self.v_m_s
+        out = [(x, v)]
+        u = self._acting
+        queue = self._queue
+        for i in range(self.delay_periods):
+            if i < len(queue):
+                u = queue[i]
+            x, v = self._step(x, v, u)
+            out.append((x, v))
+        return out
+
+    def push(self, u_v: float) -> None:
+        """Queue the command just sent (it acts d periods from now)."""
+        self._queue.append(u_v)
+
+    @property
+    def in_flight(self) -> tuple[float, ...]:
+        """The commands sent that have not acted yet (oldest first), d of them."""
+        return tuple(self._queue)
+
+
+class FilteredCommand(NamedTuple):
+    """The command filter's output: x_c and its first two derivatives (m, m/s, m/s^2)."""
+
+    x: float
+    v: float
+    a: float
+
+
+class CommandFilter:
+    """x_c'' = omega_f^2 (sat(x_vd) - x_c) - 2 zeta_f omega_f x_c', |x_c'| <= rate (Farrell 2009).
+
+    Exact over a period for the held input (:func:`discrete_second_order`); the magnitude limit
+    clips the input to the stroke, the rate limit the filter's velocity. The first call starts
+    the filter at rest on its input.
+    """
+
+    def __init__(self, natural_frequency_hz: float, damping: float, period_s: float,
+                 stroke_m: float, rate_m_s: float = 0.0):
+        self.omega_rad_s = 2.0 * math.pi * natural_frequency_hz
+        self.zeta = damping
+        self.phi, self.gamma = discrete_second_order(self.omega_rad_s, damping, period_s)
+        self.stroke_m = stroke_m
+        self.rate_m_s = rate_m_s if rate_m_s > 0.0 else math.inf
+        self.reset()
+
+    def reset(self) -> None:
+        self._state: tuple[float, float] | None = None
+
+    def update(self, x_vd_m: float) -> FilteredCommand:
+        """Advance one period toward ``x_vd_m``; returns (x_c, x_c', x_c'')."""
+        lim = self.stroke_m
+        r = lim if x_vd_m > lim else -lim if x_vd_m < -lim else x_vd_m
+        if self._state is None:
+            self._state = (r, 0.0)
+        else:
+            x, v = self._state
+            p11, p12, p21, p22 = self.phi
+            g1, g2 = self.gamma
+            x, v = p11 * x + p12 * v + g1 * r, p21 * x + p22 * v + g2 * r
+            rate = self.rate_m_s
+            v = rate if v > rate else -rate if v < -rate else v
+            self._state = (x, v)
+        x, v = self._state
+        w = self.omega_rad_s
+        return FilteredCommand(x, v, w * w * (r - x) - 2.0 * self.zeta * w * v)
+
+
+def spool_command(cmd: FilteredCommand, observer: SpoolObserver, x_pred_m: float, v_pred_m_s: float,
+                  feedback: float = 0.0) -> float:
+    """The command u (V) that makes the spool of (S1) follow x_c: its inverse,
+
+    k_i u = x_c + 2 zeta / omega_n x_c' + x_c'' / omega_n^2 + kappa ((x_c - x_v) + 2 zeta / omega_n (x_c' - x_v'))
+
+    with (x_v, x_v') the spool predicted where the command will act and kappa = ``feedback``
+    (0: the inverse alone). With the model exact, the spool then follows x_c.
+    """
+    w, z = observer.omega_rad_s, observer.zeta
+    c = cmd.x + 2.0 * z / w * cmd.v + cmd.a / (w * w)
+    if feedback:
+        c += feedback * ((cmd.x - x_pred_m) + 2.0 * z / w * (cmd.v - v_pred_m_s))
+    return c / observer.k_i

@@ -1,0 +1,192 @@
+"""ARC through the valve: the paper's law with the spool's lag and the transport delay in the
+design (``[arc.valve] model = "second_order"``; beyond the paper, whose eq. 19 and Remark 2
+take x_v = k_i u).
+
+The paper's backstepping ends at step 2: the input u makes the load-pressure rate of eq. (38)
+what e3's dynamics (40) need, through x_v = k_i u. On a rig the spool (S1) of
+:mod:`controller.valve` lags its command and acts d periods late. The law gets one more step:
+
+* **Step 2'**: eq. (39) solved in its own region gives the spool position the flow law needs,
+  the virtual control x_vd = k_i u_39 (eq. VA1), with e4 = x_v - x_vd its deviation:
+  e3' = (40) + theta4 f6 / k_i e4.
+* **Command filter** (Farrell, Polycarpou, Sharma, Dong, IEEE TAC 2009): x_vd through
+  :class:`controller.valve.CommandFilter` gives x_c, x_c', x_c'' (VA2), limited to the
+  spool's stroke and rate, without differentiating x_vd.
+* **Step 3, the spool loop**: the command that makes the spool follow x_c, the inverse of (S1)
+  (:func:`controller.valve.spool_command`, VA3).
+* **Compensated errors** (VA4): xi1' = -k1 xi1 + xi2, f1 xi2' = -k2 xi2 + xi3,
+  xi3' = -k3 (theta4_hat / theta4min) xi3 + theta4_hat f6 / k_i (x_c - x_vd). The adaptation
+  and the friction observer run on v2 = e2 - xi2, v3 = e3 - xi3, so that the filter's lag is
+  not learnt as a parameter error.
+* **Delay compensation** (VA5, predictor feedback: Krstic, Delay Compensation for Nonlinear,
+  Adaptive, and PDE Systems, 2009): the command given now acts d periods from now, so the law
+  is evaluated on the state predicted d periods ahead from the commands already sent. The
+  spool's path over the delay is exact in the model (:meth:`SpoolObserver.predicted`); the
+  chambers follow :class:`controller.pressure_observer.ChamberModel` with theta_hat and
+  D2n_hat, the arm its rate and acceleration.
+* **Spool observer** (VA6): where the valve reports its spool position (CiA 408 0x6301, the
+  native ValveSpool frame: ``Measurement.x_v_m``), it corrects the model; elsewhere the model
+  runs alone on the commands sent.
+
+Stability (a sketch; see the README): with the spool model exact, the spool follows x_c
+(e4 = x_c - x_vd + x_v - x_c, the second part decaying with the spool's own error poles); with
+the compensated errors v = e - xi the derivative of V = v1^2/2 + f1 v2^2/2 + v3^2/2 + the
+paper's parameter and observer terms is the paper's (A3)-(A7) with e -> v, plus
+theta4 f6/k_i v3 (x_v - x_c), a cascade term of an exponentially decaying input; xi is a
+stable linear filter of x_c - x_vd, bounded while x_vd is, and small while the filter is fast
+against x_vd. The predictor makes the loop after the first d periods the delay-free one when
+the delay and the model are right (Krstic 2009). The robustness to a valve that is not the
+model's is what ``hil margins`` measures.
+
+Everything else is the paper's law (:class:`controller.arc.AdaptiveRobustController`), with
+its ablations ARCF and ARCB as they are.
+"""
+
+from __future__ import annotations
+
+import math
+
+from controller.arc import AdaptiveRobustController
+from controller.errors import MeasurementError
+from controller.model import arm_geometry
+from controller.params import ValveModelParams
+from controller.pressure_observer import ChamberModel
+from controller.trajectory import start_from
+from controller.types import Measurement, ValveCommand
+from controller.valve import CommandFilter, SpoolObserver, spool_command
+
+
+class ValveAwareArc(AdaptiveRobustController):
+    """:class:`~controller.arc.AdaptiveRobustController` through the valve (module docstring).
+
+    Args (besides the base class's, all keyword):
+        valve_model: the law's valve ([arc.valve]).
+        period_s: the control period T (the spool model and the delay are in periods).
+        chamber_model: eq. (9) for the predictor (the law's k_q and eps).
+
+    ``step`` keeps the base contract. Its signals are the base's at the predicted state, with
+    ``q_d`` the reference at the sample's time (so e = q - q_d is the tracking error now),
+    ``u_unsat`` and ``u`` the spool law's command, and ``x_vd``, ``x_c``, ``x_v_hat``.
+    """
+
+    def __init__(self, *, valve_model: ValveModelParams, period_s: float,
+                 chamber_model: ChamberModel, **kwargs):
+        super().__init__(**kwargs)
+        vm = valve_model
+        self.valve_model = vm
+        self.period_s = period_s
+        self.delay_periods = vm.transport_delay_periods
+        self.spool = SpoolObserver(self._ki, vm.natural_frequency_hz, vm.damping_ratio,
+                                   vm.transport_delay_periods, period_s, vm.spool_observer_hz)
+        if vm.filter_frequency_hz > 0.0:
+            f_hz, zeta = vm.filter_frequency_hz, vm.filter_damping
+        else:                                 # the spool's own dynamics: no inversion boost
+            f_hz, zeta = vm.natural_frequency_hz, vm.damping_ratio
+        self.command_filter = CommandFilter(f_hz, zeta, period_s, self._ki * self._u_max, vm.max_rate_m_s)
+        self.chambers = chamber_model
+        self._k3_closed = self.gains.k3_per_s / self.gains.theta_min[3]   # times theta4_hat
+        self._substeps = vm.prediction_substeps
+
+    def reset(self) -> None:
+        super().reset()
+        if hasattr(self, "spool"):
+            self.spool.reset()
+            self.command_filter.reset()
+        self.xi = [0.0, 0.0, 0.0]
+        self._t_sample: float | None = None
+
+    # ------------------------------------------------------------------ prediction (VA5)
+
+    def _predict(self, t: float, m: Measurement,
+                 path: list[tuple[float, float]]) -> tuple[float, Measurement]:
+        """The law's input d periods ahead: (t + d T, the predicted Measurement)."""
+        q, dq, acc, p1, p2 = m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa
+        theta = self.theta_hat
+        d2n = self.d_hat[1]
+        rates = self.chambers.rates
+        cyl, arm = self.cylinder, self.arm
+        a1, a2, inv_j = cyl.area1_m2, cyl.area2_m2, 1.0 / arm.inertia_kg_m2
+        n = self._substeps
+        h = self.period_s / n
+        for k in range(self.delay_periods):
+            x0, x1 = path[k][0], path[k + 1][0]
+            for j in range(n):
+                x_v = x0 + (x1 - x0) * (j + 0.5) / n
+                r1, r2 = rates(q, dq, p1, p2, x_v, theta)
+                r1 += d2n                              # the load pressure's share is P1's
+                lever = arm_geometry(q, arm, cyl)[0]
+                jerk = lever * (a1 * r1 - a2 * r2) * inv_j
+                q += h * dq + 0.5 * h * h * acc
+                dq += h * acc
+                acc += h * jerk
+                p1 += h * r1
+                p2 += h * r2
+        return (t + self.delay_periods * self.period_s,
+                Measurement(q, dq, acc, p1, p2, m.ps_pa, path[-1][0]))
+
+    # ------------------------------------------------------------------ the step
+
+    def step(self, t: float, measurement: Measurement) -> ValveCommand:
+        """One control period at time ``t`` (s): observe, predict, the law, the spool loop.
+
+        Raises:
+            MeasurementError: as the base class (the measurement is checked before it is
+                predicted), or time went backwards.
+        """
+        self._check(measurement)
+        spool = self.spool
+        if self._t_sample is not None:
+            dt = t - self._t_sample
+            if dt < 0.0:
+                raise MeasurementError(f"{self.name}: time went backwards ({self._t_sample} -> {t})")
+            if dt > 0.0:
+                spool.advance(max(1, round(dt / self.period_s)))
+        self._t_sample = t
+        spool.correct(measurement.x_v_m)
+        x_v_now = spool.x_m
+        path = spool.predicted()
+        if self._reference is None:               # anchored at the sample, not the prediction
+            self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
+        self._xi2, self._xi3 = self.xi[1], self.xi[2]
+        t_law, m_law = self._predict(t, measurement, path) if self.delay_periods else (t, measurement)
+        self._law(t_law, m_law)
+        law = self._signals
+        # Step 2' (VA1) and the command filter (VA2).
+        u_max = self._u_max
+        u39 = law.u_unsat
+        x_vd = self._ki * (u_max if u39 > u_max else -u_max if u39 < -u_max else u39)
+        cmd = self.command_filter.update(x_vd)
+        # Step 3 (VA3): the spool loop, where the command will act.
+        x_p, v_p = path[-1]
+        u_unsat = spool_command(cmd, spool, x_p, v_p, self.valve_model.spool_feedback)
+        u = u_max if u_unsat > u_max else -u_max if u_unsat < -u_max else u_unsat
+        saturated = law.saturated or u != u_unsat
+        # Compensated errors (VA4), one period on.
+        self._advance_xi(m_law.q_rad, self._side_slope(), cmd.x - x_vd)
+        spool.push(u)
+        self._signals = law._replace(q_d=self._reference(t).q, u_unsat=u_unsat, u=u,
+                                     saturated=saturated, x_vd=x_vd, x_c=cmd.x, x_v_hat=x_v_now)
+        return ValveCommand(u_v=u, saturated=saturated)
+
+    def _side_slope(self) -> float:
+        """theta4_hat f6 of the region the law's input lies in (Pa/s per V)."""
+        model = self._last_model
+        return model.slope if model is not None else 0.0
+
+    def _advance_xi(self, q: float, slope_pa_s_per_v: float, filter_error_m: float) -> None:
+        """xi of (VA4) over one period (explicit Euler)."""
+        g = self.gains
+        xi1, xi2, xi3 = self.xi
+        lever = arm_geometry(q, self.arm, self.cylinder)[0]
+        f1 = self.arm.inertia_kg_m2 / (self.cylinder.area1_m2 * lever)
+        h = self.period_s
+        dxi1 = -g.k1_per_s * xi1 + xi2
+        dxi2 = (-g.k2_pa_s_per_rad * xi2 + xi3) / f1
+        dxi3 = (-self._k3_closed * self.theta_hat[3] * xi3
+                + slope_pa_s_per_v / self._ki * filter_error_m)
+        self.xi = [xi1 + h * dxi1, xi2 + h * dxi2, xi3 + h * dxi3]
+
+    @property
+    def spool_estimate_m(self) -> float:
+        """The spool observer's x_v at the last sample (m)."""
+        return self.spool.x_m
