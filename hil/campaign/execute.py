@@ -18,11 +18,14 @@ from typing import Any
 from controller.errors import ArcHilError
 from controller.params import load_scenario_mapping
 from hil.campaign.spec import CampaignRun
+from hil.loops.metrics import COMMAND_METRIC_KEYS
 from hil.loops.offline import run_offline
 
-#: Tracking metrics of a row, as the study's metrics.json names them (degrees).
-METRIC_KEYS = ("max_abs_deg", "mean_abs_deg", "rms_deg", "max_last10s_deg",
-               "mean_abs_last10s_deg", "rms_last10s_deg")
+#: Tracking metrics of a row, as the study's metrics.json names them (degrees)...
+TRACKING_METRIC_KEYS = ("max_abs_deg", "mean_abs_deg", "rms_deg", "max_last10s_deg",
+                        "mean_abs_last10s_deg", "rms_last10s_deg")
+#: ... and with the command's chatter (:func:`hil.loops.metrics.command_metrics`).
+METRIC_KEYS = TRACKING_METRIC_KEYS + COMMAND_METRIC_KEYS
 #: Row status: a finished run, a run that ended in an error (diverged, refused), a run whose
 #: worker died more often than the retries allow (run again by the next ``campaign run``).
 STATUSES = ("ok", "failed", "lost")

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from controller.params import load_scenario_mapping
-from hil.campaign.execute import METRIC_KEYS
+from hil.campaign.execute import METRIC_KEYS, TRACKING_METRIC_KEYS
 from hil.campaign.store import read_plan, read_table
 from hil.loops.offline import run_offline
 from hil.telemetry import TelemetryConfig, open_telemetry
@@ -35,7 +35,13 @@ class RerunResult:
         """Whether every metric equals the table's (None: the table has no finished row)."""
         if self.table_metrics is None:
             return None
-        return all(_same(self.metrics[k], self.table_metrics[k]) for k in METRIC_KEYS)
+        return all(_same(self.metrics[k], self.table_metrics[k]) for k in self.compared_keys)
+
+    @property
+    def compared_keys(self) -> tuple[str, ...]:
+        """The metrics the table has (a table written before the command metrics has none)."""
+        table = self.table_metrics or {}
+        return tuple(k for k in METRIC_KEYS if k in TRACKING_METRIC_KEYS or table.get(k) is not None)
 
 
 def _same(a: float | None, b: float | None) -> bool:
@@ -68,7 +74,7 @@ def rerun(directory: Path, run_id: str, *, viewer: bool = False,
                              telemetry=telemetry)
     metrics = {k: float(result.metrics[k]) for k in METRIC_KEYS}
     row = next((r for r in read_table(directory).to_pylist() if r["run_id"] == run.run_id), None)
-    table = {k: row[k] for k in METRIC_KEYS} if row is not None and row["status"] != "lost" else None
+    table = {k: row.get(k) for k in METRIC_KEYS} if row is not None and row["status"] != "lost" else None
     outcome = RerunResult(run.run_id, metrics, table, rrd)
     (out / "metrics.json").write_text(json.dumps(
         {"run_id": run.run_id, "metrics": {k: v if math.isfinite(v) else None for k, v in metrics.items()},
@@ -80,7 +86,7 @@ def rerun(directory: Path, run_id: str, *, viewer: bool = False,
     elif outcome.matches:
         emit("  the same metrics as the campaign table, to the last digit")
     else:
-        diffs = ", ".join(f"{k} {metrics[k]!r} against {table[k]!r}" for k in METRIC_KEYS
+        diffs = ", ".join(f"{k} {metrics[k]!r} against {table[k]!r}" for k in outcome.compared_keys
                           if not _same(metrics[k], table[k]))
         emit(f"  DIFFERENT from the campaign table: {diffs}")
     if viewer:

@@ -30,6 +30,93 @@ def tracking_metrics(t_s: np.ndarray, e_rad: np.ndarray, last_window_s: float = 
             "max_last10s_deg": mx10, "mean_abs_last10s_deg": mean10, "rms_last10s_deg": rms10}
 
 
+#: The band above which command power counts as chatter (Hz): above the arm's and the
+#: hydraulics' own frequencies (3.8-9 Hz for the paper's arm), where a valve only wears.
+CHATTER_BAND_HZ = 20.0
+#: Keys of :func:`command_metrics`.
+COMMAND_METRIC_KEYS = ("du_mean_abs_mv", "u_power_above_20hz", "spool_travel_mm_per_s")
+
+
+class CommandAccumulator:
+    """How much the command chatters, over a run that arrives in chunks (issue 19):
+
+    * ``du_mean_abs_mv``: the mean |u(k) - u(k-1)| per control period, in mV;
+    * ``u_power_above_20hz``: the share (0..1) of u's power about its mean that lies above
+      ``band_hz``: the energy of u through a 4th-order Butterworth high-pass at ``band_hz``
+      (scipy ``sosfilt``, its state carried from chunk to chunk) over sum (u - mean u)^2;
+    * ``spool_travel_mm_per_s``: the spool's path length per second, sum |dx_v| over the
+      run's length, in mm/s (NaN without a spool position).
+
+    Bounded memory; a run in one chunk or in many gives the same numbers. Non-finite
+    commands make every metric NaN.
+    """
+
+    def __init__(self, period_s: float, band_hz: float = CHATTER_BAND_HZ) -> None:
+        from scipy.signal import butter, sosfilt_zi
+
+        self.period_s = period_s
+        nyquist = 0.5 / period_s
+        self._sos = butter(4, min(band_hz / nyquist, 0.99), btype="highpass", output="sos")
+        self._zi0 = sosfilt_zi(self._sos)
+        self._zi = None
+        self.n = 0
+        self._sum = self._sum_sq = self._sum_hp = self._sum_du = 0.0
+        self._travel = 0.0
+        self._spool_known = True
+        self._finite = True
+        self._last_u = math.nan
+        self._last_x = math.nan
+
+    def add(self, u_v: np.ndarray, x_v_m: np.ndarray | None = None) -> None:
+        from scipy.signal import sosfilt
+
+        u = np.ascontiguousarray(u_v, dtype=float)   # a strided column sums differently
+        if u.size == 0:
+            return
+        if not np.all(np.isfinite(u)):
+            self._finite = False
+            return
+        if self._zi is None:
+            self._zi = self._zi0 * u[0]           # the filter at rest on the first command
+            self._last_u = u[0]
+        hp, self._zi = sosfilt(self._sos, u, zi=self._zi)
+        self._sum_hp += float(np.dot(hp, hp))
+        self._sum += float(u.sum())
+        self._sum_sq += float(np.dot(u, u))
+        self._sum_du += float(np.abs(np.diff(u, prepend=self._last_u)).sum())
+        self._last_u = float(u[-1])
+        if x_v_m is None:
+            self._spool_known = False
+        else:
+            x = np.ascontiguousarray(x_v_m, dtype=float)
+            if x.size != u.size or not np.all(np.isfinite(x)):
+                self._spool_known = False
+            else:
+                first = x[0] if math.isnan(self._last_x) else self._last_x
+                self._travel += float(np.abs(np.diff(x, prepend=first)).sum())
+                self._last_x = float(x[-1])
+        self.n += u.size
+
+    def metrics(self) -> dict[str, float]:
+        nan = math.nan
+        n = self.n
+        if n < 2 or not self._finite:
+            return dict.fromkeys(COMMAND_METRIC_KEYS, nan)
+        var = self._sum_sq - self._sum * self._sum / n
+        duration = (n - 1) * self.period_s
+        return {"du_mean_abs_mv": self._sum_du / (n - 1) * 1e3,
+                "u_power_above_20hz": min(1.0, self._sum_hp / var) if var > 0.0 else 0.0,
+                "spool_travel_mm_per_s": self._travel / duration * 1e3 if self._spool_known else nan}
+
+
+def command_metrics(u_v: np.ndarray, period_s: float, x_v_m: np.ndarray | None = None,
+                    band_hz: float = CHATTER_BAND_HZ) -> dict[str, float]:
+    """:class:`CommandAccumulator`'s metrics of a whole run."""
+    acc = CommandAccumulator(period_s, band_hz)
+    acc.add(u_v, x_v_m)
+    return acc.metrics()
+
+
 class TrackingAccumulator:
     """:func:`tracking_metrics` over a run that arrives in chunks, in bounded memory: the sums
     over the whole run, and the chunks of the last ``last_window_s`` (the window's rows)."""

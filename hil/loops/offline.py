@@ -13,7 +13,7 @@ from controller.trajectory import Reference, start_from
 from hil.loops.inprocess import InProcessLink
 from hil.loops.lockstep import run_lockstep
 from hil.loops.motion_files import case_reference
-from hil.loops.metrics import tracking_metrics
+from hil.loops.metrics import command_metrics, tracking_metrics
 from hil.loops.recording import Recorder, Recording, TrackingRecorder
 from hil.loops.telemetry_sink import TelemetrySink
 from plant_emulator.faults import FaultSchedule
@@ -82,9 +82,12 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     rec = recorder.finish()
     t_s, saturated = rec["t_s"], rec["saturated"]
     metrics = tracking_metrics(t_s, rec.tracking_error_rad())
+    metrics.update(command_metrics(rec["u_v"], period, rec["spool_position_m"]))
     if telemetry is not None:
         telemetry.event(float(t_s[-1]), f"end: RMS e = {metrics['rms_deg']:.4g} deg, "
                         f"max |e| = {metrics['max_abs_deg']:.4g} deg, "
+                        f"mean |du| = {metrics['du_mean_abs_mv']:.3g} mV a period, "
+                        f"{100.0 * metrics['u_power_above_20hz']:.3g} % of u's power above 20 Hz, "
                         f"{plant.counters.pressure_clamps} pressure clamps")
     return OfflineResult(recording=rec if record else None, metrics=metrics,
                          wall_s=wall, pressure_clamps=plant.counters.pressure_clamps,

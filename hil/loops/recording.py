@@ -20,7 +20,7 @@ from controller.arc import ArcSignals
 from controller.pid import PidSignals
 from controller.types import Measurement, ValveCommand
 from hil.loops.link import SensorSample
-from hil.loops.metrics import TrackingAccumulator
+from hil.loops.metrics import CommandAccumulator, TrackingAccumulator
 
 #: Columns every run records (SI units; e_rad = q - q_d as the paper's e1).
 BASE_COLUMNS = ("t_s", "q_rad", "q_d_rad", "e_rad", "dq_rad_s", "ddq_rad_s2", "p1_pa", "p2_pa",
@@ -35,6 +35,7 @@ COLUMNS = BASE_COLUMNS + ARC_COLUMNS + RIG_COLUMNS
 _NAN_ARC = (math.nan,) * len(ARC_COLUMNS)
 _NAN_TRUTH = (math.nan,) * 4       # q_true, e_true, dq_true, ddq_true
 _T, _E, _E_TRUE = COLUMNS.index("t_s"), COLUMNS.index("e_rad"), COLUMNS.index("e_true_rad")
+_U, _SPOOL = COLUMNS.index("u_v"), COLUMNS.index("spool_position_m")
 
 
 def law_input(controller: Any) -> Measurement | None:
@@ -49,11 +50,13 @@ class Recorder:
     With a ``sink`` (a long run: the controller node) the rows go out in chunks of
     ``chunk_rows`` as numpy arrays of shape (columns, rows) (:class:`~hil.node.rundir.RecordingWriter` streams them
     to ``recording.arrows``) and are not kept: memory stays flat however long the run. The
-    run's tracking metrics are then accumulated chunk by chunk (:attr:`tracking`), and
+    run's tracking metrics are then accumulated chunk by chunk (:attr:`tracking`; with
+    ``period_s`` the command's too, :attr:`command`), and
     :meth:`finish` returns only the rows not yet sent (none, after it flushed them).
     """
 
-    def __init__(self, sink: Callable[[np.ndarray], None] | None = None, chunk_rows: int = 100) -> None:
+    def __init__(self, sink: Callable[[np.ndarray], None] | None = None, chunk_rows: int = 100,
+                 period_s: float | None = None) -> None:
         if chunk_rows < 1:
             raise ValueError("chunk_rows must be >= 1")
         self._rows: list[tuple[float, ...]] = []
@@ -63,6 +66,9 @@ class Recorder:
         """Rows recorded so far (sent and buffered)."""
         self.last_t_s = math.nan
         self.tracking = TrackingAccumulator() if sink is not None else None
+        #: With a sink and the control period: the command metrics, chunk by chunk.
+        self.command = (CommandAccumulator(period_s) if sink is not None and period_s is not None
+                        else None)
         # with a sink, rows go straight into a column-major buffer (1.4 us a row, no spike of
         # converting a list of tuples when a chunk is due)
         self._buf = np.empty((len(COLUMNS), self.chunk_rows)) if sink is not None else None
@@ -112,6 +118,8 @@ class Recorder:
         t = columns[_T]
         e_true = columns[_E_TRUE]
         self.tracking.add(t, e_true if np.isfinite(e_true).all() else columns[_E])
+        if self.command is not None:
+            self.command.add(columns[_U], columns[_SPOOL])
         self.sink(columns)
         return n
 
@@ -124,18 +132,20 @@ class Recorder:
 
 class TrackingRecorder:
     """The rows a run's metrics need and nothing more: time, the tracking error on the true and
-    on the measured angle, and saturation (a campaign's runs, which keep no recording; a
-    fifth of :class:`Recorder`'s cost a period). Same ``record`` as :class:`Recorder`;
-    :meth:`finish` returns itself, with the columns ``t_s``, ``e_rad``, ``e_true_rad`` and
-    ``saturated`` of a :class:`Recording`."""
+    on the measured angle, saturation, the command and the spool position (a campaign's runs,
+    which keep no recording; a fifth of :class:`Recorder`'s cost a period). Same ``record``
+    as :class:`Recorder`; :meth:`finish` returns itself, with the columns ``t_s``, ``e_rad``,
+    ``e_true_rad``, ``saturated``, ``u_v`` and ``spool_position_m`` of a :class:`Recording`."""
 
-    COLUMNS = ("t_s", "e_rad", "e_true_rad", "saturated")
+    COLUMNS = ("t_s", "e_rad", "e_true_rad", "saturated", "u_v", "spool_position_m")
 
     def __init__(self) -> None:
         self.t_s: list[float] = []
         self.e_rad: list[float] = []
         self.e_true_rad: list[float] = []
         self.saturated: list[bool] = []
+        self.u_v: list[float] = []
+        self.spool_position_m: list[float] = []
 
     def record(self, sample: SensorSample, command: ValveCommand, signals: Any,
                law_input: Measurement | None = None) -> None:
@@ -145,6 +155,8 @@ class TrackingRecorder:
         self.e_rad.append(sample.measurement.q_rad - q_d)
         self.e_true_rad.append(truth.q_rad - q_d if truth is not None else math.nan)
         self.saturated.append(command.saturated)
+        self.u_v.append(command.u_v)
+        self.spool_position_m.append(sample.spool_position_m)
 
     def __len__(self) -> int:
         return len(self.t_s)

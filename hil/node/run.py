@@ -55,6 +55,7 @@ from hil.can.native.realtime_link import RealtimeCanLink
 from hil.can.native.sensor_set import sensor_set
 from hil.loops.clock import LoopClock, gc_paused, realtime_priority
 from hil.loops.lockstep import run_lockstep_supervised
+from hil.loops.metrics import COMMAND_METRIC_KEYS
 from hil.loops.motion_files import case_reference, load_motion, move_to
 from hil.loops.plausibility import PlausibilityMonitor, limits_for
 from hil.loops.realtime import RealtimeLoop
@@ -157,7 +158,8 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
                         telemetry_gate=(lambda k: k < full or k % TELEMETRY_DECIMATION == 0)
                         if telemetry is not None else None,
                         rundir=rundir, recorder=Recorder(sink=RecordingWriter(rundir.recording_path),
-                                                                 chunk_rows=RECORDING_CHUNK_ROWS),
+                                                         chunk_rows=RECORDING_CHUNK_ROWS,
+                                                         period_s=node_period_s(options, scenario)),
                         telemetry=telemetry,
                         supervisor=Supervisor(on_event=on_event), rig=rig,
                         plausibility=(PlausibilityMonitor(
@@ -345,9 +347,9 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
     recorder.finish()                               # the last chunk to recording.arrows
     recorder.sink.close()
     if recorder.rows:
-        tracking = recorder.tracking.metrics()
+        tracking = {**recorder.tracking.metrics(), **recorder.command.metrics()}
     else:
-        tracking = {key: math.nan for key in TRACKING_KEYS}
+        tracking = {key: math.nan for key in TRACKING_KEYS + COMMAND_METRIC_KEYS}
     link_stats = link.stats()
     outcome = "fault" if supervisor.state is State.FAULT else ("stopped" if stopped else "completed")
     if disk["stopped_by_budget"] and outcome == "stopped":

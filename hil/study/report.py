@@ -29,13 +29,19 @@ def write_metrics(path: Path, scenario: Scenario, study: list[RunOutcome], sweep
 
 
 def format_table(study: list[RunOutcome]) -> str:
-    """The study's metrics as a fixed-width table (degrees)."""
+    """The study's metrics as a fixed-width table: the tracking error (degrees), the saturated
+    share, and the command's chatter (mean |du| per period in mV, the share of u's power above
+    20 Hz)."""
     head = (f"{'case':<6} {'valve':<9} {'eps m':>7} {'ctrl':<6} {'max|e|':>10} {'mean|e|':>10} "
-            f"{'RMS e':>10} {'max10s':>10} {'RMS10s':>10} {'wall s':>7}")
+            f"{'RMS e':>10} {'max10s':>10} {'RMS10s':>10} {'sat %':>6} {'|du| mV':>8} "
+            f"{'>20Hz %':>8} {'wall s':>7}")
     lines = [head, "-" * len(head)]
+    nan = float("nan")
     for o in study:
         m, s = o.metrics, o.spec
         lines.append(f"{s.case:<6} {s.valve_mode:<9} {s.eps_m:7.0e} {s.controller:<6} "
                      f"{m['max_abs_deg']:10.3e} {m['mean_abs_deg']:10.3e} {m['rms_deg']:10.3e} "
-                     f"{m['max_last10s_deg']:10.3e} {m['rms_last10s_deg']:10.3e} {o.wall_s:7.2f}")
+                     f"{m['max_last10s_deg']:10.3e} {m['rms_last10s_deg']:10.3e} "
+                     f"{100.0 * o.saturated_fraction:6.2f} {m.get('du_mean_abs_mv', nan):8.3f} "
+                     f"{100.0 * m.get('u_power_above_20hz', nan):8.3f} {o.wall_s:7.2f}")
     return "\n".join(lines)

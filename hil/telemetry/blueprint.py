@@ -21,6 +21,8 @@ loop's ``tick``:
                             truth where the emulator knows it (rad/s, rad/s^2)
 ``/valve/spool``            the commanded spool position k_i u and the spool's position x_v
                             where the valve reports it (mm)
+``/valve/du``               the command's change per control period, u(k) - u(k-1) (mV):
+                            its chatter, what the run's ``du_mean_abs_mv`` averages
 ``/timing/NAME``            per-period loop timing (us) and counters
 ``/can/NAME``               CAN counters (frames received and sent, rejected by
                             reason, ...) and the bus load (%)
@@ -54,6 +56,7 @@ THETA = tuple(f"/adaptation/theta{i}" for i in range(1, 7))
 TIMING, CAN, EVENTS, ARM = "/timing", "/can", "/events", "/arm"
 #: The rig's view: the law's dq, ddq (estimated on a rig) beside the truth, and the spool.
 EST_DQ, EST_DDQ, VALVE_SPOOL = "/estimation/dq", "/estimation/ddq", "/valve/spool"
+VALVE_DU = "/valve/du"
 INFO = "/run/info"
 
 #: theta of Section 3.1 and its unit, for the view titles.
@@ -82,7 +85,8 @@ def run_blueprint() -> rrb.Blueprint:
                 rrb.TimeSeriesView(name="Acceleration ddq_hat, ddq (rad/s^2)", origin=EST_DDQ),
                 rrb.TimeSeriesView(name="Valve spool: command k_i u, position x_v (mm)",
                                    origin=VALVE_SPOOL),
-                grid_columns=3, name="Estimation, valve"),
+                rrb.TimeSeriesView(name="Command change u(k) - u(k-1) (mV)", origin=VALVE_DU),
+                grid_columns=2, name="Estimation, valve"),
             rrb.Grid(*_theta_views(), grid_columns=3, name="Adaptation theta_hat"),
             rrb.TimeSeriesView(name="Friction z_hat, z (rad)", origin="/friction"),
             rrb.Grid(*(rrb.TimeSeriesView(origin=p, name=n) for p, n in

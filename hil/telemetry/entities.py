@@ -135,6 +135,7 @@ class EntityWriter:
         self._arm_bin = self._bound_bin = -1
         self._can_prev: tuple[float, float] | None = None
         self._has_theta = False
+        self._u_prev: tuple[int, float] | None = None      # (tick, u) of the last row sent
 
     # ------------------------------------------------------------------ sending
 
@@ -250,6 +251,7 @@ class EntityWriter:
         spool_mm = np.column_stack([table[:, COL_U] * (self.spool_gain_m_per_v * 1e3),
                                     table[:, COL_X_V] * 1e3])
         self.scalars(layout.VALVE_SPOOL, t_ns, ticks, spool_mm, index)
+        self.scalars(layout.VALVE_DU, t_ns, ticks, self._du_mv(ticks, table[:, COL_U]), index)
         self._has_theta = self._has_theta or bool(np.isfinite(table[:, COL_THETA_HAT]).any())
         for i, path in enumerate(layout.THETA):
             self.scalars(f"{path}/hat", t_ns, ticks, table[:, COL_THETA_HAT + i], index)
@@ -267,6 +269,15 @@ class EntityWriter:
             self._bound_bin = int(bins[-1])
             self.send_bounds(t[keep], ticks[keep])
         self.last_t, self.last_tick = float(t[-1]), int(ticks[-1])
+
+    def _du_mv(self, ticks: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """u(k) - u(k-1) in mV per period (over decimated rows: the change per period between
+        them); NaN for the first row of a run."""
+        prev_tick, prev_u = self._u_prev if self._u_prev is not None else (-1, math.nan)
+        dk = np.diff(ticks, prepend=prev_tick).astype(float)
+        du = np.diff(u, prepend=prev_u) / np.where(dk > 0, dk, np.nan)
+        self._u_prev = (int(ticks[-1]), float(u[-1]))
+        return du * 1e3
 
     def send_timing(self, timing: list[tuple] | None) -> None:
         """Groups (t_ns, ticks, keys, values) of loop timing: ``*_s`` keys shown in us."""

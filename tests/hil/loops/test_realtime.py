@@ -23,7 +23,7 @@ from hil.loops.clock import LoopClock, gc_paused
 from hil.loops.inprocess import InProcessLink
 from hil.loops.link import SensorSample
 from hil.loops.lockstep import run_lockstep_supervised
-from hil.loops.metrics import tracking_metrics
+from hil.loops.metrics import command_metrics, tracking_metrics
 from hil.loops.offline import run_offline
 from hil.loops.realtime import RealtimeLoop
 from hil.loops.recording import Recorder
@@ -485,7 +485,9 @@ def test_supervised_lockstep_reproduces_the_offline_run_exactly(paper):
     offline = run_offline(scenario, case, "ARCBF", 0.5)
     got = rec.finish()
     np.testing.assert_array_equal(got["e_rad"], offline.recording["e_rad"])
-    assert tracking_metrics(got["t_s"], got["e_rad"]) == offline.metrics
+    assert {**tracking_metrics(got["t_s"], got["e_rad"]),
+            **command_metrics(got["u_v"], scenario.timing.control_period_s,
+                              got["spool_position_m"])} == offline.metrics
     assert result.steps == n and not result.stopped and sup.state is State.INACTIVE
     assert link.safe == 1                       # the valve is disabled at the end
 
