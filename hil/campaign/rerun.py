@@ -71,7 +71,9 @@ def rerun(directory: Path, run_id: str, *, viewer: bool = False,
                                description=f"campaign {plan.name!r}, run {run.label()}: {values}")
     with telemetry:
         result = run_offline(scenario, scenario.case(run.case), run.controller, run.duration_s,
-                             telemetry=telemetry)
+                             telemetry=telemetry,
+                             truth=(load_scenario_mapping(run.plant_mapping, f"run {run.run_id} (the plant)")
+                                    if run.plant_mapping is not None else None))
     metrics = {k: float(result.metrics[k]) for k in METRIC_KEYS}
     row = next((r for r in read_table(directory).to_pylist() if r["run_id"] == run.run_id), None)
     table = {k: row.get(k) for k in METRIC_KEYS} if row is not None and row["status"] != "lost" else None

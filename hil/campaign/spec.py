@@ -28,6 +28,11 @@ scenario when the file is loaded: a value outside the scenario's valid ranges (t
 (with ``within_theta_bounds``) a truth outside [theta_min, theta_max] is a
 :class:`CampaignError` naming the sample and the key, before anything runs.
 
+A key under ``plant.`` (``"plant.arm.inertia_kg_m2"``) is set in the truth plant's scenario
+only: the controller keeps the base scenario's value as its design model, as on a rig whose
+arm or valve is not the one in the file. (Keys the controller never reads, ``[truth]`` and
+``[spool]``, are the plant's anyway.)
+
 Each (sample, case, controller) is one :class:`CampaignRun`. Its ID is a hash of its full
 specification (the scenario as run, the case, the controller, the duration), so the same run
 has the same ID whatever the campaign it is in; samples that draw the same specification run
@@ -66,6 +71,8 @@ OPTIONAL_KEYS = ("duration_s", "within_theta_bounds")
 MAX_SAMPLES = 100_000
 #: Version of the run specification in the ID hash: bump when what a run means changes.
 SPEC_VERSION = 1
+#: A parameter path under this prefix is set in the truth plant's scenario only.
+PLANT_PREFIX = "plant."
 
 
 class CampaignError(ArcHilError):
@@ -249,6 +256,8 @@ class CampaignRun:
 
     ``mapping`` is the whole scenario as run (the base file's tables with the sample's
     values set), so a worker needs nothing else; ``values`` are the sampled values by path.
+    ``plant_mapping`` is the truth plant's scenario where the sample sets ``plant.`` keys
+    (None: the plant is ``mapping``'s).
     """
 
     run_id: str
@@ -258,6 +267,7 @@ class CampaignRun:
     duration_s: float
     values: tuple[tuple[str, Any], ...]
     mapping: Mapping[str, Any]
+    plant_mapping: Mapping[str, Any] | None = None
 
     def label(self) -> str:
         return f"{self.run_id} sample {self.sample} {self.case} {self.controller}"
@@ -315,15 +325,19 @@ def shipped_campaign_path(name: str) -> Path:
     return Path(str(resources.files("hil.campaign") / "campaigns" / f"{name}.toml"))
 
 
-def run_id_of(mapping: Mapping[str, Any], case: str, controller: str, duration_s: float) -> str:
-    """The stable ID of a run: a hash of its whole specification (16 hex digits)."""
-    text = json.dumps({"version": SPEC_VERSION, "scenario": mapping, "case": case,
-                       "controller": controller, "duration_s": duration_s},
-                      sort_keys=True, separators=(",", ":"), allow_nan=False)
+def run_id_of(mapping: Mapping[str, Any], case: str, controller: str, duration_s: float,
+              plant_mapping: Mapping[str, Any] | None = None) -> str:
+    """The stable ID of a run: a hash of its whole specification (16 hex digits); a plant
+    other than the design's is part of it."""
+    spec = {"version": SPEC_VERSION, "scenario": mapping, "case": case,
+            "controller": controller, "duration_s": duration_s}
+    if plant_mapping is not None:
+        spec["plant"] = plant_mapping
+    text = json.dumps(spec, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _get_path(mapping: Mapping[str, Any], path: str) -> Any:
+def get_path(mapping: Mapping[str, Any], path: str) -> Any:
     node: Any = mapping
     for part in path.split("."):
         if not isinstance(node, Mapping) or part not in node:
@@ -357,7 +371,22 @@ def with_values(base: Mapping[str, Any], values: tuple[tuple[str, Any], ...], wh
     return mapping
 
 
-def _latin_hypercube(n_dims: int, n_samples: int, seed: int) -> np.ndarray:
+def run_mappings(base: Mapping[str, Any], values: tuple[tuple[str, Any], ...],
+                 where: str) -> tuple[dict, dict | None]:
+    """(the design scenario, the plant's or None) of a sample: ``plant.`` paths set in the
+    plant's only."""
+    design = tuple((p, v) for p, v in values if not p.startswith(PLANT_PREFIX))
+    plant = tuple((p[len(PLANT_PREFIX):], v) for p, v in values if p.startswith(PLANT_PREFIX))
+    mapping = with_values(base, design, where)
+    return mapping, (with_values(mapping, plant, where) if plant else None)
+
+
+def base_path(path: str) -> str:
+    """The scenario key a parameter path sets (``plant.`` left off)."""
+    return path[len(PLANT_PREFIX):] if path.startswith(PLANT_PREFIX) else path
+
+
+def latin_hypercube(n_dims: int, n_samples: int, seed: int) -> np.ndarray:
     if n_dims == 0:
         return np.zeros((n_samples, 0))
     try:
@@ -368,7 +397,7 @@ def _latin_hypercube(n_dims: int, n_samples: int, seed: int) -> np.ndarray:
 
 
 def check_sample(scenario: Scenario, cases: tuple[str, ...], duration_s: float | None,
-                 within_theta_bounds: bool, where: str) -> None:
+                 within_theta_bounds: bool, where: str, plant: Scenario | None = None) -> None:
     """What a sample's scenario must satisfy beyond its own ranges.
 
     Raises:
@@ -384,7 +413,8 @@ def check_sample(scenario: Scenario, cases: tuple[str, ...], duration_s: float |
         except TrajectoryError as exc:
             raise CampaignError(f"{where}: case {name!r}: {exc}") from exc
     if within_theta_bounds:
-        theta = scenario.truth.theta(scenario.valve)
+        truth = plant if plant is not None else scenario
+        theta = truth.truth.theta(truth.valve)
         names = ("sigma0", "sigma1", "sigma1 + sigma2", "k_t beta", "beta", "C_t beta")
         for i, (lo, x, hi) in enumerate(zip(scenario.arc.theta_min, theta, scenario.arc.theta_max)):
             if not lo <= x <= hi:
@@ -471,47 +501,64 @@ def load_campaign_mapping(data: Mapping[str, Any], source: str, base_dir: Path,
         raise CampaignError(f"{where} within_theta_bounds: expected true or false, got {within!r}")
 
     parameters = tuple(
-        Parameter(path, parse_distribution(spec, _get_path(base_mapping, path),
+        Parameter(path, parse_distribution(spec, get_path(base_mapping, base_path(path)),
                                            f"{source}: [parameters] {path!r}"))
         for path, spec in _table(data, "parameters", source).items())
     for p in parameters:
-        if not p.path or any(not part for part in p.path.split(".")):
+        key = base_path(p.path)
+        if not key or any(not part for part in key.split(".")):
             raise CampaignError(f"{source}: [parameters] {p.path!r}: not a dotted key path")
-        if p.path.split(".")[0] in ("scenario", "case", "sweep"):
-            raise CampaignError(f"{source}: [parameters] {p.path!r}: the [{p.path.split('.')[0]}] "
+        if key.split(".")[0] in ("scenario", "case", "sweep"):
+            raise CampaignError(f"{source}: [parameters] {p.path!r}: the [{key.split('.')[0]}] "
                                 f"table cannot be sampled")
 
-    quantiles = _latin_hypercube(len(parameters), n, seed)
+    quantiles = latin_hypercube(len(parameters), n, seed)
     columns = [p.distribution.ppf(quantiles[:, i]) for i, p in enumerate(parameters)]
+    points = [tuple((p.path, columns[i][k]) for i, p in enumerate(parameters)) for k in range(n)]
+    runs, duplicates = runs_of_points(base_mapping, points, cases, controllers, duration, within,
+                                      source)
+    return Campaign(name=name, source=source, scenario_source=str(scenario_path),
+                    base_mapping=base_mapping, cases=cases, controllers=controllers, samples=n,
+                    seed=seed, duration_s=duration, within_theta_bounds=within,
+                    parameters=parameters, runs=tuple(runs), duplicate_samples=duplicates)
+
+
+def runs_of_points(base_mapping: Mapping[str, Any], points: list[tuple[tuple[str, Any], ...]],
+                   cases: tuple[str, ...], controllers: tuple[str, ...], duration: float | None,
+                   within: bool, source: str) -> tuple[list[CampaignRun], int]:
+    """The runs of each point (its values by path) for every case and controller, each point
+    built into its scenario(s) and checked; and how many points repeated an earlier one.
+
+    Raises:
+        CampaignError: a point's scenario fails its checks (:func:`check_sample`).
+    """
     runs: list[CampaignRun] = []
     seen: set[str] = set()
     duplicates = 0
-    for k in range(n):
-        values = tuple((p.path, columns[i][k]) for i, p in enumerate(parameters))
+    for k, values in enumerate(points):
         sample_where = f"{source}: sample {k}"
-        mapping = with_values(base_mapping, values, sample_where)
+        mapping, plant_mapping = run_mappings(base_mapping, values, sample_where)
         try:
             scenario = load_scenario_mapping(mapping, sample_where)
+            plant = (load_scenario_mapping(plant_mapping, f"{sample_where} (the plant)")
+                     if plant_mapping is not None else None)
         except ConfigError as exc:
             shown = ", ".join(f"{path} = {value!r}" for path, value in values)
             raise CampaignError(f"{exc} (sampled {shown})") from exc
-        check_sample(scenario, cases, duration, within, sample_where)
+        check_sample(scenario, cases, duration, within, sample_where, plant)
         sample_runs = []
         for case in cases:
             run_duration = duration if duration is not None else scenario.case(case).duration_s
             for controller in controllers:
-                run_id = run_id_of(mapping, case, controller, run_duration)
+                run_id = run_id_of(mapping, case, controller, run_duration, plant_mapping)
                 sample_runs.append(CampaignRun(run_id, k, case, controller, run_duration,
-                                               values, mapping))
+                                               values, mapping, plant_mapping))
         if sample_runs[0].run_id in seen:
             duplicates += 1
             continue
         seen.update(r.run_id for r in sample_runs)
         runs.extend(sample_runs)
-    return Campaign(name=name, source=source, scenario_source=str(scenario_path),
-                    base_mapping=base_mapping, cases=cases, controllers=controllers, samples=n,
-                    seed=seed, duration_s=duration, within_theta_bounds=within,
-                    parameters=parameters, runs=tuple(runs), duplicate_samples=duplicates)
+    return runs, duplicates
 
 
 def load_campaign(path: str | Path, *, samples: int | None = None,

@@ -43,7 +43,7 @@ from hil.campaign.spec import (
     Integers,
     Parameter,
     run_id_of,
-    with_values,
+    run_mappings,
 )
 
 PLAN_NAME = "plan.json"
@@ -115,13 +115,13 @@ class Plan:
             raise CampaignError(f"campaign {self.name!r}: {what} with ID {run_id!r}")
         r = found[0]
         values = tuple((path, value) for path, value in r["values"])
-        mapping = with_values(self.base_mapping, values, f"run {r['run_id']}")
-        rebuilt = run_id_of(mapping, r["case"], r["controller"], r["duration_s"])
+        mapping, plant_mapping = run_mappings(self.base_mapping, values, f"run {r['run_id']}")
+        rebuilt = run_id_of(mapping, r["case"], r["controller"], r["duration_s"], plant_mapping)
         if rebuilt != r["run_id"]:
             raise CampaignError(f"run {r['run_id']}: its specification in {PLAN_NAME} hashes to "
                                 f"{rebuilt}: the plan was changed")
         return CampaignRun(r["run_id"], r["sample"], r["case"], r["controller"], r["duration_s"],
-                           values, mapping)
+                           values, mapping, plant_mapping)
 
     @property
     def parameter_paths(self) -> tuple[str, ...]:
