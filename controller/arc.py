@@ -173,6 +173,7 @@ class AdaptiveRobustController:
         self._signals: ArcSignals | None = None
         self._side_model: _RegionModel | None = None
         self._last_model: _RegionModel | None = None   # the region model of the last input
+        self._lever = math.nan                          # dx_p/dq where the law last was
 
     @property
     def signals(self) -> ArcSignals | None:
@@ -336,6 +337,7 @@ class AdaptiveRobustController:
         # f1..f5 of eq. (20) through D = A1 dx_p/dq; N(x2) of eq. (8) and its slope.
         geometry = arm_geometry(x1, arm, cyl)
         lever, lever_slope = geometry[0], geometry[1]
+        self._lever = lever
         a1 = cyl.area1_m2
         inv = 1.0 / (a1 * lever)
         n, n_slope = friction_n_and_derivative(x2, self.friction)

@@ -438,7 +438,7 @@ class ValveModelParams:
         "(0: the model alone, even where the valve reports x_v)"))
     spool_feedback: float = _f(0.0, 10.0, default=0.0, doc=(
         "proportional correction of the predicted spool error in the spool law (0: inversion only)"))
-    prediction_substeps: int = _f(1, 100, default=2, doc="Euler sub-steps per period of the delay predictor")
+    prediction_substeps: int = _f(1, 100, default=1, doc="Euler sub-steps per period of the delay predictor")
 
     @property
     def dynamic(self) -> bool:
@@ -854,3 +854,30 @@ def load_paper_scenario() -> Scenario:
     """The canonical paper scenario (Section 4 plus this project's documented assumptions)."""
     return load_scenario(paper_scenario_path())
 
+
+def scenario_toml(mapping: Mapping[str, Any]) -> str:
+    """A parsed scenario back as TOML text (tables of numbers, strings, booleans and arrays of
+    them, and the [[case]] array): what :func:`load_scenario_mapping` reads."""
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
+        return repr(v)
+
+    lines = []
+    for table, content in mapping.items():
+        if table == "case":
+            for case in content:
+                lines += ["", "[[case]]"] + [f"{k} = {value(v)}" for k, v in case.items()]
+            continue
+        lines += ["", f"[{table}]"]
+        nested = {k: v for k, v in content.items() if isinstance(v, dict)}
+        lines += [f"{k} = {value(v)}" for k, v in content.items() if not isinstance(v, dict)]
+        for k, v in nested.items():
+            lines += ["", f"[{table}.{k}]"] + [f"{kk} = {value(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines).lstrip() + "\n"

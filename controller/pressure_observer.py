@@ -46,11 +46,16 @@ class ChamberModel:
         self.k_i = scenario.valve.spool_gain_m_per_v
         self.kq, self.signed_eps = kq, signed_eps
 
-    def rates(self, q: float, dq: float, p1: float, p2: float, x_v: float,
-              theta: tuple[float, ...] | list[float]) -> tuple[float, float]:
-        """(P1', P2') in Pa/s, without the extended states."""
+    def geometry(self, q: float) -> tuple[float, float, float, float]:
+        """:func:`controller.model.arm_geometry` at ``q``: what :meth:`rates` takes."""
+        return arm_geometry(q, self.arm, self.cyl)
+
+    def rates(self, geometry: tuple[float, float, float, float], dq: float, p1: float, p2: float,
+              x_v: float, theta: tuple[float, ...] | list[float]) -> tuple[float, float]:
+        """(P1', P2') in Pa/s at the arm's ``geometry`` (:meth:`geometry`, the same over a
+        period to 1e-5 of a radian) and rate ``dq``, without the extended states."""
         cyl = self.cyl
-        lever, _slope, v1, v2 = arm_geometry(q, self.arm, cyl)
+        lever, _slope, v1, v2 = geometry
         w = flow_terms(x_v, p1, p2, self.signed_eps, self.kq, self.supply)
         th5 = theta[4]
         spool = theta[3] / self.k_i * x_v
@@ -69,7 +74,7 @@ class PressureObserver:
         substeps: Euler sub-steps of (O1) per period.
     """
 
-    def __init__(self, scenario: Scenario, bandwidth_hz: float, substeps: int = 2):
+    def __init__(self, scenario: Scenario, bandwidth_hz: float, substeps: int = 1):
         self.period_s = scenario.timing.control_period_s
         self.bandwidth_hz = bandwidth_hz
         pole = math.exp(-2.0 * math.pi * bandwidth_hz * self.period_s)
@@ -99,9 +104,10 @@ class PressureObserver:
             n = self.substeps
             h = dt / n
             rates = self.model.rates
+            geometry = self.model.geometry(q)
             for j in range(n):
                 x_v = x_v0 + (x_v1 - x_v0) * (j + 0.5) / n
-                r1, r2 = rates(q, dq, p1, p2, x_v, theta)
+                r1, r2 = rates(geometry, dq, p1, p2, x_v, theta)
                 p1 += h * (r1 + d1)
                 p2 += h * (r2 + d2)
             e1, e2 = p1_meas - p1, p2_meas - p2

@@ -48,7 +48,6 @@ import math
 
 from controller.arc import AdaptiveRobustController
 from controller.errors import MeasurementError
-from controller.model import arm_geometry
 from controller.params import ValveModelParams
 from controller.pressure_observer import ChamberModel
 from controller.trajectory import start_from
@@ -104,18 +103,20 @@ class ValveAwareArc(AdaptiveRobustController):
         theta = self.theta_hat
         d2n = self.d_hat[1]
         rates = self.chambers.rates
-        cyl, arm = self.cylinder, self.arm
-        a1, a2, inv_j = cyl.area1_m2, cyl.area2_m2, 1.0 / arm.inertia_kg_m2
+        cyl = self.cylinder
+        geometry = self.chambers.geometry(q)           # over d periods q moves 1e-5 rad
+        lever = geometry[0]
+        jerk_per_pa = lever / self.arm.inertia_kg_m2
+        a1, a2 = cyl.area1_m2, cyl.area2_m2
         n = self._substeps
         h = self.period_s / n
         for k in range(self.delay_periods):
             x0, x1 = path[k][0], path[k + 1][0]
             for j in range(n):
                 x_v = x0 + (x1 - x0) * (j + 0.5) / n
-                r1, r2 = rates(q, dq, p1, p2, x_v, theta)
+                r1, r2 = rates(geometry, dq, p1, p2, x_v, theta)
                 r1 += d2n                              # the load pressure's share is P1's
-                lever = arm_geometry(q, arm, cyl)[0]
-                jerk = lever * (a1 * r1 - a2 * r2) * inv_j
+                jerk = jerk_per_pa * (a1 * r1 - a2 * r2)
                 q += h * dq + 0.5 * h * h * acc
                 dq += h * acc
                 acc += h * jerk
@@ -162,7 +163,7 @@ class ValveAwareArc(AdaptiveRobustController):
         u = u_max if u_unsat > u_max else -u_max if u_unsat < -u_max else u_unsat
         saturated = law.saturated or u != u_unsat
         # Compensated errors (VA4), one period on.
-        self._advance_xi(m_law.q_rad, self._side_slope(), cmd.x - x_vd)
+        self._advance_xi(self._lever, self._side_slope(), cmd.x - x_vd)
         spool.push(u)
         self._signals = law._replace(q_d=self._reference(t).q, u_unsat=u_unsat, u=u,
                                      saturated=saturated, x_vd=x_vd, x_c=cmd.x, x_v_hat=x_v_now)
@@ -173,11 +174,10 @@ class ValveAwareArc(AdaptiveRobustController):
         model = self._last_model
         return model.slope if model is not None else 0.0
 
-    def _advance_xi(self, q: float, slope_pa_s_per_v: float, filter_error_m: float) -> None:
-        """xi of (VA4) over one period (explicit Euler)."""
+    def _advance_xi(self, lever: float, slope_pa_s_per_v: float, filter_error_m: float) -> None:
+        """xi of (VA4) over one period (explicit Euler); ``lever`` dx_p/dq where the law was."""
         g = self.gains
         xi1, xi2, xi3 = self.xi
-        lever = arm_geometry(q, self.arm, self.cylinder)[0]
         f1 = self.arm.inertia_kg_m2 / (self.cylinder.area1_m2 * lever)
         h = self.period_s
         dxi1 = -g.k1_per_s * xi1 + xi2

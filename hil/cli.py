@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "hil.commands.soak",
     "hil.commands.campaign",
     "hil.commands.margins",
+    "hil.commands.tune",
     "hil.commands.identify",
 )
 

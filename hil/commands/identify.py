@@ -17,7 +17,7 @@ import argparse
 import tomllib
 from pathlib import Path
 
-from controller.params import load_scenario, load_scenario_mapping, paper_scenario_path
+from controller.params import load_scenario, load_scenario_mapping, paper_scenario_path, scenario_toml
 from hil.identification import bench as identification_bench
 from hil.identification.excite import EXCITATION_S, run_excitation
 from hil.identification.fit import apply, fragment, identify
@@ -85,7 +85,7 @@ def _identify(args: argparse.Namespace) -> int:
         mapping = apply(tomllib.loads(Path(scenario_path).read_text()), ident, scenario)
         mapping["scenario"]["name"] = f"{scenario.name}-identified"
         load_scenario_mapping(mapping, str(args.scenario_out))         # valid before written
-        args.scenario_out.write_text(_to_toml(mapping))
+        args.scenario_out.write_text(scenario_toml(mapping))
         print(f"hil identify: wrote {args.scenario_out} (hil run --scenario {args.scenario_out})")
     return 0
 
@@ -101,30 +101,3 @@ def _bench(args: argparse.Namespace) -> int:
         print(f"identify-bench: aims met on {sum(ok for _s, ok, _r in met)} of {len(met)} draws; "
               + ", ".join(f"seed {s} {'met' if ok else 'MISSED'} (RMS ratio {r:.3g})" for s, ok, r in met))
     return 0 if all(ok for _s, ok, _r in met) else 1
-
-
-def _to_toml(mapping: dict) -> str:
-    """A scenario mapping as TOML (tables of numbers, strings, booleans and arrays of them)."""
-    def value(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
-        return repr(v)
-
-    lines = []
-    for table, content in mapping.items():
-        if table == "case":
-            for case in content:
-                lines += ["", "[[case]]"] + [f"{k} = {value(v)}" for k, v in case.items()]
-            continue
-        lines += ["", f"[{table}]"]
-        nested = {k: v for k, v in content.items() if isinstance(v, dict)}
-        lines += [f"{k} = {value(v)}" for k, v in content.items() if not isinstance(v, dict)]
-        for k, v in nested.items():
-            lines += ["", f"[{table}.{k}]"] + [f"{kk} = {value(vv)}" for kk, vv in v.items()]
-    return "\n".join(lines).lstrip() + "\n"
