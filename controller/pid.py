@@ -63,6 +63,29 @@ class PidController:
         """The terms of the law at the last step (None before the first step)."""
         return self._signals
 
+    def initialise_bumpless(self, t: float, measurement: Measurement, u_in_force_v: float) -> None:
+        """Take over at ``t`` from another controller whose command in force is ``u_in_force_v``:
+        the integrator is set so that the output at ``t`` equals it (Astrom and Hagglund,
+        Advanced PID Control, ch. 3: bumpless transfer), within the integrator's clamp; the
+        reference is anchored where the arm is unless it is already set.
+
+        Raises:
+            MeasurementError: the angle or rate is not finite.
+        """
+        if not (math.isfinite(measurement.q_rad) and math.isfinite(measurement.dq_rad_s)):
+            raise MeasurementError(f"PID: measurement is not finite: {measurement}")
+        g = self.gains
+        if self._reference is None:
+            self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
+        ref = self._reference(t)
+        e = ref.q - measurement.q_rad
+        others = (g.kp_v_per_rad * e + g.kd_v_s_per_rad * (ref.dq - measurement.dq_rad_s)
+                  + g.kff_v_s_per_rad * ref.dq)
+        i_term = u_in_force_v - others
+        i_term = max(-g.integrator_limit_v, min(g.integrator_limit_v, i_term))
+        self._integral = i_term / g.ki_v_per_rad_s if g.ki_v_per_rad_s > 0.0 else 0.0
+        self._t_prev, self._e_prev = t, e
+
     def step(self, t: float, measurement: Measurement) -> ValveCommand:
         """One control period at time ``t`` (s).
 

@@ -13,8 +13,9 @@ matrix exponential of the augmented system (computed once, :func:`discrete_secon
 
 * :class:`SpoolObserver` runs (S1) on the commands the law sent, through the delay line, and
   corrects it by the spool position where the valve reports it (CiA 408 0x6301, the native
-  ValveSpool frame): a predict-correct observer whose error poles sit at
-  exp(-2 pi f_o T). It predicts the spool over the delay from the commands already sent.
+  ValveSpool frame): the model's position plus an offset that follows the measured one's
+  difference at a bandwidth f_o (a valve's null shift or a gain error; zero error for a
+  constant one). It predicts the spool over the delay from the commands already sent.
 * :class:`CommandFilter` is the command filter of command-filtered backstepping (Farrell,
   Polycarpou, Sharma, Dong, IEEE TAC 54(6), 2009): x_c'' = omega_f^2 (x_vd - x_c) - 2 zeta_f
   omega_f x_c', magnitude- and rate-limited to what the spool can do; it gives x_c and its
@@ -60,23 +61,6 @@ def discrete_second_order(omega_rad_s: float, zeta: float,
             (float(e[0, 2]), float(e[1, 2])))
 
 
-def observer_gains(phi: tuple[float, float, float, float], pole: float) -> tuple[float, float]:
-    """Gains (l1, l2) of the predict-correct observer s <- s + l (y - x) of a system with
-    transition ``phi`` measured in its first state: both error poles at ``pole`` (in (0, 1)).
-
-    The error dynamics are (I - l h) Phi, h = (1, 0): its trace is (1 - l1) phi11 + phi22
-    - l2 phi12 and its determinant (1 - l1) det(Phi) - ... solved for a double pole.
-    """
-    p11, p12, p21, p22 = phi
-    det = p11 * p22 - p12 * p21
-    # M = (I - l h) Phi = [[(1 - l1) p11, (1 - l1) p12], [p21 - l2 p11, p22 - l2 p12]]
-    # det M = (1 - l1) det Phi = pole^2;  trace M = (1 - l1) p11 + p22 - l2 p12 = 2 pole
-    one_minus_l1 = pole * pole / det
-    l1 = 1.0 - one_minus_l1
-    l2 = (one_minus_l1 * p11 + p22 - 2.0 * pole) / p12
-    return l1, l2
-
-
 class SpoolObserver:
     """The spool (S1) run on the commands sent, corrected by a measured spool position.
 
@@ -85,7 +69,7 @@ class SpoolObserver:
         natural_frequency_hz, damping_ratio: the law's spool model.
         delay_periods: whole control periods between a command and the valve acting on it.
         period_s: the control period T.
-        correction_hz: bandwidth of the correction by a measured x_v (0: the model alone).
+        correction_hz: bandwidth of the offset's correction by a measured x_v (0: the model alone).
 
     The command u(k) given at step k acts over [t(k + d), t(k + d + 1)). At each step the
     observer first advances over the period that ended (:meth:`advance`), then takes the
@@ -102,20 +86,23 @@ class SpoolObserver:
         self.period_s = period_s
         self.phi, self.gamma = discrete_second_order(self.omega_rad_s, damping_ratio, period_s)
         self.correction_hz = correction_hz
-        if correction_hz > 0.0:
-            self.gains = observer_gains(self.phi, math.exp(-2.0 * math.pi * correction_hz * period_s))
-        else:
-            self.gains = (0.0, 0.0)
+        self._l_bias = 1.0 - math.exp(-2.0 * math.pi * correction_hz * period_s) if correction_hz > 0.0 else 0.0
         self.reset()
 
     def reset(self) -> None:
         """The spool at rest in neutral, no command in flight (the valve holds 0 V)."""
-        self.x_m = 0.0
+        self.x_model_m = 0.0
         self.v_m_s = 0.0
+        self.bias_m = 0.0
         #: commands in flight, oldest first: the next period's command is the oldest
         self._queue: deque[float] = deque([0.0] * self.delay_periods)
         self._acting = 0.0
         self.measured = False
+
+    @property
+    def x_m(self) -> float:
+        """The spool's estimated position now (m): the model's plus the measured offset."""
+        return self.x_model_m + self.bias_m
 
     def _step(self, x: float, v: float, u: float) -> tuple[float, float]:
         p11, p12, p21, p22 = self.phi
@@ -129,41 +116,34 @@ class SpoolObserver:
         for _ in range(periods):
             if len(self._queue) > self.delay_periods:       # the oldest command came due
                 self._acting = self._queue.popleft()
-            self.x_m, self.v_m_s = self._step(self.x_m, self.v_m_s, self._acting)
+            self.x_model_m, self.v_m_s = self._step(self.x_model_m, self.v_m_s, self._acting)
 
     def correct(self, x_v_m: float) -> None:
         """Take a measured spool position (NaN: none; the model goes on alone)."""
-        if not math.isfinite(x_v_m) or self.correction_hz <= 0.0:
+        if not math.isfinite(x_v_m) or self._l_bias <= 0.0:
             self.measured = False
             return
-        e = x_v_m - self.x_m
-        l1, l2 = self.gains
-        self.x_m += l1 * e
-        self.v_m_s += l2 * e
+        self.bias_m += self._l_bias * (x_v_m - self.x_model_m - self.bias_m)
         self.measured = True
 
     def predicted(self) -> list[tuple[float, float]]:
         """(x_v, x_v') at t(k), t(k + 1), ..., t(k + d): the commands in flight played out
         (the last one held where fewer than d are in flight, after a skipped period)."""
-        x, v = self.x_m, self.v_m_s
-        out = [(x, v)]
+        x, v = self.x_model_m, self.v_m_s
+        bias = self.bias_m
+        out = [(x + bias, v)]
         u = self._acting
         queue = self._queue
         for i in range(self.delay_periods):
             if i < len(queue):
                 u = queue[i]
             x, v = self._step(x, v, u)
-            out.append((x, v))
+            out.append((x + bias, v))
         return out
 
     def push(self, u_v: float) -> None:
         """Queue the command just sent (it acts d periods from now)."""
         self._queue.append(u_v)
-
-    @property
-    def in_flight(self) -> tuple[float, ...]:
-        """The commands sent that have not acted yet (oldest first), d of them."""
-        return tuple(self._queue)
 
 
 class FilteredCommand(NamedTuple):
@@ -187,6 +167,7 @@ class CommandFilter:
         self.omega_rad_s = 2.0 * math.pi * natural_frequency_hz
         self.zeta = damping
         self.phi, self.gamma = discrete_second_order(self.omega_rad_s, damping, period_s)
+        self.period_s = period_s
         self.stroke_m = stroke_m
         self.rate_m_s = rate_m_s if rate_m_s > 0.0 else math.inf
         self.reset()
@@ -195,35 +176,42 @@ class CommandFilter:
         self._state: tuple[float, float] | None = None
 
     def update(self, x_vd_m: float) -> FilteredCommand:
-        """Advance one period toward ``x_vd_m``; returns (x_c, x_c', x_c'')."""
+        """Advance one period toward ``x_vd_m``; returns (x_c, x_c', x_c'').
+
+        x_c'' is the filter's mean acceleration over the period, (x_c'(k) - x_c'(k-1)) / T: the
+        instantaneous one of the held input, omega_f^2 (x_vd - x_c) - 2 zeta_f omega_f x_c', is
+        the difference of two terms ten times larger than it, each off by the hold.
+        """
         lim = self.stroke_m
         r = lim if x_vd_m > lim else -lim if x_vd_m < -lim else x_vd_m
         if self._state is None:
             self._state = (r, 0.0)
-        else:
-            x, v = self._state
-            p11, p12, p21, p22 = self.phi
-            g1, g2 = self.gamma
-            x, v = p11 * x + p12 * v + g1 * r, p21 * x + p22 * v + g2 * r
-            rate = self.rate_m_s
-            v = rate if v > rate else -rate if v < -rate else v
-            self._state = (x, v)
-        x, v = self._state
-        w = self.omega_rad_s
-        return FilteredCommand(x, v, w * w * (r - x) - 2.0 * self.zeta * w * v)
+            return FilteredCommand(r, 0.0, 0.0)
+        x, v0 = self._state
+        p11, p12, p21, p22 = self.phi
+        g1, g2 = self.gamma
+        x, v = p11 * x + p12 * v0 + g1 * r, p21 * x + p22 * v0 + g2 * r
+        rate = self.rate_m_s
+        v = rate if v > rate else -rate if v < -rate else v
+        self._state = (x, v)
+        return FilteredCommand(x, v, (v - v0) / self.period_s)
 
 
 def spool_command(cmd: FilteredCommand, observer: SpoolObserver, x_pred_m: float, v_pred_m_s: float,
-                  feedback: float = 0.0) -> float:
+                  feedback: float = 0.0, lead_s: float = 0.0) -> float:
     """The command u (V) that makes the spool of (S1) follow x_c: its inverse,
 
     k_i u = x_c + 2 zeta / omega_n x_c' + x_c'' / omega_n^2 + kappa ((x_c - x_v) + 2 zeta / omega_n (x_c' - x_v'))
 
-    with (x_v, x_v') the spool predicted where the command will act and kappa = ``feedback``
-    (0: the inverse alone). With the model exact, the spool then follows x_c.
+    with (x_v, x_v') the spool predicted where the command will act, kappa = ``feedback``
+    (0: the inverse alone), and x_c taken ``lead_s`` ahead (half a period: the command is held
+    over the period it acts in). With the model exact, the spool then follows x_c.
     """
     w, z = observer.omega_rad_s, observer.zeta
-    c = cmd.x + 2.0 * z / w * cmd.v + cmd.a / (w * w)
+    x, v, a = cmd.x, cmd.v, cmd.a
+    if lead_s:
+        x, v = x + lead_s * (v + 0.5 * lead_s * a), v + lead_s * a
+    c = x + 2.0 * z / w * v + a / (w * w)
     if feedback:
-        c += feedback * ((cmd.x - x_pred_m) + 2.0 * z / w * (cmd.v - v_pred_m_s))
+        c += feedback * ((x - x_pred_m) + 2.0 * z / w * (v - v_pred_m_s))
     return c / observer.k_i

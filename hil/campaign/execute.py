@@ -44,7 +44,8 @@ def _row_of(run: CampaignRun) -> dict[str, Any]:
 
 def _no_metrics(status: str, error: str) -> dict[str, Any]:
     return {**dict.fromkeys(METRIC_KEYS, math.nan), "pressure_clamps": 0,
-            "saturated_fraction": math.nan, "loop_wall_s": math.nan, "status": status, "error": error}
+            "saturated_fraction": math.nan, "guard": None, "guard_t_s": None,
+            "loop_wall_s": math.nan, "status": status, "error": error}
 
 
 def execute_run(run: CampaignRun) -> dict[str, Any]:
@@ -62,9 +63,12 @@ def execute_run(run: CampaignRun) -> dict[str, Any]:
     except Exception as exc:     # noqa: BLE001 - a bug in one sample must not end the campaign
         row.update(_no_metrics("failed", f"unexpected {type(exc).__name__}: {exc}"))
     else:
+        guard = result.guard
         row.update({k: float(result.metrics[k]) for k in METRIC_KEYS},
                    pressure_clamps=int(result.pressure_clamps),
                    saturated_fraction=float(result.saturated_fraction),
+                   guard=None if guard is None else guard.reason,
+                   guard_t_s=None if guard is None else float(guard.t_s),
                    loop_wall_s=float(result.wall_s), status="ok", error=None)
     row.update(wall_s=time.perf_counter() - start, worker=worker_name(), attempts=1)
     return row

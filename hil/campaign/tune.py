@@ -47,7 +47,12 @@ TUNABLES: dict[str, tuple[float, float]] = {
     "arc.disturbance.gamma_d2n_per_s2": (1.0, 1.0e4),
     "estimation.jerk_rms_rad_s3": (0.1, 3.0),
     "estimation.pressure_observer_hz": (5.0, 100.0),
+}
+#: What else ``--tune`` may name (not searched unless asked: on the rig scenario inverting the
+#: spool up to 100 Hz gave the same RMS and three times the chatter).
+OPTIONAL_TUNABLES: dict[str, tuple[float, float]] = {
     "arc.valve.filter_frequency_hz": (20.0, 200.0),
+    "arc.valve.spool_feedback": (0.01, 3.0),
 }
 #: The cost of a candidate one of whose runs failed (diverged, refused) [deg].
 FAILED_COST = 10.0

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from hil.campaign.engines import ENGINES, make_engine
 from hil.campaign.spec import CampaignError
-from hil.campaign.tune import TUNABLES, Tuner, write_outputs
+from hil.campaign.tune import OPTIONAL_TUNABLES, TUNABLES, Tuner, write_outputs
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -34,7 +34,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--cases", nargs="+", default=["case1", "case2"], help="the cases each candidate runs")
     parser.add_argument("--duration-s", type=float, default=8.0, help="seconds per run (default 8)")
     parser.add_argument("--tune", nargs="+", default=None, metavar="PATH",
-                        help=f"what to search (default all of: {', '.join(TUNABLES)})")
+                        help=f"what to search (default: {', '.join(TUNABLES)}; also "
+                             f"{', '.join(OPTIONAL_TUNABLES)})")
     parser.add_argument("--popsize", type=int, default=5, help="differential evolution's popsize (x tunables)")
     parser.add_argument("--maxiter", type=int, default=8, help="its generations")
     parser.add_argument("--seed", type=int, default=19)
@@ -50,10 +51,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _tune(args: argparse.Namespace) -> int:
     tunables = None
     if args.tune:
-        unknown = [p for p in args.tune if p not in TUNABLES]
+        known = {**TUNABLES, **OPTIONAL_TUNABLES}
+        unknown = [p for p in args.tune if p not in known]
         if unknown:
-            raise CampaignError(f"tune: {unknown} cannot be tuned; choose from {list(TUNABLES)}")
-        tunables = {p: TUNABLES[p] for p in args.tune}
+            raise CampaignError(f"tune: {unknown} cannot be tuned; choose from {list(known)}")
+        tunables = {p: known[p] for p in args.tune}
     if args.popsize < 1 or args.maxiter < 1:
         raise CampaignError("tune: --popsize and --maxiter must be >= 1")
     engine = make_engine(args.engine, scheduler=args.scheduler, jobs=args.jobs)

@@ -25,6 +25,7 @@ from hil.errors import (
     TransportError,
 )
 from hil.loops.clock import gc_paused
+from hil.loops.guard import ControllerGuardTrip
 from hil.loops.link import PlantLink, SensorSample
 from hil.loops.plausibility import ImplausibleSample, PlausibilityMonitor
 from hil.loops.recording import Recorder, law_input
@@ -223,6 +224,8 @@ def run_lockstep_supervised(controller: Controller, link, supervisor: Supervisor
             fault = (FaultReason.MEASUREMENT_ERROR, str(exc))
         except TrajectoryError as exc:                 # a motion anchored at activation
             fault = (FaultReason.TRAJECTORY, str(exc))
+        except ControllerGuardTrip as exc:
+            fault = (FaultReason.CONTROLLER_GUARD, str(exc))
         except DeviceFault as exc:
             fault = (FaultReason.DEVICE_FAULT, str(exc))
         except ImplausibleSample as exc:

@@ -10,6 +10,7 @@ from controller.params import Scenario, StudyCase
 from controller.registry import make_controller
 from controller.motion import check_motion
 from controller.trajectory import Reference, start_from
+from hil.loops.guard import GuardTrip, guarded
 from hil.loops.inprocess import InProcessLink
 from hil.loops.lockstep import run_lockstep
 from hil.loops.motion_files import case_reference
@@ -31,13 +32,17 @@ class OfflineResult:
     wall_s: float
     pressure_clamps: int
     saturated_fraction: float
+    guard: GuardTrip | None = None
+    """The controller guard's first trip (:mod:`hil.loops.guard`), None if it never tripped
+    (or there was no guard: the PID, the policy ``off``)."""
 
 
 def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
                 duration_s: float | None = None,
                 telemetry: TelemetrySink | None = None,
                 faults: FaultSchedule | None = None, *, record: bool = True,
-                trajectory: Reference | None = None, truth: Scenario | None = None) -> OfflineResult:
+                trajectory: Reference | None = None, truth: Scenario | None = None,
+                fallback: str = "watch") -> OfflineResult:
     """Run ``controller_name`` on ``case`` against the truth plant of ``scenario``, in process.
 
     ``scenario.valve`` is the truth valve of the run (see :meth:`Scenario.with_valve`).
@@ -48,19 +53,27 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     ``trajectory`` replaces the case's (a hold, a move, a table, a sequence:
     :mod:`controller.motion`); it is checked anchored where the arm starts. ``truth``: the
     plant and its sensors are this scenario's while the controller keeps ``scenario`` as its
-    design model (an arm that differs from the one the controller was given).
+    design model (an arm that differs from the one the controller was given). ``fallback`` is
+    the controller guard's policy (:data:`hil.loops.guard.POLICIES`; ``watch``, the default,
+    records a trip in the result and changes nothing; the study runs ``fault``).
 
     Raises:
         TrajectoryError: the trajectory leaves the workspace, or asks for more rate or
             acceleration than the valve and the cylinder give (:func:`controller.motion.check_motion`).
         ConfigError: unknown controller name.
+        ControllerGuardTrip: the guard tripped with the ``fault`` policy.
     """
     duration_s = case.duration_s if duration_s is None else duration_s
     what = f"case {case.name}" if trajectory is None else "trajectory"
     trajectory = case_reference(case, scenario) if trajectory is None else trajectory
     check_motion(start_from(trajectory, 0.0, scenario.initial.q_rad, scenario.start.blend_s), 0.0,
                  duration_s, scenario, what)
-    controller = make_controller(controller_name, scenario, trajectory)
+    def on_switch(t: float, reason: str, message: str) -> None:
+        if telemetry is not None:
+            telemetry.event(t, message, "warning")
+
+    controller = guarded(make_controller(controller_name, scenario, trajectory), scenario, fallback,
+                         on_switch)
     plant_side = scenario if truth is None else truth
     plant = HydraulicArmPlant(plant_side)
     period = scenario.timing.control_period_s
@@ -91,4 +104,5 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
                         f"{plant.counters.pressure_clamps} pressure clamps")
     return OfflineResult(recording=rec if record else None, metrics=metrics,
                          wall_s=wall, pressure_clamps=plant.counters.pressure_clamps,
-                         saturated_fraction=float(saturated.mean()) if len(saturated) else math.nan)
+                         saturated_fraction=float(saturated.mean()) if len(saturated) else math.nan,
+                         guard=getattr(controller, "trip", None))

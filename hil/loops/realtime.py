@@ -45,6 +45,7 @@ from controller.registry import Controller
 from controller.types import ValveCommand
 from hil.errors import DeviceFault, ProtocolError, SensorTimeoutError, TransportError
 from hil.loops.clock import Clock, LoopClock, gc_paused
+from hil.loops.guard import ControllerGuardTrip
 from hil.loops.link import SensorSample
 from hil.loops.plausibility import ImplausibleSample, PlausibilityMonitor
 from hil.loops.recording import Recorder, law_input
@@ -297,6 +298,9 @@ class RealtimeLoop:
                             except TrajectoryError as exc:     # a motion anchored at activation
                                 step_s.append(now() - t1)
                                 enter_fault(t_loop, FaultReason.TRAJECTORY, str(exc))
+                            except ControllerGuardTrip as exc:  # --fallback fault
+                                step_s.append(now() - t1)
+                                enter_fault(t_loop, FaultReason.CONTROLLER_GUARD, str(exc))
                             else:
                                 t2 = now()
                                 step_s.append(t2 - t1)

@@ -60,6 +60,8 @@ class FaultReason(enum.StrEnum):
     """|q - q_d| beyond the limit: the arm does not follow."""
     TRAJECTORY = "trajectory"
     """The motion cannot be followed from where the arm was at activation (TrajectoryError)."""
+    CONTROLLER_GUARD = "controller_guard"
+    """The controller guard found the law gone wrong (``--fallback fault``: :mod:`.guard`)."""
 
 
 class SupervisorError(ArcHilError):
@@ -141,6 +143,15 @@ class Supervisor:
                    "restart the controller node (or reset) to resume")
         self._transition(t_s, State.FAULT, str(self.fault_reason), message)
         return True
+
+    def note(self, t_s: float, reason: str, message: str) -> None:
+        """An event without a transition (the controller guard's hand-over to the PID): in
+        :attr:`events` and to ``on_event`` like a transition, the state unchanged."""
+        event = SupervisorEvent(t_s=t_s, from_state=self._state, to_state=self._state, reason=reason,
+                                message=message)
+        self.events.append(event)
+        if self._on_event is not None:
+            self._on_event(event)
 
     def stop(self, t_s: float, message: str = "inactive: run finished") -> None:
         """ACTIVE -> INACTIVE at the end of a run (FAULT stays latched; INACTIVE stays)."""

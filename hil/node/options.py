@@ -12,6 +12,7 @@ from controller.motion import EXCITATION_CONTROLLER
 from controller.params import VALVE_MODES, Scenario, load_paper_scenario, load_scenario
 from controller.registry import CONTROLLERS
 from hil.can.native.realtime_link import DRAIN_MODES
+from hil.loops.guard import POLICIES
 from hil.telemetry import add_telemetry_arguments
 
 MODES = ("lockstep", "realtime")
@@ -77,6 +78,9 @@ class NodeOptions:
     """A motion file instead of the case's trajectory: a .csv table or a .toml sequence."""
     excite: bool = False
     """The identification excitation (``hil excite``'s motion) instead of the case's trajectory."""
+    fallback: str = "pid"
+    """The controller guard's policy (:data:`hil.loops.guard.POLICIES`): hand the valve to the
+    PID bumplessly, hold the spool in neutral, fault, only watch, or no guard."""
 
     def check(self) -> None:
         """Raises ConfigError on an unusable option."""
@@ -97,6 +101,8 @@ class NodeOptions:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {value!r}")
+        if self.fallback not in POLICIES:
+            raise ConfigError(f"--fallback must be one of {POLICIES}, got {self.fallback!r}")
         if self.drain not in DRAIN_MODES:
             raise ConfigError(f"--drain must be one of {DRAIN_MODES}, got {self.drain!r}")
         motions = [name for name, given in (("--hold", self.hold), ("--move-to", self.move_to_deg is not None),
@@ -161,6 +167,11 @@ def add_node_arguments(parser: argparse.ArgumentParser, defaults: NodeOptions = 
     parser.add_argument("--disk-budget-mb", type=float, default=d.disk_budget_mb, metavar="MB",
                         help=f"the run directory's disk budget: the oldest CAN log parts are deleted "
                              f"beyond it, then the run stops (default {d.disk_budget_mb:g} MB)")
+    parser.add_argument("--fallback", choices=POLICIES, default=d.fallback,
+                        help="what the controller guard does when the law goes wrong (a limit cycle, "
+                             "sustained saturation, an adaptation pinned at a bound): pid (default: "
+                             "the PID takes over bumplessly), hold (spool to neutral), fault, watch "
+                             "(log only), off (no guard)")
     parser.add_argument("--no-plausibility", action="store_true",
                         help="do not check samples for plausibility (angle steps, pressure range, "
                              "frozen channels, supply collapse, tracking limit)")
@@ -204,4 +215,5 @@ def options_from_args(args: argparse.Namespace) -> NodeOptions:
                        hold=getattr(args, "hold", False), move_to_deg=getattr(args, "move_to", None),
                        v_max_deg_s=getattr(args, "v_max", None), a_max_deg_s2=getattr(args, "a_max", None),
                        j_max_deg_s3=getattr(args, "j_max", None), motion=getattr(args, "motion", None),
-                       excite=getattr(args, "excite", False))
+                       excite=getattr(args, "excite", False),
+                       fallback=getattr(args, "fallback", NodeOptions.fallback))

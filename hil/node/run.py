@@ -54,6 +54,7 @@ from hil.can.native.lockstep_link import LockstepCanLink
 from hil.can.native.realtime_link import RealtimeCanLink
 from hil.can.native.sensor_set import sensor_set
 from hil.loops.clock import LoopClock, gc_paused, realtime_priority
+from hil.loops.guard import guarded
 from hil.loops.lockstep import run_lockstep_supervised
 from hil.loops.metrics import COMMAND_METRIC_KEYS
 from hil.loops.motion_files import case_reference, load_motion, move_to
@@ -136,7 +137,16 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
     if options.controller not in CONTROLLERS:
         raise ConfigError(f"unknown controller {options.controller!r}; choose one of {sorted(CONTROLLERS)}")
     trajectory = node_trajectory(options, scenario, case)
-    controller = make_controller(options.controller, scenario, trajectory)
+
+    def on_switch(t: float, reason: str, message: str) -> None:
+        """The guard's hand-over as an event (metrics.json, Rerun's events view), with the time
+        in the CAN log's time base (python-can's frame timestamps) beside the loop's. A fault
+        is the supervisor's own event."""
+        if options.fallback != "fault":
+            supervisor.note(t, "fallback", f"{message} (CAN log time {time.time():.6f})")
+
+    controller = guarded(make_controller(options.controller, scenario, trajectory), scenario,
+                         options.fallback, on_switch)
     rig = None
     if options.rig is not None:
         rig = load_rig(options.rig)
@@ -153,6 +163,8 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
         if telemetry is not None:
             telemetry.on_supervisor_event(e)
 
+    supervisor = Supervisor(on_event=on_event)
+
     full = int(round(options.telemetry_full_s / node_period_s(options, scenario)))
     return PreparedNode(options=options, scenario=scenario, case=case, controller=controller,
                         telemetry_gate=(lambda k: k < full or k % TELEMETRY_DECIMATION == 0)
@@ -161,7 +173,7 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
                                                          chunk_rows=RECORDING_CHUNK_ROWS,
                                                          period_s=node_period_s(options, scenario)),
                         telemetry=telemetry,
-                        supervisor=Supervisor(on_event=on_event), rig=rig,
+                        supervisor=supervisor, rig=rig,
                         plausibility=(PlausibilityMonitor(
                             limits_for(scenario, node_period_s(options, scenario),
                                        sample_age_s=options.sensor_timeout_s if options.mode == "realtime" else 0.0),
@@ -366,6 +378,7 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
         "timing": timing,
         "rejections": link_stats["rejected_by_reason"],
         "link": link_stats,
+        "guard": _guard_metrics(controller, options.fallback),
         "supervisor": {
             "final_state": str(supervisor.state),
             "fault_reason": None if supervisor.fault_reason is None else str(supervisor.fault_reason),
@@ -489,3 +502,11 @@ def run_on_bus(bus_config: dict[str, Any], options: NodeOptions, *,
         return run_controller_node(bus, options, stop_event=stop_event, emit=emit)
     finally:
         safe_shutdown(bus)
+
+
+def _guard_metrics(controller: Any, policy: str) -> dict[str, Any]:
+    """metrics.json's ``guard``: the policy, and the trip (None: it never tripped or no guard)."""
+    trip = getattr(controller, "trip", None)
+    return {"policy": policy, "guarded": hasattr(controller, "trip"),
+            "active_at_end": getattr(controller, "active", getattr(controller, "name", None)),
+            "trip": None if trip is None else trip._asdict()}

@@ -20,6 +20,7 @@ from typing import Callable, TextIO
 
 from controller.errors import MeasurementError, TrajectoryError
 from controller.params import Scenario
+from hil.loops.guard import ControllerGuardTrip
 from hil.loops.offline import run_offline
 from hil.loops.recording import Recording
 
@@ -93,9 +94,11 @@ def execute(scenario: Scenario, spec: RunSpec) -> RunOutcome:
     run_scenario = scenario.with_valve(spec.eps_m, spec.valve_mode)
     start = time.perf_counter()
     try:
+        # a law the controller guard finds gone wrong is a result of the study, not handed to
+        # the PID (which would hide it): the fault policy
         result = run_offline(run_scenario, run_scenario.case(spec.case), spec.controller,
-                             spec.duration_s)
-    except (ArithmeticError, MeasurementError, TrajectoryError) as exc:   # a result, not a crash
+                             spec.duration_s, fallback="fault")
+    except (ArithmeticError, MeasurementError, TrajectoryError, ControllerGuardTrip) as exc:
         nan = math.nan
         metrics = dict.fromkeys(("max_abs_deg", "mean_abs_deg", "rms_deg", "max_last10s_deg",
                                  "mean_abs_last10s_deg", "rms_last10s_deg"), nan)
