@@ -164,6 +164,7 @@ class AdaptiveRobustController:
         #: Beyond the paper: the adapted lumped disturbances (D1n_hat Pa, D2n_hat Pa/s).
         self.d_hat = [0.0, 0.0]
         self._rates_d = [0.0, 0.0]
+        self._d_started = False
         #: Compensating signals of the valve-aware law's command filter (0 in the paper's law):
         #: the adaptation runs on the compensated errors e2 - xi2, e3 - xi3.
         self._xi2 = 0.0
@@ -385,8 +386,16 @@ class AdaptiveRobustController:
             bwd = self._alpha2_robust(x1 - h * x2, x2 - h * acc, z1 - h * z1_dot, z2 - h * z2_dot,
                                       e2 - h * e2_dot)
             alpha2_dot += (fwd - bwd) / (2.0 * h)
-        d1n, d2n = self.d_hat
         dist = g.disturbance
+        if self._d1n_on and self._d_started is False:
+            # A bumpless start: the arm is held by the load pressure in force, so D1n_hat(0)
+            # is what makes e3(0) = 0 (within its box); the paper's theta_hat(0) is a guess
+            # too. On an arm heavier or lighter than the design's the first command then does
+            # not kick (measured: 4.8 V at t = 0 on identify-bench's draw 5 without it).
+            bound = dist.d1n_max_pa
+            self.d_hat[0] = max(-bound, min(bound, alpha2 - (p1 - self._ac * p2)))
+        self._d_started = True
+        d1n, d2n = self.d_hat
         if self._d1n_on:
             # Beyond the paper: alpha_2 less the adapted lumped disturbance of eq. (34), its rate
             # the adaptation's own (theta7_hat' = gamma_d1n e2, projected).

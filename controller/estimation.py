@@ -289,8 +289,9 @@ class Estimator:
     The last command is part of the contract for estimators that model the valve; the ones
     here do not need it: the measured pressures already carry the valve's effect (eq. 5).
 
-    The first sample starts the estimator at rest (dq = 0, residual 0), as the paper's arm
-    starts; a repeated instant (dt = 0) changes nothing. Periods other than the scenario's
+    The first sample starts the estimator at rest (dq = 0 and ddq = 0: the residual takes what
+    the model's acceleration at the first pressures leaves out), as the paper's arm starts; a
+    repeated instant (dt = 0) changes nothing. Periods other than the scenario's
     (a skipped cycle) are predicted over their true length with the fixed gains.
 
     A subclass implements ``_start(q, a)`` and ``_advance(dt, q, a_prev, a_now)`` and keeps
@@ -534,8 +535,10 @@ class KalmanEstimator(Estimator):
                             self._accel_std())
 
     def _start(self, q, a):
-        self._q, self._v, self._r = q, 0.0, 0.0
-        self._acc = a
+        # at rest: dq = 0 and ddq = 0, so the residual is what the model's acceleration at the
+        # first pressures leaves out (on an arm heavier or lighter than the design's, -a)
+        self._q, self._v, self._r = q, 0.0, -a
+        self._acc = 0.0
 
     def _advance(self, dt, q, a_prev, a_now):
         r = self._r
@@ -584,8 +587,10 @@ class LevantDifferentiator(Estimator):
         self._k0, self._k1, self._k2 = l0 * big_l, l1 * math.sqrt(big_l), l2 * big_l ** (1.0 / 3.0)
 
     def _start(self, q, a):
-        self._q, self._v, self._r = q, 0.0, 0.0
-        self._acc = a
+        # at rest: dq = 0 and ddq = 0, so the residual is what the model's acceleration at the
+        # first pressures leaves out (on an arm heavier or lighter than the design's, -a)
+        self._q, self._v, self._r = q, 0.0, -a
+        self._acc = 0.0
 
     def _advance(self, dt, q, a_prev, a_now):
         e0 = self._q - q

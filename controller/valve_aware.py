@@ -100,6 +100,7 @@ class ValveAwareArc(AdaptiveRobustController):
             self.command_filter.reset()
         self.xi = [0.0, 0.0, 0.0]
         self._t_sample: float | None = None
+        self.prediction: tuple[float, Measurement] | None = None
 
     # ------------------------------------------------------------------ prediction (VA5)
 
@@ -157,6 +158,8 @@ class ValveAwareArc(AdaptiveRobustController):
             self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
         self._xi2, self._xi3 = self.xi[1], self.xi[2]
         t_law, m_law = self._predict(t, measurement, path) if self.delay_periods else (t, measurement)
+        #: What the law stepped with: the time and the state predicted d periods ahead.
+        self.prediction = (t_law, m_law)
         self._law(t_law, m_law)
         law = self._signals
         # Step 2' (VA1) and the command filter (VA2).

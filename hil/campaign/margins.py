@@ -288,7 +288,9 @@ def draw(m: MarginMap, axes: MarginAxes, path: Path) -> Path:
 
     controllers = [s.controller for s in m.summaries]
     n_z = len(axes.damping_ratio)
-    fig, grid = plt.subplots(len(controllers), n_z + 1, figsize=(4.2 * (n_z + 1), 3.6 * len(controllers)),
+    arm_panel = bool(axes.arm_factors)
+    cols = n_z + int(arm_panel)
+    fig, grid = plt.subplots(len(controllers), cols, figsize=(4.2 * cols, 3.6 * len(controllers)),
                              squeeze=False, layout="constrained")
     fns, delays = list(axes.natural_frequency_hz), list(axes.delay_periods)
     arm_names = [name for _, _, name in ARM_KEYS]
@@ -315,6 +317,8 @@ def draw(m: MarginMap, axes: MarginAxes, path: Path) -> Path:
             ax.set_xlabel("spool f_n (Hz)")
             ax.set_ylabel("delay (periods)")
             ax.set_title(f"{ctrl}: zeta {z:g}")
+        if not arm_panel:
+            continue
         ax = grid[row_i][n_z]
         factors = list(axes.arm_factors)
         cells = np.full((len(arm_names), len(factors)), np.nan)

@@ -1,15 +1,19 @@
-"""``hil tune``: robust gains, the worst RMS over a box of rig uncertainty minimised (issue 19).
+"""``hil tune``: robust gains, the scenario's RMS minimised with the box of rig uncertainty as
+constraints (issue 19).
 
 The box is a set of truth plants around the scenario, as the margin map draws them
 (:mod:`hil.campaign.margins`): the scenario itself, the corners of the spool's f_n x zeta x
-delay grid, and arms off by a factor or drawn 20-50 % away as ``hil identify-bench`` draws them.
-A candidate is a set of the law's tunable values (:data:`TUNABLES`: k1, k2, k3, the lumped
-disturbances' rates, the estimator's process noise and pressure observer, the spool loop's
-command filter), each searched on a log scale within its bounds. Its cost is the worst RMS over
-every (case, box point) run, times a penalty where a run breaks a constraint:
+delay grid, and arms drawn 20-50 % away as ``hil identify-bench`` draws them. A candidate is a
+set of the law's tunable values (:data:`TUNABLES`: k1, k2, k3, the lumped disturbances' rates,
+the estimator's process noise and pressure observer), each searched on a log scale within its
+bounds. Its cost is the worst RMS of the scenario's cases (the accuracy the rig is bought for),
+times a penalty where a run breaks a constraint, each the issue's aim:
 
-* saturated for more than 1 % of the run, or u's power above 20 Hz above 1 %;
-* mean |du| above ``max_du_mv`` (default: 5 times the PID's at the scenario, measured first);
+* any run: saturated for more than 1 % of it, or u's power above 20 Hz above 1 %;
+* the scenario's runs: mean |du| above ``max_du_mv`` (default: 5 times the PID's in the same
+  case, measured first);
+* the valve's corners: an RMS above a third of the PID's at the same point (the margin aim);
+  the drawn arms: above the PID's (the mismatch aim); the PID is run over the box first;
 * a run that fails (diverges, is refused) costs :data:`FAILED_COST`.
 
 The search is SciPy's ``differential_evolution`` (seeded, deferred updating); its ``workers``
@@ -65,27 +69,40 @@ PID_DU_FACTOR = 5.0
 PENALTY = 20.0
 
 
+#: The margin aim: on the valve's corners, the RMS at most this share of the PID's there.
+VALVE_PID_SHARE = 1.0 / 3.0
+#: The mismatch aim: on a drawn arm, no worse than the PID.
+ARM_PID_SHARE = 1.0
+
+
 @dataclass(frozen=True)
 class BoxPoint:
-    """A truth plant of the box: a label and what it sets (``plant.`` keys: the plant only)."""
+    """A truth plant of the box: a label, what it sets (``plant.`` keys: the plant only), the
+    aim against the PID at it (None: the scenario itself, whose RMS is the cost), and the
+    cases it runs (None: every case of the tuning)."""
 
     label: str
     values: tuple[tuple[str, Any], ...]
+    pid_share: float | None = None
+    cases: tuple[str, ...] | None = None
 
 
-def default_box(base: dict) -> list[BoxPoint]:
-    """The scenario, the corners of the margin map's valve box (25 and 100 Hz, zeta 0.5 and 1,
-    0 and 2 periods of delay, the slow ones), and two arms drawn as identify-bench draws them."""
+def default_box(base: dict, first_case: str = "case1") -> list[BoxPoint]:
+    """The scenario (every case), the corners of the margin map's valve box (25 and 100 Hz,
+    zeta 0.5 and 1, 0 and 2 periods of delay; the slow ones) and the five arms identify-bench
+    draws (seeds 1-5), these in ``first_case`` only, as the margin map and the bench run them."""
     from hil.identification.bench import DRAWN, drawn_truth_mapping
 
     points = [BoxPoint("the scenario", ())]
     for f, z, d in ((25.0, 0.5, 2), (25.0, 1.0, 2), (25.0, 1.0, 0), (100.0, 0.5, 0), (100.0, 1.0, 2)):
         points.append(BoxPoint(f"f_n {f:g} Hz, zeta {z:g}, delay {d}",
-                               ((SPOOL_ON, True), (FN, f), (ZETA, z), (DELAY, d))))
-    for seed in (3, 4):
+                               ((SPOOL_ON, True), (FN, f), (ZETA, z), (DELAY, d)),
+                               VALVE_PID_SHARE, (first_case,)))
+    for seed in range(1, 6):
         drawn = drawn_truth_mapping(base, seed)
         points.append(BoxPoint(f"an arm drawn with seed {seed}",
-                               tuple((f"plant.{key}", get_path(drawn, key)) for key in DRAWN)))
+                               tuple((f"plant.{key}", get_path(drawn, key)) for key in DRAWN),
+                               ARM_PID_SHARE, (first_case,)))
     return points
 
 
@@ -95,12 +112,22 @@ class Evaluation:
 
     values: dict[str, float]
     cost: float
-    worst_rms_deg: float
+    rms_deg: float
+    """The worst RMS of the scenario's cases (the objective)."""
     worst_saturated: float
     worst_u_power_above_20hz: float
-    worst_du_mv: float
+    du_mv: float
+    """The largest mean |du| of the scenario's runs."""
+    worst_share_of_pid: float
+    """The largest RMS / the PID's over the box's other points."""
     failed: int
+    broken: int
+    """Runs that broke a constraint."""
     per_run: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def meets_constraints(self) -> bool:
+        return self.failed == 0 and self.broken == 0
 
 
 class RowCache:
@@ -167,22 +194,26 @@ class Tuner:
                 raise CampaignError(f"tune: {path}: bounds ({lo!r}, {hi!r}) must satisfy 0 < low < high")
         self.engine, self.emit = engine, emit
         self.cases, self.duration_s, self.controller = tuple(cases), duration_s, controller
-        self.box = box if box is not None else default_box(self.base)
+        self.box = box if box is not None else default_box(self.base, self.cases[0])
         self.cache = RowCache(cache_dir)
         self.evaluations: list[Evaluation] = []
-        self.max_du_mv = max_du_mv if max_du_mv is not None else self._pid_du_mv()
+        self.pid = self._pid_rows()
+        self.max_du_mv = {case: (max_du_mv if max_du_mv is not None
+                                 else PID_DU_FACTOR * self.pid[(case, self.box[0].label)]["du_mean_abs_mv"])
+                          for case in self.cases}
 
     # ------------------------------------------------------------------ runs
 
-    def _runs(self, values: dict[str, float], controller: str | None = None,
-              box: list[BoxPoint] | None = None) -> list[CampaignRun]:
+    def runs_of(self, values: dict[str, float], controller: str | None = None
+              ) -> list[tuple[BoxPoint, CampaignRun]]:
         design = with_values(self.base, tuple(values.items()), "tune")
-        runs: list[CampaignRun] = []
-        for point in box or self.box:
-            point_runs, _ = runs_of_points(design, [point.values], self.cases,
+        runs: list[tuple[BoxPoint, CampaignRun]] = []
+        for point in self.box:
+            cases = tuple(c for c in (point.cases or self.cases) if c in self.cases)
+            point_runs, _ = runs_of_points(design, [point.values], cases,
                                            (controller or self.controller,), self.duration_s, False,
                                            f"tune: {point.label}")
-            runs.extend(point_runs)
+            runs.extend((point, r) for r in point_runs)
         return runs
 
     def _execute(self, runs: list[CampaignRun]) -> dict[str, dict[str, Any]]:
@@ -194,46 +225,59 @@ class Tuner:
         return {r.run_id: self.cache.rows.get(r.run_id, {"status": "lost", "error": "no row"})
                 for r in runs}
 
-    def _pid_du_mv(self) -> float:
-        runs = self._runs({}, "PID", [self.box[0]])
-        rows = self._execute(runs)
-        du = [r.get("du_mean_abs_mv") for r in rows.values() if r.get("status") == "ok"]
-        if not du:
-            raise CampaignError("tune: the PID's run at the scenario failed; give --max-du-mv")
-        return PID_DU_FACTOR * max(du)
+    def _pid_rows(self) -> dict[tuple[str, str], dict[str, Any]]:
+        """The PID over the box: (case, point label) -> its row (the constraints' references)."""
+        runs = self.runs_of({}, "PID")
+        rows = self._execute([r for _, r in runs])
+        out = {}
+        for point, run in runs:
+            row = rows[run.run_id]
+            if row.get("status") != "ok":
+                raise CampaignError(f"tune: the PID's run at {point.label}, {run.case} did not finish: "
+                                    f"{row.get('error')}")
+            out[(run.case, point.label)] = row
+        return out
 
     # ------------------------------------------------------------------ cost
 
     def cost(self, values: dict[str, float], rows: dict[str, dict[str, Any]],
-             runs: list[CampaignRun]) -> Evaluation:
+             runs: list[tuple[BoxPoint, CampaignRun]]) -> Evaluation:
         per_run = []
-        worst = {"rms": 0.0, "sat": 0.0, "hf": 0.0, "du": 0.0}
-        failed = 0
+        rms = sat = hf = du = share_worst = 0.0
+        failed = broken = 0
         excess = 0.0
-        for run in runs:
+        for point, run in runs:
             r = rows[run.run_id]
-            label = next((p.label for p in self.box if tuple(p.values) == run.values), "?")
-            per_run.append({"case": run.case, "point": label, **{k: r.get(k) for k in (
-                "status", "rms_deg", "saturated_fraction", "u_power_above_20hz", "du_mean_abs_mv", "error")}})
+            entry = {"case": run.case, "point": point.label, **{k: r.get(k) for k in (
+                "status", "rms_deg", "saturated_fraction", "u_power_above_20hz", "du_mean_abs_mv", "error")}}
+            per_run.append(entry)
             if r.get("status") != "ok" or r.get("rms_deg") is None or not math.isfinite(r["rms_deg"]):
                 failed += 1
                 continue
-            worst["rms"] = max(worst["rms"], r["rms_deg"])
-            worst["sat"] = max(worst["sat"], r["saturated_fraction"])
-            worst["hf"] = max(worst["hf"], r["u_power_above_20hz"])
-            worst["du"] = max(worst["du"], r["du_mean_abs_mv"])
-            excess += max(0.0, r["saturated_fraction"] - MAX_SATURATED) / MAX_SATURATED
-            excess += max(0.0, r["u_power_above_20hz"] - MAX_U_POWER_ABOVE_20HZ) / MAX_U_POWER_ABOVE_20HZ
-            excess += max(0.0, r["du_mean_abs_mv"] - self.max_du_mv) / self.max_du_mv
-        cost = FAILED_COST * failed + worst["rms"] * (1.0 + PENALTY * excess)
-        return Evaluation(values=values, cost=cost, worst_rms_deg=worst["rms"], worst_saturated=worst["sat"],
-                          worst_u_power_above_20hz=worst["hf"], worst_du_mv=worst["du"], failed=failed,
-                          per_run=per_run)
+            over = [max(0.0, r["saturated_fraction"] - MAX_SATURATED) / MAX_SATURATED,
+                    max(0.0, r["u_power_above_20hz"] - MAX_U_POWER_ABOVE_20HZ) / MAX_U_POWER_ABOVE_20HZ]
+            sat, hf = max(sat, r["saturated_fraction"]), max(hf, r["u_power_above_20hz"])
+            if point.pid_share is None:                      # the scenario: the objective
+                rms = max(rms, r["rms_deg"])
+                du = max(du, r["du_mean_abs_mv"])
+                bound = self.max_du_mv[run.case]
+                over.append(max(0.0, r["du_mean_abs_mv"] - bound) / bound)
+            else:
+                share = r["rms_deg"] / self.pid[(run.case, point.label)]["rms_deg"]
+                entry["share_of_pid"] = share
+                share_worst = max(share_worst, share)
+                over.append(max(0.0, share / point.pid_share - 1.0))
+            broken += any(o > 0.0 for o in over)
+            excess += sum(over)
+        cost = FAILED_COST * failed + rms * (1.0 + PENALTY * excess)
+        return Evaluation(values=values, cost=cost, rms_deg=rms, worst_saturated=sat,
+                          worst_u_power_above_20hz=hf, du_mv=du, worst_share_of_pid=share_worst,
+                          failed=failed, broken=broken, per_run=per_run)
 
     def evaluate(self, candidates: Sequence[dict[str, float]]) -> list[Evaluation]:
         """Every candidate's runs in one batch on the engine, then their costs."""
-        batches = [self._runs(v) for v in candidates]
-        rows = self._execute([r for b in batches for r in b])
+        batches = [self.runs_of(v) for v in candidates]
+        rows = self._execute([r for b in batches for _, r in b])
         out = [self.cost(v, rows, b) for v, b in zip(candidates, batches)]
         self.evaluations.extend(out)
         return out
@@ -265,10 +309,8 @@ class Tuner:
             evals = self.evaluate([self.values_of(x) for x in xs])
             best = min(self.evaluations, key=lambda e: e.cost)
             generation[0] += 1
-            self.emit(f"  batch {generation[0]}: {len(xs)} candidates, best so far cost "
-                      f"{best.cost:.4g} (worst RMS {best.worst_rms_deg:.3e} deg, saturated "
-                      f"{100 * best.worst_saturated:.1f} %, >20 Hz {100 * best.worst_u_power_above_20hz:.2f} %, "
-                      f"|du| {best.worst_du_mv:.2f} mV); {time.monotonic() - start:.0f} s")
+            self.emit(f"  batch {generation[0]}: {len(xs)} candidates, best so far "
+                      f"{describe(best)}; {time.monotonic() - start:.0f} s")
             return [e.cost for e in evals]
 
         x0 = [math.log10(v) for v in self.current().values()]
@@ -278,22 +320,29 @@ class Tuner:
         return min(self.evaluations, key=lambda e: e.cost)
 
 
+def describe(e: Evaluation) -> str:
+    """One line of an evaluation."""
+    return (f"cost {e.cost:.4g}: RMS {e.rms_deg:.3e} deg at the scenario, |du| {e.du_mv:.2f} mV; "
+            f"over the box saturated {100 * e.worst_saturated:.1f} %, >20 Hz "
+            f"{100 * e.worst_u_power_above_20hz:.2f} %, RMS {e.worst_share_of_pid:.3f} x the PID's; "
+            f"{e.broken} run(s) breaking a constraint, {e.failed} failed")
+
+
 def fragment_text(best: Evaluation, hand: Evaluation, tuner: Tuner) -> str:
     """The scenario fragment of the best candidate, with what it was measured to do."""
     tables: dict[str, dict[str, float]] = {}
     for path, value in best.values.items():
         table, _, key = path.rpartition(".")
         tables.setdefault(table, {})[key] = value
-    lines = [f"# hil tune --scenario {tuner.source}: the worst RMS over {len(tuner.box)} truth plants x "
-             f"{len(tuner.cases)} case(s) ({', '.join(tuner.cases)}), {tuner.duration_s:g} s each, minimised",
-             f"# subject to saturated <= {100 * MAX_SATURATED:g} %, u power above 20 Hz <= "
-             f"{100 * MAX_U_POWER_ABOVE_20HZ:g} %, mean |du| <= {tuner.max_du_mv:.3g} mV in every run.",
-             f"# tuned:   worst RMS {best.worst_rms_deg:.4e} deg, saturated {100 * best.worst_saturated:.2f} %, "
-             f">20 Hz {100 * best.worst_u_power_above_20hz:.3f} %, |du| {best.worst_du_mv:.3g} mV, "
-             f"{best.failed} failed (cost {best.cost:.4g})",
-             f"# as given: worst RMS {hand.worst_rms_deg:.4e} deg, saturated {100 * hand.worst_saturated:.2f} %, "
-             f">20 Hz {100 * hand.worst_u_power_above_20hz:.3f} %, |du| {hand.worst_du_mv:.3g} mV, "
-             f"{hand.failed} failed (cost {hand.cost:.4g})",
+    bounds = ", ".join(f"{c} {b:.3g} mV" for c, b in tuner.max_du_mv.items())
+    lines = [f"# hil tune --scenario {tuner.source}: the scenario's worst RMS over "
+             f"{', '.join(tuner.cases)} ({tuner.duration_s:g} s runs) minimised, subject to, in every run",
+             f"# of {len(tuner.box)} truth plants: saturated <= {100 * MAX_SATURATED:g} %, u power above "
+             f"20 Hz <= {100 * MAX_U_POWER_ABOVE_20HZ:g} %; at the scenario mean |du| <= {bounds};",
+             f"# on the valve's corners RMS <= {VALVE_PID_SHARE:.3g} x the PID's, on drawn arms <= "
+             f"{ARM_PID_SHARE:g} x.",
+             f"# tuned:    {describe(best)}",
+             f"# as given: {describe(hand)}",
              "# the box: " + "; ".join(p.label for p in tuner.box), ""]
     for table, keys in tables.items():
         lines.append(f"[{table}]")
@@ -313,12 +362,16 @@ def apply_fragment(base: dict, values: dict[str, float]) -> dict:
 
 def report_document(best: Evaluation, hand: Evaluation, tuner: Tuner) -> dict[str, Any]:
     def ev(e: Evaluation) -> dict[str, Any]:
-        return {"values": e.values, "cost": e.cost, "worst_rms_deg": e.worst_rms_deg,
+        return {"values": e.values, "cost": e.cost, "rms_deg": e.rms_deg, "du_mv": e.du_mv,
                 "worst_saturated": e.worst_saturated, "worst_u_power_above_20hz": e.worst_u_power_above_20hz,
-                "worst_du_mv": e.worst_du_mv, "failed": e.failed, "runs": e.per_run}
+                "worst_share_of_pid": e.worst_share_of_pid, "broken": e.broken, "failed": e.failed,
+                "runs": e.per_run}
     return {"scenario": tuner.source, "cases": list(tuner.cases), "duration_s": tuner.duration_s,
-            "box": [{"label": p.label, "values": [list(v) for v in p.values]} for p in tuner.box],
+            "box": [{"label": p.label, "values": [list(v) for v in p.values], "pid_share": p.pid_share,
+                     "cases": list(p.cases) if p.cases else None} for p in tuner.box],
             "tunables": {k: list(v) for k, v in tuner.tunables.items()}, "max_du_mv": tuner.max_du_mv,
+            "pid": {f"{c} / {label}": {k: row.get(k) for k in ("rms_deg", "du_mean_abs_mv")}
+                    for (c, label), row in tuner.pid.items()},
             "evaluations": len(tuner.evaluations), "best": ev(best), "as_given": ev(hand)}
 
 

@@ -1,5 +1,6 @@
-"""``hil tune``: gains that minimise the worst RMS over a box of rig uncertainty, with no
-saturation, no chatter above 20 Hz and a bounded mean |du| anywhere in it
+"""``hil tune``: gains that minimise the scenario's RMS, with the box of rig uncertainty as
+constraints: no saturation and no chatter above 20 Hz anywhere in it, a bounded mean |du| at the
+scenario, a third of the PID's RMS on the valve's corners and no worse than it on drawn arms
 (:mod:`hil.campaign.tune`).
 
     hil tune --scenario rig --out tuned.toml --scenario-out my-tuned.toml
@@ -20,7 +21,7 @@ from pathlib import Path
 
 from hil.campaign.engines import ENGINES, make_engine
 from hil.campaign.spec import CampaignError
-from hil.campaign.tune import OPTIONAL_TUNABLES, TUNABLES, Tuner, write_outputs
+from hil.campaign.tune import OPTIONAL_TUNABLES, TUNABLES, Tuner, describe, write_outputs
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -64,22 +65,19 @@ def _tune(args: argparse.Namespace) -> int:
         tuner = Tuner(args.scenario, engine, args.cache or args.out.with_suffix(".cache"),
                       cases=tuple(args.cases), duration_s=args.duration_s, tunables=tunables,
                       max_du_mv=args.max_du_mv, emit=emit)
-        emit(f"tune: {len(tuner.tunables)} values over {len(tuner.box)} truth plants x "
-             f"{len(tuner.cases)} case(s), {args.duration_s:g} s runs; mean |du| bound "
-             f"{tuner.max_du_mv:.3g} mV")
+        runs = len(tuner.runs_of(tuner.current()))
+        emit(f"tune: {len(tuner.tunables)} values; {runs} runs a candidate ({len(tuner.box)} truth "
+             f"plants, {args.duration_s:g} s runs); mean |du| bound "
+             + ", ".join(f"{c} {b:.3g} mV" for c, b in tuner.max_du_mv.items()))
         hand = tuner.evaluate([tuner.current()])[0]
-        emit(f"as given: cost {hand.cost:.4g}, worst RMS {hand.worst_rms_deg:.3e} deg, saturated "
-             f"{100 * hand.worst_saturated:.1f} %, >20 Hz {100 * hand.worst_u_power_above_20hz:.2f} %, "
-             f"|du| {hand.worst_du_mv:.2f} mV, {hand.failed} failed")
+        emit(f"as given: {describe(hand)}")
         best = tuner.search(popsize=args.popsize, maxiter=args.maxiter, seed=args.seed)
     finally:
         engine.close()
     if hand.cost <= best.cost:
         best = hand
     written = write_outputs(args.out, best, hand, tuner, args.scenario_out)
-    emit(f"tuned: cost {best.cost:.4g}, worst RMS {best.worst_rms_deg:.3e} deg, saturated "
-         f"{100 * best.worst_saturated:.1f} %, >20 Hz {100 * best.worst_u_power_above_20hz:.2f} %, "
-         f"|du| {best.worst_du_mv:.2f} mV; " + ", ".join(f"{k} = {v:.4g}" for k, v in best.values.items()))
+    emit(f"tuned: {describe(best)}; " + ", ".join(f"{k} = {v:.4g}" for k, v in best.values.items()))
     for path in written:
         emit(f"wrote {path}")
     return 0

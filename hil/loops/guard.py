@@ -10,7 +10,9 @@ scenario) fails in a few recognisable ways before the arm goes far:
 * **a limit cycle**: u's RMS above :attr:`GuardParams.band_hz` (a 2nd-order Butterworth
   high-pass in plain floats) over the same window beyond :attr:`GuardParams.band_rms_share`
   of the valve's range (a healthy law's chatter is tens of mV there), plus, for a law that
-  inverts a deadzone, its band eps / k_i (the inverse jumps across it at every reversal);
+  inverts a deadzone, its band eps / k_i (the inverse jumps across it at every reversal),
+  swinging both ways :data:`LIMIT_CYCLE_SWINGS` times in the window (a step of the command
+  swings once);
 * **an adaptation pinned at a bound**: an estimate (theta_hat of eq. 25, the lumped
   disturbances of ``[arc.disturbance]``) that travelled to a bound from :data:`PINNED_TRAVEL`
   of its box away and stayed there for :attr:`GuardParams.pinned_s`: the model cannot explain
@@ -36,6 +38,7 @@ Pure like the laws: time comes in as an argument, plain floats per period.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -53,6 +56,8 @@ REASONS = ("saturation", "limit_cycle", "adaptation_pinned")
 #: An estimate counts as pinned at a bound only after it was this share of its box away from it
 #: (theta6_hat starts at its bound 0 and stays within 1e-12 of it: not pinned).
 PINNED_TRAVEL = 0.1
+#: A limit cycle swings its band's sign at least this often within a window (30 Hz: 6 times).
+LIMIT_CYCLE_SWINGS = 4
 #: The command in force at a trip: its exponential average over this many watch windows.
 MEAN_WINDOWS = 5.0
 
@@ -109,6 +114,8 @@ class ControllerWatch:
         self.reset()
 
     def reset(self) -> None:
+        self._sign = 0
+        self._crossings: deque[float] = deque()
         self.u_mean_v = 0.0
         self._first = True
         self.saturated_share = 0.0
@@ -138,6 +145,16 @@ class ControllerWatch:
         self._z1 = b1 * u - self._a1 * y + self._z2
         self._z2 = b2 * u - self._a2 * y
         self.band_ms += a * (y * y - self.band_ms)
+        # an oscillation swings both ways: the band's sign changes of some size in the window
+        # (a step of the command excites the band too, but swings once)
+        small = 0.1 * self.band_limit_v
+        if y > small or y < -small:
+            sign = 1 if y > 0.0 else -1
+            if sign != self._sign:
+                self._sign = sign
+                self._crossings.append(t)
+        while self._crossings and self._crossings[0] < t - p.window_s:
+            self._crossings.popleft()
         # the command averaged over the last few windows: what the arm was being given, a limit
         # cycle's swings averaged out (the first command: the law's start, healthy by then)
         if self._first:
@@ -149,7 +166,7 @@ class ControllerWatch:
             return ("saturation", f"the command saturated {100 * self.saturated_share:.0f} % of the last "
                                   f"{p.window_s:g} s")
         limit = self.band_limit_v
-        if self.band_rms_v > limit:
+        if self.band_rms_v > limit and len(self._crossings) >= LIMIT_CYCLE_SWINGS:
             return ("limit_cycle", f"u's RMS above {p.band_hz:g} Hz is {self.band_rms_v:.2f} V over the "
                                    f"last {p.window_s:g} s (limit {limit:.2f} V): a limit cycle")
         for i, (value, lo, hi, _start) in enumerate(estimates):

@@ -27,7 +27,8 @@ BASE_COLUMNS = ("t_s", "q_rad", "q_d_rad", "e_rad", "dq_rad_s", "ddq_rad_s2", "p
                 "u_v", "u_unsat_v", "saturated", "z_true_rad")
 #: Columns of the adaptive robust controllers' internal signals (NaN for PID).
 ARC_COLUMNS = ("e1", "e2", "e3", "alpha2", "alpha2_dot", "theta_hat1", "theta_hat2", "theta_hat3",
-               "theta_hat4", "theta_hat5", "theta_hat6", "z_hat1", "z_hat2", "u_a", "u_s", "region")
+               "theta_hat4", "theta_hat5", "theta_hat6", "z_hat1", "z_hat2", "u_a", "u_s", "region",
+               "d1n_hat", "d2n_hat", "x_vd_m", "x_c_m", "x_v_hat_m")
 #: The law's input and the truth (issue 10: rig sensors and estimation), NaN where unknown.
 RIG_COLUMNS = ("dq_law_rad_s", "ddq_law_rad_s2", "q_true_rad", "e_true_rad", "dq_true_rad_s",
                "ddq_true_rad_s2", "spool_position_m")
@@ -85,7 +86,8 @@ class Recorder:
             q_d, u_unsat = signals.q_d, signals.u_unsat
             arc = (signals.e1, signals.e2, signals.e3, signals.alpha2, signals.alpha2_dot,
                    *signals.theta_hat, signals.z_hat1, signals.z_hat2, signals.u_a, signals.u_s,
-                   float(signals.region))
+                   float(signals.region), signals.d1n_hat, signals.d2n_hat, signals.x_vd,
+                   signals.x_c, signals.x_v_hat)
         elif isinstance(signals, PidSignals):
             q_d, u_unsat, arc = signals.q_d, signals.u_unsat, _NAN_ARC
         else:

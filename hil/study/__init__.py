@@ -7,6 +7,6 @@ matplotlib, and :mod:`.reproduce` is ``hil reproduce-paper`` as one call (the st
 recording for the viewer is :func:`hil.telemetry.write_study_rrd`).
 
 Imports allowed: controller.errors, controller.params, hil.loops.offline, hil.loops.recording,
-    hil.telemetry
+    hil.loops.guard, hil.telemetry
 Imports forbidden: can, cantools, canopen
 """

@@ -202,3 +202,36 @@ def test_robust_terms_oppose_the_errors(paper):
         e2 = rng.uniform(-1e-3, 1e-3)
         a = ctrl._alpha2_robust(0.02, rng.uniform(-0.05, 0.05), 1e-3, -1e-3, e2)
         assert a * e2 <= 0.0
+
+
+# ---------------------------------------------------------------- beyond the paper: [arc.disturbance]
+
+
+def test_the_lumped_disturbances_are_off_in_the_paper_and_the_law_unchanged(paper):
+    ctrl = _arc(paper)
+    m = Measurement(0.001, 0.002, 0.01, 9.1e6, 3.0e6, 21e6)
+    for k in range(50):
+        ctrl.step(k * 5e-4, m)
+    assert ctrl.d_hat == [0.0, 0.0] and ctrl.signals.d1n_hat == 0.0
+
+
+@pytest.mark.slow
+def test_the_mechanical_lumped_disturbance_learns_a_heavier_arm(paper):
+    """The plant's arm 20 % heavier than the design's: the gravity the law leaves out is
+    D1 = -0.2 m g L4 cos(q) / (A1 dx_p/dq) in load pressure. D1n_hat learns it (the
+    projection holding it in its box), and the tracking error falls."""
+    from controller.model import dxp_dq_m_per_rad
+
+    dist = dataclasses.replace(paper.arc.disturbance, gamma_d1n_pa_per_rad=4e9, d1n_max_pa=5e6)
+    design = dataclasses.replace(paper, arc=dataclasses.replace(paper.arc, disturbance=dist))
+    truth = dataclasses.replace(paper, arm=dataclasses.replace(paper.arm, mass_kg=1.2 * paper.arm.mass_kg))
+    on = run_offline(design, design.case("case1"), "ARCBF", 4.0, truth=truth)
+    off = run_offline(paper, paper.case("case1"), "ARCBF", 4.0, truth=truth)
+    rec = on.recording
+    q = rec["q_rad"][-1]
+    a = paper.arm
+    expected = -(0.2 * a.mass_kg * a.gravity_m_s2 * a.l4_m * math.cos(q + a.beta0_rad)
+                 / (paper.cylinder.area1_m2 * dxp_dq_m_per_rad(q, a)))
+    assert rec["d1n_hat"][-1] == pytest.approx(expected, rel=0.1)
+    assert np.all(np.abs(rec["d1n_hat"]) <= dist.d1n_max_pa)
+    assert on.metrics["rms_deg"] < 0.2 * off.metrics["rms_deg"]

@@ -160,7 +160,7 @@ def test_the_model_acceleration_enters_exactly_between_samples(paper):
     integrates the ramp exactly (q gains dt^2 (a0/3 + a1/6)), so nothing is left to correct."""
     est = make_estimator(_scenario(paper, method="kalman", acceleration_model="adaptive", encoder_bits=40))
     est.use_estimates_of(_Frictionless())
-    cubic = lambda t: (0.2 + 0.05 * t ** 2 + 0.5 * t ** 3, 0.1 * t + 1.5 * t ** 2, 0.1 + 3.0 * t)
+    cubic = lambda t: (0.2 + 0.5 * t ** 3, 1.5 * t ** 2, 3.0 * t)
     r = _run(est, paper, 0.2, count=1e-300, signal=cubic)     # starts at rest, as the filter
     assert abs(est.signals.innovation) < 1e-13
     assert abs(est.signals.residual) < 1e-8

@@ -10,6 +10,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
+import tomllib
 import uuid
 from pathlib import Path
 
@@ -273,3 +274,33 @@ def test_telemetry_decimates_beyond_its_full_rate_duration(tmp_path):
     assert np.count_nonzero(t < 0.5 - 1e-9) == 1000                     # every period first
     assert 95 <= np.count_nonzero(t >= 0.5 - 1e-9) <= 101               # then every 10th
     assert len(read_recording(result.rundir.path)) == 2001
+
+
+def test_a_limit_cycling_law_is_handed_to_the_pid_and_the_switch_is_an_event(tmp_path, rig):
+    """The issue's case over the bus: the paper's gains on rig.toml with the static law limit-cycle
+    against the 50 Hz spool. The node's guard (--fallback pid, the default) hands the valve to the
+    PID in time, and the switch is in metrics.json (an event, with the CAN log's time) and in
+    the run's guard entry; the run completes on the PID."""
+    from controller.params import scenario_toml
+
+    rig_path = Path(__file__).resolve().parents[3] / "controller" / "scenarios" / "rig.toml"
+    mapping = tomllib.loads(rig_path.read_text())
+    mapping["arc"].update(k1_per_s=200.0, k2_pa_s_per_rad=5e7, k3_per_s=80.0)
+    mapping["arc"]["valve"]["model"] = "static"
+    mapping["arc"]["disturbance"].update(gamma_d1n_pa_per_rad=0.0, gamma_d2n_per_s2=0.0)
+    mapping["estimation"]["pressure_observer_hz"] = 0.0
+    path = tmp_path / "paper-gains.toml"
+    path.write_text(scenario_toml(mapping))
+    result = run_demo(NodeOptions(mode="lockstep", duration_s=1.5, scenario=path, no_rrd=True,
+                                  out=tmp_path, rt_priority=None, startup_timeout_s=5.0),
+                      emit=lambda text: None)
+    m = result.metrics
+    assert m["outcome"] == "completed" and m["guard"]["active_at_end"] == "PID"
+    trip = m["guard"]["trip"]
+    assert trip["reason"] in ("limit_cycle", "saturation") and trip["t_s"] < 0.26
+    events = [e for e in m["supervisor"]["events"] if e["reason"] == "fallback"]
+    assert len(events) == 1 and "PID took over" in events[0]["message"]
+    assert "CAN log time" in events[0]["message"] and events[0]["t_s"] == trip["t_s"]
+    rec = read_recording(result.rundir.path)
+    after = rec["t_s"] > trip["t_s"] + 0.3
+    assert np.abs(np.degrees(rec["e_rad"][after])).max() < 0.05

@@ -260,9 +260,15 @@ def test_rig_scenario_over_canopen_reproduces_its_offline_run(tmp_path):
     finally:
         pair.close()
     m = result.metrics
-    print(f"rig scenario over CANopen: RMS {m['rms_deg']:.6g} deg, offline {offline.metrics['rms_deg']:.6g}")
+    # over the bus the error is on the measured angle (the emulator's truth does not cross it):
+    # compare it with the offline run's on the measured angle. Its encoder count (3.4e-4 deg,
+    # 1e-4 deg RMS of quantisation) is a good part of the valve-aware law's 2.4e-4 deg on the
+    # true angle
+    offline_measured = float(np.degrees(np.sqrt(np.mean(offline.recording["e_rad"] ** 2))))
+    print(f"rig scenario over CANopen: RMS {m['rms_deg']:.6g} deg, offline {offline_measured:.6g} "
+          f"(on the true angle {offline.metrics['rms_deg']:.6g})")
     assert m["outcome"] == "completed", m["supervisor"]
-    assert m["rms_deg"] == pytest.approx(offline.metrics["rms_deg"], rel=0.05)
+    assert m["rms_deg"] == pytest.approx(offline_measured, rel=0.05)
     enabled = [p for node in m["rig"]["pdos"].values() for p in node if p["enabled"]]
     assert not any(p["mapping"] == ["0x20000020", "0x20010020"] for p in enabled)   # no rate, no accel
 

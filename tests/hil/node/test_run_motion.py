@@ -97,8 +97,10 @@ def test_an_excitation_runs_with_the_pid_unless_told(argv, controller):
 
 def test_the_rig_scenario_s_pid_excites_an_arm_far_from_it_without_limit_cycling():
     """The excitation on an arm 20-50 % away from the rig scenario (the identification bench's
-    seed 5): ARCBF with the scenario as shipped saturates through a 27 Hz limit cycle, the PID
-    does not (why hil excite and hil run --excite default to it)."""
+    seed 5). Before issue 19 the scenario's ARCBF saturated 42-67 % of it through a 27 Hz limit
+    cycle, which is why hil excite and hil run --excite run the PID. The PID still does not
+    saturate; nor now does the valve-aware ARCBF with its lumped disturbances (the excitation
+    stays with the PID: before identification the model-free law)."""
     import tomllib
 
     from controller.motion import excitation_for
@@ -111,11 +113,8 @@ def test_the_rig_scenario_s_pid_excites_an_arm_far_from_it_without_limit_cycling
     drawn = load_scenario_mapping(drawn_truth_mapping(mapping, 5), "drawn")
     motion = excitation_for(rig, 10.0)
     length = motion.duration_s(rig.initial.q_rad) + 0.5
-    saturated = {}
     for name in ("ARCBF", "PID"):
         result = run_offline(rig, rig.cases[0], name, length, trajectory=motion, truth=drawn)
-        saturated[name] = float(np.mean(result.recording["saturated"]))
-        if name == "PID":
-            assert result.metrics["max_abs_deg"] < 0.5
-    print("saturated share:", saturated)
-    assert saturated["PID"] == 0.0 and saturated["ARCBF"] > 0.1
+        assert float(np.mean(result.recording["saturated"])) == 0.0, name
+        assert result.metrics["max_abs_deg"] < 0.5 and result.guard is None, name
+        assert result.metrics["u_power_above_20hz"] < 0.01, name
