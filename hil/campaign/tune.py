@@ -319,6 +319,31 @@ class Tuner:
                                updating="deferred", workers=batch_map, init="latinhypercube", tol=0.0)
         return min(self.evaluations, key=lambda e: e.cost)
 
+    def refine(self, rounds: int = 6, step: float = 2.0, shrink: float = 0.5) -> Evaluation:
+        """A compass search from the best so far: every tunable up and down by ``step`` (a
+        factor, on the log scale within its bounds), all 2 x N candidates one batch on the
+        engine; the best that improves becomes the centre, else the step shrinks. Where the
+        evolution's population is small against the box's narrow feasible region, this finds
+        the nearby better points it leaves (measured on the rig scenario)."""
+        best = min(self.evaluations, key=lambda e: e.cost)
+        log_step = math.log10(step)
+        for r in range(rounds):
+            candidates = []
+            for path, (lo, hi) in self.tunables.items():
+                for sign in (1.0, -1.0):
+                    v = dict(best.values)
+                    v[path] = min(hi, max(lo, v[path] * 10.0 ** (sign * log_step)))
+                    if v[path] != best.values[path]:
+                        candidates.append(v)
+            evals = self.evaluate(candidates)
+            top = min(evals, key=lambda e: e.cost)
+            if top.cost < best.cost:
+                best = top
+            else:
+                log_step *= shrink
+            self.emit(f"  refine {r + 1}: step x{10.0 ** log_step:.3g}, best {describe(best)}")
+        return best
+
 
 def describe(e: Evaluation) -> str:
     """One line of an evaluation."""

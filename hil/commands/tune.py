@@ -6,7 +6,8 @@ scenario, a third of the PID's RMS on the valve's corners and no worse than it o
     hil tune --scenario rig --out tuned.toml --scenario-out my-tuned.toml
     hil tune --scenario my.toml --out tuned.toml --tune arc.k1_per_s arc.k2_pa_s_per_rad --maxiter 4
 
-It writes a scenario fragment (``--out``, with what the best and the scenario's own values
+The search is differential evolution, then a compass search from its best (``--refine``
+rounds). It writes a scenario fragment (``--out``, with what the best and the scenario's own values
 were measured to do in its comments), its report (``--out`` with .json) and, with
 ``--scenario-out``, the whole scenario with the tuned values. The runs go through the
 campaign engine; their rows are cached under ``--cache`` (default: ``--out`` with .cache), so
@@ -40,6 +41,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--popsize", type=int, default=5, help="differential evolution's popsize (x tunables)")
     parser.add_argument("--maxiter", type=int, default=8, help="its generations")
     parser.add_argument("--seed", type=int, default=19)
+    parser.add_argument("--refine", type=int, default=6,
+                        help="rounds of the compass search from the evolution's best (default 6; 0: none)")
     parser.add_argument("--max-du-mv", type=float, default=None,
                         help="the chatter bound on every run's mean |du| (default: 5 x the PID's)")
     parser.add_argument("--engine", choices=sorted(ENGINES), default="local")
@@ -71,7 +74,8 @@ def _tune(args: argparse.Namespace) -> int:
              + ", ".join(f"{c} {b:.3g} mV" for c, b in tuner.max_du_mv.items()))
         hand = tuner.evaluate([tuner.current()])[0]
         emit(f"as given: {describe(hand)}")
-        best = tuner.search(popsize=args.popsize, maxiter=args.maxiter, seed=args.seed)
+        tuner.search(popsize=args.popsize, maxiter=args.maxiter, seed=args.seed)
+        best = tuner.refine(rounds=args.refine)
     finally:
         engine.close()
     if hand.cost <= best.cost:
