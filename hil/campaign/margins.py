@@ -6,7 +6,10 @@ plants around the scenario, the controller keeping the scenario as its design mo
 * the valve the rig really has: the spool's natural frequency, damping and transport delay
   (``[spool]``, the truth's valve), on a grid and, with ``random``, at points drawn in the box;
 * the arm's mismatch, one key at a time by a factor: the inertia, the mass, the viscous
-  friction, the bulk modulus and the valve's flow gain (``plant.`` keys: the plant only).
+  friction, the bulk modulus and the valve's flow gain (``plant.`` keys: the plant only);
+* arms drawn as ``hil identify-bench`` draws them (every drawn key 20-50 % up or down, by seed):
+  the mismatch aim is no limit cycle there (saturated < 1 %, u's power above 20 Hz < 1 %)
+  and an RMS no worse than the PID's.
 
 Sample 0 is the scenario as it is: each controller's nominal point. A point lies inside a
 controller's region when the run is saturated for at most :data:`MAX_SATURATED` of its periods
@@ -61,8 +64,14 @@ ARM_KEYS = (("plant.arm.inertia_kg_m2", "arm.inertia_kg_m2", "inertia"),
             ("truth.sigma2_nm_s_per_rad", "truth.sigma2_nm_s_per_rad", "friction sigma2"),
             ("truth.bulk_modulus_pa", "truth.bulk_modulus_pa", "bulk modulus"),
             ("plant.valve.flow_gain_m2_per_s_sqrt_pa", "valve.flow_gain_m2_per_s_sqrt_pa", "flow gain k_q"))
-#: What kind of point a row is: the scenario itself, the valve grid, the box drawn, the arm.
-KINDS = ("nominal", "valve", "random", "arm")
+#: The keys an identify-bench arm draws beyond :data:`ARM_KEYS` (every point sets them too).
+DRAWN_EXTRA = (("truth.sigma0_nm_per_rad", "truth.sigma0_nm_per_rad"),
+               ("truth.leakage_m3_per_s_pa", "truth.leakage_m3_per_s_pa"))
+#: The mismatch aim against the PID on a drawn arm: no worse.
+DRAWN_PID_SHARE = 1.0
+#: What kind of point a row is: the scenario itself, the valve grid, the box drawn, the arm by a
+#: factor, an arm drawn as identify-bench draws them.
+KINDS = ("nominal", "valve", "random", "arm", "drawn")
 
 
 @dataclass(frozen=True)
@@ -75,6 +84,7 @@ class MarginAxes:
     arm_factors: tuple[float, ...] = (0.6, 0.8, 1.25, 1.5)
     random_points: int = 0
     seed: int = 19
+    drawn_seeds: tuple[int, ...] = (1, 2, 3, 4, 5)
 
     def check(self) -> None:
         """Raises CampaignError on an empty or out-of-range axis."""
@@ -129,7 +139,8 @@ def margin_points(base: dict, axes: MarginAxes) -> list[MarginPoint]:
     spool = scenario.spool
     nominal_valve = ((SPOOL_ON, spool.enabled), (FN, spool.natural_frequency_hz),
                      (ZETA, spool.damping_ratio), (DELAY, spool.transport_delay_periods))
-    arm_nominal = tuple((path, float(get_path(base, key))) for path, key, _ in ARM_KEYS)
+    arm_nominal = tuple((path, float(get_path(base, key))) for path, key, _ in ARM_KEYS) + \
+        tuple((path, float(get_path(base, key))) for path, key in DRAWN_EXTRA)
     points = [MarginPoint("nominal", "the scenario", nominal_valve + arm_nominal)]
     for z in axes.damping_ratio:
         for d in axes.delay_periods:
@@ -153,6 +164,14 @@ def margin_points(base: dict, axes: MarginAxes) -> list[MarginPoint]:
             values = list(arm_nominal)
             values[i] = (path, arm_nominal[i][1] * k)
             points.append(MarginPoint("arm", f"{name} x {k:g}", nominal_valve + tuple(values)))
+    if axes.drawn_seeds:
+        from hil.identification.bench import drawn_truth_mapping
+
+        keys = [(path, key) for path, key, _ in ARM_KEYS] + list(DRAWN_EXTRA)
+        for seed in axes.drawn_seeds:
+            drawn = drawn_truth_mapping(base, seed)
+            values = tuple((path, float(get_path(drawn, key))) for path, key in keys)
+            points.append(MarginPoint("drawn", f"an arm drawn with seed {seed}", nominal_valve + values))
     return points
 
 
@@ -205,8 +224,13 @@ class ControllerMargins:
     worst_label: str
     worst_u_power_above_20hz: float
     max_share_of_pid: float = math.nan
-    """The largest RMS / the PID's RMS at the same point (NaN without a PID run)."""
+    """The largest RMS / the PID's RMS at the same point of the valve's box (NaN without a PID run)."""
     share_label: str = ""
+    drawn_points: int = 0
+    drawn_worst_saturated: float = math.nan
+    drawn_worst_u_power_above_20hz: float = math.nan
+    drawn_max_share_of_pid: float = math.nan
+    """On the drawn arms: the largest saturated share, u's power above 20 Hz, RMS / the PID's."""
 
 
 @dataclass
@@ -248,8 +272,10 @@ def analyse(table: pa.Table, points: list[MarginPoint]) -> MarginMap:
         mine = [r for r in out if r["controller"] == ctrl]
         worst = max(mine, key=lambda r: (-1.0 if math.isnan(r["rms_ratio_to_nominal"]) else 0.0,
                                          _nan_high(r["rms_ratio_to_nominal"])))
-        shares = [r for r in mine if math.isfinite(r["rms_share_of_pid"])] if ctrl != "PID" else []
+        shares = [r for r in mine if math.isfinite(r["rms_share_of_pid"]) and r["kind"] in
+                  ("nominal", "valve", "random")] if ctrl != "PID" else []
         top = max(shares, key=lambda r: r["rms_share_of_pid"]) if shares else None
+        drawn = [r for r in mine if r["kind"] == "drawn"]
         summaries.append(ControllerMargins(
             controller=ctrl, nominal_rms_deg=nominal.get(ctrl, math.nan), points=len(mine),
             inside=sum(r["inside"] for r in mine),
@@ -257,7 +283,13 @@ def analyse(table: pa.Table, points: list[MarginPoint]) -> MarginMap:
             worst_ratio=_nan_high(worst["rms_ratio_to_nominal"]), worst_label=worst["label"],
             worst_u_power_above_20hz=max(_nan_high(r.get("u_power_above_20hz")) for r in mine),
             max_share_of_pid=top["rms_share_of_pid"] if top else math.nan,
-            share_label=top["label"] if top else ""))
+            share_label=top["label"] if top else "",
+            drawn_points=len(drawn),
+            drawn_worst_saturated=max((_nan_high(r["saturated_fraction"]) for r in drawn), default=math.nan),
+            drawn_worst_u_power_above_20hz=max((_nan_high(r.get("u_power_above_20hz")) for r in drawn),
+                                               default=math.nan),
+            drawn_max_share_of_pid=max((_nan_high(r["rms_share_of_pid"]) for r in drawn
+                                        if ctrl != "PID"), default=math.nan)))
     return MarginMap(rows=out, summaries=summaries)
 
 
@@ -276,6 +308,12 @@ def summary_lines(m: MarginMap) -> list[str]:
                      f"points inside; worst saturated {100 * s.worst_saturated:.1f} %, worst RMS "
                      f"{s.worst_ratio:.2f} x nominal (at {s.worst_label}), worst u power above "
                      f"20 Hz {100 * s.worst_u_power_above_20hz:.2f} %{pid}")
+        if s.drawn_points:
+            vs_pid = (f", RMS at most {s.drawn_max_share_of_pid:.3f} x the PID's (aim <= "
+                      f"{DRAWN_PID_SHARE:g})" if math.isfinite(s.drawn_max_share_of_pid) else "")
+            lines.append(f"{'':<6} on {s.drawn_points} arms drawn as identify-bench draws them: saturated at "
+                         f"most {100 * s.drawn_worst_saturated:.2f} %, u power above 20 Hz at most "
+                         f"{100 * s.drawn_worst_u_power_above_20hz:.2f} % (aims < 1 %){vs_pid}")
     return lines
 
 

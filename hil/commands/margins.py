@@ -7,7 +7,8 @@ the arm the rig really has (:mod:`hil.campaign.margins`).
 
 Exit status: 0 the map was made; 1 a controller has a point outside its region (saturated
 above 1 %, or RMS above twice its own at the scenario), or an ARC variant's RMS is above a
-third of the PID's somewhere; 2 an unusable scenario or option.
+third of the PID's somewhere in the valve's box or above the PID's on a drawn arm; 2 an
+unusable scenario or option.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import os
 from pathlib import Path
 
 from hil.campaign.engines import ENGINES, make_engine
-from hil.campaign.margins import PID_RMS_SHARE, MarginAxes, run_margins
+from hil.campaign.margins import DRAWN_PID_SHARE, PID_RMS_SHARE, MarginAxes, run_margins
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -41,6 +42,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--arm-factor", type=float, nargs="*", default=list(defaults.arm_factors),
                         help="factors on the arm's inertia, mass, viscous friction, bulk modulus "
                              "and flow gain, one at a time (none: no arm points)")
+    parser.add_argument("--drawn", type=int, nargs="*", default=list(defaults.drawn_seeds), metavar="SEED",
+                        help="arms drawn as identify-bench draws them, by seed (default 1-5; none: no drawn arms)")
     parser.add_argument("--random", type=int, default=0, metavar="N",
                         help="N more valve points drawn in the grid's box (Latin hypercube)")
     parser.add_argument("--seed", type=int, default=defaults.seed, help="the random points' seed")
@@ -55,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _margins(args: argparse.Namespace) -> int:
     axes = MarginAxes(natural_frequency_hz=tuple(args.fn), damping_ratio=tuple(args.zeta),
                       delay_periods=tuple(args.delay), arm_factors=tuple(args.arm_factor),
-                      random_points=args.random, seed=args.seed)
+                      random_points=args.random, seed=args.seed, drawn_seeds=tuple(args.drawn))
     engine = make_engine(args.engine, scheduler=args.scheduler, jobs=args.jobs)
     try:
         result, summary = run_margins(args.scenario, args.out, engine, axes, case=args.case,
@@ -70,5 +73,6 @@ def _margins(args: argparse.Namespace) -> int:
         print(f"figure: {result.figure}")
     outside = any(s.inside < s.points for s in result.summaries)
     over_pid = any(math.isfinite(s.max_share_of_pid) and s.max_share_of_pid > PID_RMS_SHARE
+                   or math.isfinite(s.drawn_max_share_of_pid) and s.drawn_max_share_of_pid > DRAWN_PID_SHARE
                    for s in result.summaries)
     return 1 if outside or over_pid or summary.lost else 0

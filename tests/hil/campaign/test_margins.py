@@ -41,11 +41,14 @@ duration_s = 0.2
 def test_the_margin_points_cover_the_grid_the_box_and_the_arm():
     base, _ = scenario_mapping("rig")
     axes = MarginAxes(natural_frequency_hz=(25.0, 50.0), damping_ratio=(0.7,), delay_periods=(0, 2),
-                      arm_factors=(1.5,), random_points=3)
+                      arm_factors=(1.5,), random_points=3, drawn_seeds=(5,))
     points = margin_points(base, axes)
     kinds = [p.kind for p in points]
     assert kinds[0] == "nominal" and kinds.count("valve") == 4 and kinds.count("random") == 3
-    assert kinds.count("arm") == 5
+    assert kinds.count("arm") == 5 and kinds.count("drawn") == 1
+    from hil.identification.bench import drawn_truth_mapping
+    drawn = dict(points[-1].values)
+    assert drawn["plant.arm.inertia_kg_m2"] == drawn_truth_mapping(base, 5)["arm"]["inertia_kg_m2"]
     names = {p for p, _ in points[0].values}
     assert all({p for p, _ in pt.values} == names for pt in points)    # one column each
     for pt in points[1:]:
@@ -59,7 +62,7 @@ def test_the_margin_points_cover_the_grid_the_box_and_the_arm():
 
 def test_a_small_map_is_written_and_read(tmp_path):
     axes = MarginAxes(natural_frequency_hz=(25.0, 50.0), damping_ratio=(0.7,), delay_periods=(1,),
-                      arm_factors=(1.5,))
+                      arm_factors=(1.5,), drawn_seeds=(5,))
     result, summary = run_margins("rig", tmp_path / "m", LocalEngine(2), axes, controllers=("ARCBF", "PID"),
                                   duration_s=0.3, emit=lambda s: None)
     assert summary.failed == 0 and summary.lost == 0
@@ -71,12 +74,13 @@ def test_a_small_map_is_written_and_read(tmp_path):
     assert (tmp_path / "m" / "margins.png").stat().st_size > 10_000
     by = {s.controller: s for s in result.summaries}
     assert by["ARCBF"].points == len(points) and math.isfinite(by["ARCBF"].max_share_of_pid)
+    assert by["ARCBF"].drawn_points == 1 and math.isfinite(by["ARCBF"].drawn_max_share_of_pid)
     assert "ARCBF" in "\n".join(result.lines)
 
 
 def test_the_margins_command_runs_and_says_so(tmp_path, capsys):
     status = cli.main(["margins", "--scenario", "rig", "--out", str(tmp_path / "m"), "--fn", "50",
-                       "--zeta", "0.7", "--delay", "1", "--arm-factor", "--duration-s", "0.2",
+                       "--zeta", "0.7", "--delay", "1", "--arm-factor", "--drawn", "--duration-s", "0.2",
                        "--controller", "ARCBF"])
     out = capsys.readouterr().out
     assert status in (0, 1) and "points inside" in out and "margins.png" in out
