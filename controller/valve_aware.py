@@ -100,6 +100,7 @@ class ValveAwareArc(AdaptiveRobustController):
             self.command_filter.reset()
         self.xi = [0.0, 0.0, 0.0]
         self._t_sample: float | None = None
+        self._command: ValveCommand | None = None
         self.prediction: tuple[float, Measurement] | None = None
 
     # ------------------------------------------------------------------ prediction (VA5)
@@ -138,6 +139,11 @@ class ValveAwareArc(AdaptiveRobustController):
     def step(self, t: float, measurement: Measurement) -> ValveCommand:
         """One control period at time ``t`` (s): observe, predict, the law, the spool loop.
 
+        A repeated instant (the sample the last step had: a real-time loop's period without a
+        fresh one) holds the last command and changes nothing: the spool model and the
+        compensated errors advance by the sample times, one command per sample (the valve
+        holds it until the next).
+
         Raises:
             MeasurementError: as the base class (the measurement is checked before it is
                 predicted), or time went backwards.
@@ -148,6 +154,8 @@ class ValveAwareArc(AdaptiveRobustController):
             dt = t - self._t_sample
             if dt < 0.0:
                 raise MeasurementError(f"{self.name}: time went backwards ({self._t_sample} -> {t})")
+            if dt == 0.0 and self._command is not None:
+                return self._command
             if dt > 0.0:
                 spool.advance(max(1, round(dt / self.period_s)))
         self._t_sample = t
@@ -181,7 +189,8 @@ class ValveAwareArc(AdaptiveRobustController):
         spool.push(u)
         self._signals = law._replace(q_d=self._reference(t).q, u_unsat=u_unsat, u=u,
                                      saturated=saturated, x_vd=x_vd, x_c=cmd.x, x_v_hat=x_v_now)
-        return ValveCommand(u_v=u, saturated=saturated)
+        self._command = ValveCommand(u_v=u, saturated=saturated)
+        return self._command
 
     def _side_slope(self) -> float:
         """theta4_hat f6 of the region the law's input lies in (Pa/s per V)."""

@@ -298,6 +298,30 @@ def _nan_high(x: float | None) -> float:
     return math.inf if x is None or (isinstance(x, float) and math.isnan(x)) else x
 
 
+#: Chatter in a run: u's power above 20 Hz at most this share (the aim everywhere).
+MAX_U_POWER_ABOVE_20HZ = 0.01
+
+
+def aims_missed(s: ControllerMargins) -> list[str]:
+    """The margin aims an ARC variant's map misses (none for the PID: it is the yardstick):
+    saturated at most 1 % and u's power above 20 Hz at most 1 % at every point, an RMS at most
+    a third of the PID's over the valve's box and no worse than the PID's on a drawn arm. The
+    region (within twice the nominal RMS) describes the map; it is not an aim."""
+    if s.controller == "PID":
+        return []
+    missed = []
+    if s.worst_saturated > MAX_SATURATED or (s.drawn_points and s.drawn_worst_saturated > MAX_SATURATED):
+        missed.append(f"saturated above {100 * MAX_SATURATED:g} %")
+    if (s.worst_u_power_above_20hz > MAX_U_POWER_ABOVE_20HZ
+            or (s.drawn_points and s.drawn_worst_u_power_above_20hz > MAX_U_POWER_ABOVE_20HZ)):
+        missed.append(f"u's power above 20 Hz above {100 * MAX_U_POWER_ABOVE_20HZ:g} %")
+    if math.isfinite(s.max_share_of_pid) and s.max_share_of_pid > PID_RMS_SHARE:
+        missed.append(f"RMS above {PID_RMS_SHARE:.3f} x the PID's in the valve's box")
+    if math.isfinite(s.drawn_max_share_of_pid) and s.drawn_max_share_of_pid > DRAWN_PID_SHARE:
+        missed.append("RMS above the PID's on a drawn arm")
+    return missed
+
+
 def summary_lines(m: MarginMap) -> list[str]:
     lines = [f"inside a region: saturated <= {100 * MAX_SATURATED:g} % and RMS <= "
              f"{MAX_RMS_RATIO:g} x the controller's own at the scenario"]
@@ -314,6 +338,9 @@ def summary_lines(m: MarginMap) -> list[str]:
             lines.append(f"{'':<6} on {s.drawn_points} arms drawn as identify-bench draws them: saturated at "
                          f"most {100 * s.drawn_worst_saturated:.2f} %, u power above 20 Hz at most "
                          f"{100 * s.drawn_worst_u_power_above_20hz:.2f} % (aims < 1 %){vs_pid}")
+        if s.controller != "PID":
+            missed = aims_missed(s)
+            lines.append(f"{'':<6} aims: " + ("met" if not missed else "MISSED: " + "; ".join(missed)))
     return lines
 
 

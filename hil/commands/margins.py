@@ -5,21 +5,22 @@ the arm the rig really has (:mod:`hil.campaign.margins`).
     hil margins --scenario my.toml --controller ARCBF ARCB PID --random 20 --out runs/m2
     hil margins --scenario rig --fn 20 30 50 --zeta 0.4 1.2 --delay 0 3 --out runs/wide
 
-Exit status: 0 the map was made; 1 a controller has a point outside its region (saturated
-above 1 %, or RMS above twice its own at the scenario), or an ARC variant's RMS is above a
-third of the PID's somewhere in the valve's box or above the PID's on a drawn arm; 2 an
-unusable scenario or option.
+A point is inside a controller's region when the run is saturated at most 1 % and its RMS is
+at most twice the controller's own at the scenario: the map draws it. Exit status: 0 the map
+was made and every ARC variant meets the margin aims (at every point saturated at most 1 % and
+u's power above 20 Hz at most 1 %; RMS at most a third of the PID's over the valve's box, no
+worse than the PID's on a drawn arm); 1 an aim is missed or runs were lost; 2 an unusable
+scenario or option.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import os
 from pathlib import Path
 
 from hil.campaign.engines import ENGINES, make_engine
-from hil.campaign.margins import DRAWN_PID_SHARE, PID_RMS_SHARE, MarginAxes, run_margins
+from hil.campaign.margins import MarginAxes, aims_missed, run_margins
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -71,8 +72,5 @@ def _margins(args: argparse.Namespace) -> int:
     print(f"table: {result.table}")
     if result.figure is not None:
         print(f"figure: {result.figure}")
-    outside = any(s.inside < s.points for s in result.summaries)
-    over_pid = any(math.isfinite(s.max_share_of_pid) and s.max_share_of_pid > PID_RMS_SHARE
-                   or math.isfinite(s.drawn_max_share_of_pid) and s.drawn_max_share_of_pid > DRAWN_PID_SHARE
-                   for s in result.summaries)
-    return 1 if outside or over_pid or summary.lost else 0
+    missed = any(aims_missed(s) for s in result.summaries)
+    return 1 if missed or summary.lost else 0

@@ -362,7 +362,8 @@ class RealtimeLoop:
         except ArcHilError:
             safe_failures += 1
         link.flush_log()
-        active_s = 0.0 if k_active is None else ((k_fault if k_fault is not None else k) - k_active) * period
+        k_last = k_fault if k_fault is not None else min(k, end_k)   # a late wake-up's skip may pass end_k
+        active_s = 0.0 if k_active is None else (k_last - k_active) * period
         return RealtimeResult(stats=stats, recorder=rec if rec is not None else Recorder(),
                               state=sup.state, active_s=max(0.0, active_s),
                               wall_s=end_loop - start, safe_commands=safe_commands,

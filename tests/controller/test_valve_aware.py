@@ -124,3 +124,19 @@ def test_the_rig_law_survives_a_slower_valve_than_its_own(rig, f_hz, zeta, delay
     assert arc.saturated_fraction == 0.0 and arc.guard is None
     assert arc.metrics["rms_deg"] < pid.metrics["rms_deg"] / 3.0
     assert arc.metrics["u_power_above_20hz"] < 0.01
+
+
+def test_a_repeated_sample_holds_the_command_and_changes_nothing(rig):
+    """A real-time period without a fresh sample steps the law again at the same instant: it
+    holds its command, and its spool model keeps one command in flight per sample (before, each
+    repeat queued another, the modelled delay grew, and a busy bus saturated the rig at 0.7 s)."""
+    va = _law(rig)
+    m = Measurement(0.0, 0.0, 0.0, 9.1e6, 3.0e6, 21e6)
+    first = va.step(0.0, m)
+    va.step(0.001, m)
+    queue, xi, x_c = list(va.spool._queue), list(va.xi), va.signals.x_c
+    for _ in range(3):
+        assert va.step(0.001, m) == va.step(0.001, m)
+    assert list(va.spool._queue) == queue and va.xi == xi and va.signals.x_c == x_c
+    assert len(queue) == rig.arc.valve.transport_delay_periods + 1
+    assert first.u_v != 0.0

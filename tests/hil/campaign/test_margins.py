@@ -4,6 +4,7 @@
 import json
 import math
 import tomllib
+from dataclasses import replace
 
 import pyarrow.parquet as pq
 import pytest
@@ -11,7 +12,8 @@ import pytest
 from controller.params import load_scenario
 from hil import cli
 from hil.campaign.engines import LocalEngine
-from hil.campaign.margins import MarginAxes, margin_campaign, margin_points, run_margins, scenario_mapping
+from hil.campaign.margins import (ControllerMargins, MarginAxes, aims_missed, margin_campaign, margin_points,
+                                  run_margins, scenario_mapping)
 from hil.campaign.spec import CampaignError, load_campaign
 from hil.campaign.tune import RowCache, Tuner, default_box
 
@@ -78,12 +80,26 @@ def test_a_small_map_is_written_and_read(tmp_path):
     assert "ARCBF" in "\n".join(result.lines)
 
 
+def test_the_aims_judge_the_arc_variants_against_the_pid_not_the_region():
+    ok = ControllerMargins("ARCBF", 2.8e-4, points=91, inside=90, worst_saturated=0.0, worst_ratio=2.13,
+                           worst_label="an arm drawn with seed 2", worst_u_power_above_20hz=6e-4,
+                           max_share_of_pid=0.098, drawn_points=5, drawn_worst_saturated=0.0,
+                           drawn_worst_u_power_above_20hz=6e-4, drawn_max_share_of_pid=0.039)
+    assert aims_missed(ok) == []                     # outside its 2x region at one point: no aim
+    assert aims_missed(replace(ok, controller="PID", max_share_of_pid=math.nan, worst_saturated=0.5)) == []
+    assert aims_missed(replace(ok, worst_saturated=0.02)) == ["saturated above 1 %"]
+    assert aims_missed(replace(ok, drawn_worst_u_power_above_20hz=0.03)) == ["u's power above 20 Hz above 1 %"]
+    assert aims_missed(replace(ok, max_share_of_pid=0.4)) == ["RMS above 0.333 x the PID's in the valve's box"]
+    assert aims_missed(replace(ok, drawn_max_share_of_pid=1.2)) == ["RMS above the PID's on a drawn arm"]
+
+
 def test_the_margins_command_runs_and_says_so(tmp_path, capsys):
     status = cli.main(["margins", "--scenario", "rig", "--out", str(tmp_path / "m"), "--fn", "50",
                        "--zeta", "0.7", "--delay", "1", "--arm-factor", "--drawn", "--duration-s", "0.2",
                        "--controller", "ARCBF"])
     out = capsys.readouterr().out
     assert status in (0, 1) and "points inside" in out and "margins.png" in out
+    assert ("aims: met" in out) == (status == 0)
     assert cli.main(["margins", "--scenario", "nosuch", "--out", str(tmp_path / "x")]) == 2
 
 

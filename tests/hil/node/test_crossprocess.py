@@ -280,19 +280,26 @@ def test_canopen_realtime_over_the_hub_tracks_with_sync_from_the_producer(tmp_pa
     """Real time at 1 kHz over the hub with python-canopen's SYNC producer (send_periodic,
     which python-can-remote runs in the hub), the pair as ``hil bench-hil --rig`` runs it (the
     loop, the hub and the emulator at SCHED_FIFO where allowed, as the native real-time test):
-    it completes and tracks. At normal priority on this shared VM a stall once took its RMS to
-    0.08 deg."""
+    it completes and tracks. With the rig scenario's law (valve-aware): what a rig runs. A
+    period without a fresh SYNC sample (a third to a half of them on this shared VM when it is
+    busy) holds the law's command; before the law did so its spool model lost count of the
+    commands in flight and the run saturated from 0.7 s (RMS 0.06 deg). The paper's gains here
+    limit-cycle at such miss rates, and the guard hands over to the PID."""
     from hil.can.canopen.rig import shipped_rig_path
+    rig_scenario = Path(__file__).resolve().parents[3] / "controller" / "scenarios" / "rig.toml"
     options = NodeOptions(mode="realtime", duration_s=2.0, rate_hz=1000.0, sensor_timeout_s=0.2,
-                          startup_timeout_s=10.0, out=tmp_path, rig=shipped_rig_path(), no_rrd=True)
+                          startup_timeout_s=10.0, out=tmp_path, rig=shipped_rig_path(), no_rrd=True,
+                          scenario=rig_scenario)
     figures = bench(options, peer_rt_priority=40, command_timeout_s=0.5, emit=lambda text: None)
-    print(f"CANopen real time over the hub: RMS {figures['rms_deg']:.3g} deg, misses "
-          f"{figures['deadline_miss_rate']:.3%}")
-    assert figures["outcome"] == "completed" and figures["protocol"] == "canopen", figures
-    assert figures["rms_deg"] < REALTIME_RMS_BOUND_DEG
     metrics = json.loads((Path(figures["run_directory"]) / "metrics.json").read_text())
+    print(f"CANopen real time over the hub: RMS {figures['rms_deg']:.3g} deg, misses "
+          f"{figures['deadline_miss_rate']:.3%}, repeated samples {metrics['timing']['repeated_samples']}, "
+          f"guard {metrics['guard']['trip']}")
+    assert figures["outcome"] == "completed" and figures["protocol"] == "canopen", figures
+    assert metrics["guard"]["trip"] is None
+    assert figures["rms_deg"] < REALTIME_RMS_BOUND_DEG
     assert metrics["rig"]["sync_source"] == "producer"
-    assert metrics["link"]["pdos_received"] > 0.9 * 2000 * 6
+    assert metrics["link"]["pdos_received"] > 0.9 * 2000 * 5        # the rig sensor set's TPDOs a SYNC
 
 
 def test_the_fault_matrix_subset_over_the_hub(tmp_path, capsys):
