@@ -78,8 +78,11 @@ class GuardParams:
     """The limit cycle's band: u above this frequency (Hz)."""
     band_rms_share: float = 0.1
     """A limit cycle: u's RMS in the band beyond this share of the valve's range u_max."""
-    pinned_s: float = 1.0
-    """An adaptation pinned: at its bound this long after it had moved (s)."""
+    pinned_s: float = 5.0
+    """An adaptation pinned: at its bound this long after it had moved (s). A truth close to its
+    bound holds the estimate there for a while in a healthy run: the robustness campaign's
+    sample 52 (LuGre sigma0 at 91 % of its box) keeps theta1_hat at its bound 1.6 s of 20 s in
+    stretches up to a second, tracking twice as well as the PID; 1 s had tripped there."""
 
 
 class GuardTrip(NamedTuple):

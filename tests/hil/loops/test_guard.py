@@ -44,10 +44,26 @@ def test_an_estimate_that_runs_to_its_bound_and_stays_is_pinned():
     # starts at its bound and stays: not pinned (theta6_hat = 0 = theta6_min)
     assert all(watch.update(k * 1e-3, 0.0, False, ((0.0, 0.0, 1.0, 0.0),)) is None for k in range(2000))
     watch.reset()
-    values = [0.5 - 0.5 * min(1.0, k / 500) for k in range(3000)]      # travels from mid-box to 0
+    values = [0.5 - 0.5 * min(1.0, k / 500) for k in range(7000)]      # travels from mid-box to 0
     hits = [watch.update(k * 1e-3, 0.0, False, ((v, 0.0, 1.0, 0.5),)) for k, v in enumerate(values)]
     first = next(i for i, h in enumerate(hits) if h)
-    assert hits[first][0] == "adaptation_pinned" and first == pytest.approx(1500, abs=2)
+    assert hits[first][0] == "adaptation_pinned" and first == pytest.approx(5500, abs=2)
+    watch.reset()                                     # at the bound for 4 s, then away: no trip
+    values = [0.0 if 500 <= k < 4500 else 0.5 for k in range(7000)]
+    assert all(watch.update(k * 1e-3, 0.0, False, ((v, 0.0, 1.0, 0.5),)) is None for k, v in enumerate(values))
+
+
+def test_the_campaign_sample_whose_truth_sits_near_a_bound_does_not_trip():
+    """The shipped robustness campaign's one trip with a pinned watch of 1 s: LuGre sigma0 at 91 %
+    of theta1's box, theta1_hat at its bound in stretches up to a second, ARCBF 2x the PID."""
+    from controller.params import load_scenario_mapping
+    from hil.campaign.spec import load_campaign, shipped_campaign_path
+
+    run = load_campaign(shipped_campaign_path("robustness")).run("1d0e22916fc048b1")
+    scenario = load_scenario_mapping(run.mapping, "sample 52")
+    result = run_offline(scenario, scenario.case(run.case), run.controller, run.duration_s,
+                         record=False, fallback="watch")
+    assert result.guard is None
 
 
 def test_the_issues_limit_cycle_is_handed_to_the_pid_in_time_and_tracked_like_it(rig):
