@@ -14,11 +14,13 @@ drives the emulator node (``plant-emulator --faults FILE``), ``hil demo --faults
 and the matrix of ``hil faults``.
 
 :class:`FaultInjector` answers the emulator's questions at plant time ``t``: what a
-measured value becomes (frozen, bias, drift, spike, out of range), whether a frame goes out
+measured value becomes (frozen, bias, drift, spike, out of range; and a rig's commissioning
+mistakes, which stay well-formed, fresh and in range: two channels swapped, a wrong scale, a
+latency, a reversed direction), whether a frame goes out
 and how (dropped, bad CRC, repeated or skipped alive counter), whether the node is silent
 (bus off, process killed), how long a sample set is delayed, which extra frames go out
 (babbling, error frames), what the valve does (reports a fault, a stuck spool) and what the
-supply pressure is. Pure logic: no bus, no clock of its own; the random draws (jitter) come
+truth plant is (the supply pressure, a leak growing, a load change). Pure logic: no bus, no clock of its own; the random draws (jitter) come
 from a seeded generator.
 """
 
@@ -27,6 +29,7 @@ from __future__ import annotations
 import math
 import random
 import tomllib
+from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +49,11 @@ KINDS: Mapping[str, tuple[tuple[str, ...], Mapping[str, Any]]] = {
     "drift": (("channel", "rate"), {}),                   # value + rate * (t - start)
     "spike": (("channel", "value"), {}),                  # value + spike (one sample unless duration_s)
     "out_of_range": (("channel", "value"), {}),           # the value replaced by an impossible one
+    # a rig's commissioning mistakes: well-formed, fresh, in range (issue 20)
+    "swapped": (("channel", "other"), {}),                # two channels exchanged (a cable on the wrong port)
+    "scale": (("channel", "factor"), {}),                 # value * factor (a wrong scale, counts per revolution)
+    "latency": (("channel", "latency_s"), {}),            # the value latency_s of plant time late (a buffering gateway)
+    "inverted": (("channel",), {}),                       # the direction reversed about the value at the start
     # frames
     # (count: that many frames, then the fault is spent; 0: every frame while it is active.
     #  A lockstep emulator re-sends a waiting sample set while plant time stands still, so a
@@ -63,6 +71,8 @@ KINDS: Mapping[str, tuple[tuple[str, ...], Mapping[str, Any]]] = {
     "valve_fault": ((), {"fault_code": "overpressure"}),  # the valve reports a latched fault
     "stuck_spool": ((), {}),                              # the spool stays where it is
     "supply_loss": ((), {"pressure_pa": 2.0e6}),          # the supply collapses to pressure_pa
+    "leak": (("rate",), {}),                              # the leakage C_t grows by rate (m^3/(s Pa) per s)
+    "load_change": (("factor",), {}),                     # the arm's mass times factor (a payload; a disturbance)
     # CANopen devices (plant-emulator --rig): the node by its rig-file name
     "heartbeat_loss": (("node",), {}),                    # the node's heartbeat stops (it still works)
     "emcy": (("node",), {"code": 0x5000}),                # the node sends an EMCY once
@@ -70,6 +80,10 @@ KINDS: Mapping[str, tuple[tuple[str, ...], Mapping[str, Any]]] = {
 }
 #: The kinds only the CANopen emulator plays.
 CANOPEN_KINDS = ("heartbeat_loss", "emcy", "nmt_preop")
+#: The kinds that act on measured values (:meth:`FaultInjector.measurement`).
+VALUE_KINDS = ("frozen", "bias", "drift", "spike", "out_of_range", "swapped", "scale", "latency", "inverted")
+#: The kinds that change the truth plant (:meth:`FaultInjector.plant_changes`).
+PLANT_KINDS = ("supply_loss", "leak", "load_change")
 #: Frame kinds and the messages they may name (the native protocol's sensor frames).
 FRAME_KINDS = ("bad_crc", "repeated_counter", "skipped_counter")
 
@@ -186,15 +200,24 @@ def _fault(raw: Mapping[str, Any], where: str) -> Fault:
     for key in (*required, *optional):
         if key in raw:
             params[key] = raw[key]
-    if "channel" in params:
-        allowed_channels = (*CHANNELS, "all") if kind == "dropout" else CHANNELS
-        if params["channel"] not in allowed_channels:
-            raise FaultScheduleError(f"{where} channel: must be one of {list(allowed_channels)}, "
-                                     f"got {params['channel']!r}")
+    for key in ("channel", "other"):
+        if key in params:
+            allowed_channels = (*CHANNELS, "all") if kind == "dropout" else CHANNELS
+            if params[key] not in allowed_channels:
+                raise FaultScheduleError(f"{where} {key}: must be one of {list(allowed_channels)}, "
+                                         f"got {params[key]!r}")
+    if kind == "swapped" and params["channel"] == params["other"]:
+        raise FaultScheduleError(f"{where}: channel and other must differ, both {params['channel']!r}")
     for key in ("value", "rate"):
         if key in params:
             params[key] = _number(params[key], f"{where} {key}")
-    for key in ("delay_s", "max_s", "pressure_pa"):
+    if kind == "leak" and params["rate"] < 0:
+        raise FaultScheduleError(f"{where} rate: a leak grows, must be >= 0, got {params['rate']!r}")
+    if "factor" in params:
+        params["factor"] = _number(params["factor"], f"{where} factor")
+        if params["factor"] == 0 or (kind == "load_change" and params["factor"] < 0):
+            raise FaultScheduleError(f"{where} factor: must be nonzero (a mass: > 0), got {params['factor']!r}")
+    for key in ("delay_s", "max_s", "pressure_pa", "latency_s"):
         if key in params:
             params[key] = _number(params[key], f"{where} {key}", positive=True)
     for key in ("per_period", "seed", "count"):
@@ -235,6 +258,9 @@ class FaultInjector:
         self.faults = tuple(faults.faults if isinstance(faults, FaultSchedule) else faults)
         self.message_channels = {k: tuple(v) for k, v in (message_channels or {}).items()}
         self._frozen: dict[int, float] = {}
+        self._history: dict[int, deque[tuple[float, float]]] = {}
+        self._nominal: tuple[float, float, float] | None = None
+        self._plant_kinds = any(f.kind in ("leak", "load_change") for f in self.faults)
         self._spiked: set[int] = set()
         self._frames_hit: dict[int, int] = {}
         self._bus_off_announced: set[int] = set()
@@ -258,13 +284,29 @@ class FaultInjector:
     # ------------------------------------------------------------------ values
 
     def measurement(self, t: float, values: dict[str, float]) -> None:
-        """Apply the value faults active at ``t`` to ``values`` (channel -> SI), in place."""
-        for i, f in self._active(t, "frozen", "bias", "drift", "spike", "out_of_range"):
+        """Apply the value faults active at ``t`` to ``values`` (channel -> SI), in place, in
+        the schedule's order. A latency fault keeps its channel's values from before its start
+        (what the gateway had buffered), as taken here, before any other fault."""
+        for i, f in enumerate(self.faults):
+            if f.kind == "latency" and f["channel"] in values and t < f.end_s:
+                self._remember(i, f, t, values[f["channel"]])
+        for i, f in self._active(t, *VALUE_KINDS):
             ch = f["channel"]
             if ch not in values:
                 continue
             kind = f.kind
-            if kind == "frozen":
+            if kind == "swapped":
+                other = f["other"]
+                if other not in values:
+                    continue
+                values[ch], values[other] = values[other], values[ch]
+            elif kind == "scale":
+                values[ch] *= f["factor"]
+            elif kind == "latency":
+                values[ch] = self._late_value(i, t - f["latency_s"] + 1e-9)   # a grid's rounding
+            elif kind == "inverted":
+                values[ch] = 2.0 * self._frozen.setdefault(i, values[ch]) - values[ch]
+            elif kind == "frozen":
                 values[ch] = self._frozen.setdefault(i, values[ch])
             elif kind == "bias":
                 values[ch] += f["value"]
@@ -279,6 +321,27 @@ class FaultInjector:
             else:
                 values[ch] = f["value"]
             self._count(i, f, t)
+
+    def _remember(self, i: int, f: Fault, t: float, value: float) -> None:
+        """One sample of a latency fault's channel (a lockstep re-send at the same t: once)."""
+        history = self._history.setdefault(i, deque())
+        if history and t <= history[-1][0]:
+            return
+        history.append((t, value))
+        keep = t - f["latency_s"] + 1e-9
+        while len(history) > 1 and history[1][0] <= keep:
+            history.popleft()
+
+    def _late_value(self, i: int, t_then: float) -> float:
+        """The channel's value at the latest sample at or before ``t_then`` (before the first
+        sample: the first)."""
+        history = self._history[i]
+        value = history[0][1]
+        for ts, v in history:
+            if ts > t_then:
+                break
+            value = v
+        return value
 
     # ------------------------------------------------------------------ frames
 
@@ -369,3 +432,32 @@ class FaultInjector:
             self._count(i, f, t)
             return min(nominal_pa, f["pressure_pa"])
         return nominal_pa
+
+    def mass_kg(self, t: float, nominal_kg: float) -> float:
+        """The arm's mass now (a load change: nominal times its factor)."""
+        for i, f in self._active(t, "load_change"):
+            self._count(i, f, t)
+            return nominal_kg * f["factor"]
+        return nominal_kg
+
+    def leakage_m3_per_s_pa(self, t: float, nominal: float) -> float:
+        """The cylinder's internal leakage C_t now (a leak: growing at its rate since its start)."""
+        leak = nominal
+        for i, f in self._active(t, "leak"):
+            self._count(i, f, t)
+            leak += f["rate"] * (t - f.start_s)
+        return leak
+
+    def drive_plant(self, t: float, plant: Any) -> None:
+        """Set the truth plant (a :class:`~plant_emulator.plant.HydraulicArmPlant`) to what the
+        schedule makes it at ``t``: its supply pressure, mass and leakage, against the values it
+        had at the first call (the scenario's)."""
+        if self._nominal is None:
+            self._nominal = (plant.supply_pressure_pa, plant.mass_kg, plant.leakage_m3_per_s_pa)
+        ps0, mass0, leak0 = self._nominal
+        ps = self.supply_pressure_pa(t, ps0)
+        if ps != plant.supply_pressure_pa:
+            plant.supply_pressure_pa = ps
+        if self._plant_kinds:
+            plant.change_truth(mass_kg=self.mass_kg(t, mass0),
+                               leakage_m3_per_s_pa=self.leakage_m3_per_s_pa(t, leak0))

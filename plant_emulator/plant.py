@@ -26,6 +26,7 @@ parameters, the state, the command queue, the history and the counters.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -263,6 +264,38 @@ class HydraulicArmPlant:
             raise ValueError(f"supply pressure {value!r} Pa must be finite and above the return "
                              f"pressure {self._pr:g} Pa")
         self._ps = float(value)
+        self._params = kernels.pack_parameters(self.scenario, self._ps)
+
+    @property
+    def mass_kg(self) -> float:
+        """The arm's mass now [kg] (the scenario's, unless a load change set another)."""
+        return self.scenario.arm.mass_kg
+
+    @property
+    def leakage_m3_per_s_pa(self) -> float:
+        """The cylinder's internal leakage coefficient C_t now [m^3/(s Pa)]."""
+        return self.scenario.truth.leakage_m3_per_s_pa
+
+    def change_truth(self, *, mass_kg: float | None = None, leakage_m3_per_s_pa: float | None = None) -> None:
+        """A load change or a leak mid-run (fault injection): the truth plant's mass or C_t from
+        now on; the state goes on. Nothing to do when neither changes.
+
+        Raises:
+            ValueError: a mass not > 0 or a leakage < 0, or either not finite.
+        """
+        arm, truth = self.scenario.arm, self.scenario.truth
+        mass = arm.mass_kg if mass_kg is None else float(mass_kg)
+        leak = truth.leakage_m3_per_s_pa if leakage_m3_per_s_pa is None else float(leakage_m3_per_s_pa)
+        if mass == arm.mass_kg and leak == truth.leakage_m3_per_s_pa:
+            return
+        if not (math.isfinite(mass) and mass > 0.0 and math.isfinite(leak) and leak >= 0.0):
+            raise ValueError(f"a truth plant needs a mass > 0 and a leakage >= 0, got {mass!r} kg, {leak!r}")
+        self.scenario = dataclasses.replace(
+            self.scenario, arm=dataclasses.replace(arm, mass_kg=mass),
+            truth=dataclasses.replace(truth, leakage_m3_per_s_pa=leak))
+        self._mgl = mass * arm.gravity_m_s2 * arm.l4_m
+        self._ct = leak
+        self.true_theta = self.scenario.truth.theta(self.scenario.valve)
         self._params = kernels.pack_parameters(self.scenario, self._ps)
 
     @property

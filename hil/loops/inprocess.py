@@ -42,7 +42,6 @@ class InProcessLink:
                 raise FaultScheduleError(f"{faults.source}: {framed} act on CAN frames, the bus or a "
                                          f"device; an offline run has none (run it with hil demo --faults)")
             self.injector = FaultInjector(faults)
-            self._nominal_ps = plant.supply_pressure_pa
             self._stuck_u: float | None = None
         self.period_s, self.substeps = period_s, substeps
         self._steps = 0
@@ -77,7 +76,7 @@ class InProcessLink:
         injector = self.injector
         if injector is not None:
             t = self.plant.t
-            self.plant.supply_pressure_pa = injector.supply_pressure_pa(t, self._nominal_ps)
+            injector.drive_plant(t, self.plant)
             if injector.spool_stuck(t):
                 self._stuck_u = u if self._stuck_u is None else self._stuck_u
                 u = self._stuck_u

@@ -43,7 +43,8 @@ class CommandAccumulator:
     * ``du_mean_abs_mv``: the mean |u(k) - u(k-1)| per control period, in mV;
     * ``u_power_above_20hz``: the share (0..1) of u's power about its mean that lies above
       ``band_hz``: the energy of u through a 4th-order Butterworth high-pass at ``band_hz``
-      (scipy ``sosfilt``, its state carried from chunk to chunk) over sum (u - mean u)^2;
+      (:func:`butterworth_highpass_sections`, two biquads, their state carried from chunk to
+      chunk) over sum (u - mean u)^2;
     * ``spool_travel_mm_per_s``: the spool's path length per second, sum |dx_v| over the
       run's length, in mm/s (NaN without a spool position).
 
@@ -52,13 +53,9 @@ class CommandAccumulator:
     """
 
     def __init__(self, period_s: float, band_hz: float = CHATTER_BAND_HZ) -> None:
-        from scipy.signal import butter, sosfilt_zi
-
         self.period_s = period_s
-        nyquist = 0.5 / period_s
-        self._sos = butter(4, min(band_hz / nyquist, 0.99), btype="highpass", output="sos")
-        self._zi0 = sosfilt_zi(self._sos)
-        self._zi = None
+        self._sections = butterworth_highpass_sections(band_hz, period_s)
+        self._zi: list[list[float]] | None = None
         self.n = 0
         self._sum = self._sum_sq = self._sum_hp = self._sum_du = 0.0
         self._travel = 0.0
@@ -68,19 +65,18 @@ class CommandAccumulator:
         self._last_x = math.nan
 
     def add(self, u_v: np.ndarray, x_v_m: np.ndarray | None = None) -> None:
-        from scipy.signal import sosfilt
-
         u = np.ascontiguousarray(u_v, dtype=float)   # a strided column sums differently
         if u.size == 0:
             return
         if not np.all(np.isfinite(u)):
             self._finite = False
             return
-        if self._zi is None:
-            self._zi = self._zi0 * u[0]           # the filter at rest on the first command
+        if self._zi is None:                      # the filter at rest on the first command
+            b0, _b1, b2 = self._sections[0][0]
+            u0 = float(u[0])
+            self._zi = [[-b0 * u0, b2 * u0], [0.0, 0.0]]
             self._last_u = u[0]
-        hp, self._zi = sosfilt(self._sos, u, zi=self._zi)
-        self._sum_hp += float(np.dot(hp, hp))
+        self._sum_hp += _highpass_energy(u.tolist(), self._sections, self._zi)
         self._sum += float(u.sum())
         self._sum_sq += float(np.dot(u, u))
         self._sum_du += float(np.abs(np.diff(u, prepend=self._last_u)).sum())
@@ -107,6 +103,39 @@ class CommandAccumulator:
         return {"du_mean_abs_mv": self._sum_du / (n - 1) * 1e3,
                 "u_power_above_20hz": min(1.0, self._sum_hp / var) if var > 0.0 else 0.0,
                 "spool_travel_mm_per_s": self._travel / duration * 1e3 if self._spool_known else nan}
+
+
+def butterworth_highpass_sections(band_hz: float, period_s: float
+                                  ) -> tuple[tuple[tuple[float, float, float], tuple[float, float]], ...]:
+    """The 4th-order Butterworth high-pass at ``band_hz`` as two biquads ((b0, b1, b2), (a1, a2)),
+    by the bilinear transform with the corner prewarped (what scipy's ``butter`` gives, without
+    importing scipy.signal, a second on this host and forty in the vcan tier's VM, into every
+    controller process). The corner is kept below 0.49 of the sampling rate."""
+    k = math.tan(math.pi * min(band_hz * period_s, 0.49))
+    sections = []
+    for angle in (math.pi / 8.0, 3.0 * math.pi / 8.0):       # the poles' angles of order 4
+        q = 1.0 / (2.0 * math.cos(angle))
+        norm = 1.0 / (1.0 + k / q + k * k)
+        sections.append(((norm, -2.0 * norm, norm), (2.0 * (k * k - 1.0) * norm, (1.0 - k / q + k * k) * norm)))
+    return tuple(sections)
+
+
+def _highpass_energy(u: list[float], sections, state: list[list[float]]) -> float:
+    """sum y^2 of ``u`` through ``sections`` (direct form II transposed), ``state`` carried."""
+    (b0, b1, b2), (a1, a2) = sections[0]
+    (c0, c1, c2), (d1, d2) = sections[1]
+    (z1, z2), (w1, w2) = state
+    energy = 0.0
+    for x in u:
+        y = b0 * x + z1
+        z1 = b1 * x - a1 * y + z2
+        z2 = b2 * x - a2 * y
+        v = c0 * y + w1
+        w1 = c1 * y - d1 * v + w2
+        w2 = c2 * y - d2 * v
+        energy += v * v
+    state[0][0], state[0][1], state[1][0], state[1][1] = z1, z2, w1, w2
+    return energy
 
 
 def command_metrics(u_v: np.ndarray, period_s: float, x_v_m: np.ndarray | None = None,

@@ -191,7 +191,6 @@ class EmulatorNode:
         self.injector = FaultInjector(
             faults or (), {name: [ch for _sig, ch in MESSAGE_CHANNELS[name]] for name in frames.messages})
         self.faults = faults
-        self._nominal_ps = scenario.supply.supply_pressure_pa
         self._stuck_u: float | None = None
         #: (tick, plant time, state) at every change of the valve's state (for ``hil faults``).
         self.valve_events: list[tuple[int, float, str]] = []
@@ -239,14 +238,13 @@ class EmulatorNode:
     @property
     def u_v(self) -> float:
         """The valve input the plant is driven with now [V] (a stuck spool: the input it
-        stuck at); with a fault schedule this also sets the supply pressure of now."""
+        stuck at); with a fault schedule this also sets the truth plant of now (the supply
+        pressure, a leak, a load change)."""
         injector = self.injector
         if not injector:
             return self.valve.u_v
         t = self.plant.t
-        ps = injector.supply_pressure_pa(t, self._nominal_ps)
-        if ps != self.plant.supply_pressure_pa:
-            self.plant.supply_pressure_pa = ps
+        injector.drive_plant(t, self.plant)
         if injector.spool_stuck(t):
             if self._stuck_u is None:
                 self._stuck_u = self.valve.u_v

@@ -254,6 +254,10 @@ class RigEmulatorNode:
 
     @property
     def u_v(self) -> float:
+        """The valve input the plant is driven with now [V]; with a fault schedule this also
+        sets the truth plant of now (the supply pressure, a leak, a load change)."""
+        if self.injector:
+            self.injector.drive_plant(self.plant.t, self.plant)
         return 0.0 if self.valve is None else self.valve.valve.u_v
 
     def _hold_until(self, now: float) -> None:

@@ -100,7 +100,7 @@ def test_fault_helper_checks_like_the_loader():
 def test_every_kind_with_its_required_parameters_loads():
     """Each kind of KINDS is accepted by fault() given plausible required parameters."""
     sample = {"channel": "q", "value": 1.0, "rate": 0.1, "delay_s": 0.001, "max_s": 0.002,
-              "node": "valve"}
+              "node": "valve", "other": "p1", "factor": 2.0, "latency_s": 0.02}
     for kind, (required, optional) in KINDS.items():
         f = fault(kind, 0.0, **{k: sample[k] for k in required})
         assert set(f.params) == set(required) | set(optional)
@@ -184,6 +184,12 @@ BAD_ENTRIES = {
     "node not a string": (_entry('"nmt_preop"', node=3), ["node"]),
     "message not a string": (_entry('"bad_crc"', message=1), ["message"]),
     "fault_code not a string": (_entry('"valve_fault"', fault_code=7), ["fault_code"]),
+    "swapped with itself": (_entry('"swapped"', channel='"p1"', other='"p1"'), ["differ", "p1"]),
+    "swapped with no such channel": (_entry('"swapped"', channel='"p1"', other='"p3"'), ["other", "'p3'"]),
+    "scale by zero": (_entry('"scale"', channel='"q"', factor=0.0), ["factor", "nonzero"]),
+    "zero latency_s": (_entry('"latency"', channel='"q"', latency_s=0.0), ["latency_s", "> 0"]),
+    "a shrinking leak": (_entry('"leak"', rate=-1e-12), ["rate", ">= 0"]),
+    "a negative mass": (_entry('"load_change"', factor=-1.5), ["factor", "> 0"]),
 }
 
 
@@ -562,3 +568,89 @@ def test_ended_device_faults_after_their_end_only():
     assert inj.ended_device_faults(1.5) == [("nmt_preop", "encoder")]
     assert inj.ended_device_faults(2.0) == [("heartbeat_loss", "valve"), ("nmt_preop", "encoder")]
     assert inj.ended_device_faults(10.0) == [("heartbeat_loss", "valve"), ("nmt_preop", "encoder")]
+
+
+# --------------------------------------------------------------------------- a rig's commissioning mistakes
+
+
+def _values(t: float) -> dict[str, float]:
+    return {"q": 0.1 + t, "dq": 1.0, "p1": 9e6, "p2": 3e6, "ps": 21e6}
+
+
+def test_swapped_exchanges_two_channels_in_its_window():
+    inj = _injector(fault("swapped", 1.0, 1.0, channel="p1", other="p2"))
+    for t, expected in ((0.5, (9e6, 3e6)), (1.0, (3e6, 9e6)), (1.9, (3e6, 9e6)), (2.0, (9e6, 3e6))):
+        v = _values(t)
+        inj.measurement(t, v)
+        assert (v["p1"], v["p2"]) == expected, t
+
+
+def test_scale_multiplies_and_inverted_reverses_about_the_start():
+    inj = _injector(fault("scale", 1.0, channel="q", factor=2.0))
+    v = _values(1.5)
+    inj.measurement(1.5, v)
+    assert v["q"] == pytest.approx(2 * 1.6)
+    inj = _injector(fault("inverted", 1.0, channel="q"))
+    readings = []
+    for t in (0.9, 1.0, 1.1, 1.5):
+        v = _values(t)
+        inj.measurement(t, v)
+        readings.append(v["q"])
+    # continuous at the start (1.1 rad), then moving the other way as fast
+    assert readings == pytest.approx([1.0, 1.1, 1.0, 0.6])
+
+
+def test_latency_gives_the_value_of_latency_s_ago_including_from_before_its_start():
+    inj = _injector(fault("latency", 1.0, channel="q", latency_s=0.02))
+    out = {}
+    for k in range(1200):                              # 1 kHz; a lockstep re-send doubles a sample
+        t = k * 1e-3
+        for _ in range(2 if k % 7 == 0 else 1):
+            v = _values(t)
+            inj.measurement(t, v)
+        out[k] = v["q"]
+    assert out[999] == pytest.approx(0.1 + 0.999)                  # before: as it is
+    for k in (1000, 1005, 1100, 1199):
+        assert out[k] == pytest.approx(0.1 + (k - 20) * 1e-3), k   # 20 periods late
+    assert inj.counts["latency"] >= 200
+
+
+def test_latency_on_the_first_sample_gives_the_oldest_it_has():
+    inj = _injector(fault("latency", 0.0, channel="p1", latency_s=0.05))
+    v = {"p1": 5e6}
+    inj.measurement(0.0, v)
+    assert v["p1"] == 5e6
+
+
+def test_leak_and_load_change_drive_the_truth_plant(paper):
+    from plant_emulator.plant import HydraulicArmPlant
+
+    plant = HydraulicArmPlant(paper)
+    mass0, leak0 = plant.mass_kg, plant.leakage_m3_per_s_pa
+    inj = _injector(fault("load_change", 1.0, 1.0, factor=1.5), fault("leak", 0.5, rate=1e-12))
+    inj.drive_plant(0.2, plant)
+    assert (plant.mass_kg, plant.leakage_m3_per_s_pa) == (mass0, leak0)
+    inj.drive_plant(1.5, plant)
+    assert plant.mass_kg == pytest.approx(1.5 * mass0)
+    assert plant.leakage_m3_per_s_pa == pytest.approx(leak0 + 1e-12)
+    inj.drive_plant(2.5, plant)                        # the load is off again, the leak grows on
+    assert plant.mass_kg == mass0 and plant.leakage_m3_per_s_pa == pytest.approx(leak0 + 2e-12)
+    assert inj.counts["load_change"] == 1 and inj.counts["leak"] == 2
+
+
+def test_a_load_change_moves_the_arm_the_way_gravity_says(paper):
+    """Valve closed (u = 0), the arm held by the chamber pressures: 50 % more mass pulls it
+    down; the scenario's mass leaves it where it was."""
+    from plant_emulator.plant import HydraulicArmPlant
+
+    q = {}
+    for factor in (1.0, 1.5):
+        plant = HydraulicArmPlant(paper)
+        inj = _injector(fault("load_change", 0.0, factor=factor))
+        for _ in range(200):
+            inj.drive_plant(plant.t, plant)
+            plant.advance(0.0, 5e-4, 4)
+        q[factor] = plant.state[0]
+    assert q[1.5] < q[1.0] - 1e-4
+    with pytest.raises(ValueError, match="mass"):
+        HydraulicArmPlant(paper).change_truth(mass_kg=-1.0)
