@@ -51,7 +51,7 @@ KINDS: Mapping[str, tuple[tuple[str, ...], Mapping[str, Any]]] = {
     "out_of_range": (("channel", "value"), {}),           # the value replaced by an impossible one
     # a rig's commissioning mistakes: well-formed, fresh, in range (issue 20)
     "swapped": (("channel", "other"), {}),                # two channels exchanged (a cable on the wrong port)
-    "scale": (("channel", "factor"), {}),                 # value * factor (a wrong scale, counts per revolution)
+    "scale": (("channel", "factor"), {}),                 # moves factor x as far from its start (a wrong scale)
     "latency": (("channel", "latency_s"), {}),            # the value latency_s of plant time late (a buffering gateway)
     "inverted": (("channel",), {}),                       # the direction reversed about the value at the start
     # frames
@@ -301,7 +301,8 @@ class FaultInjector:
                     continue
                 values[ch], values[other] = values[other], values[ch]
             elif kind == "scale":
-                values[ch] *= f["factor"]
+                v0 = self._frozen.setdefault(i, values[ch])
+                values[ch] = v0 + f["factor"] * (values[ch] - v0)
             elif kind == "latency":
                 values[ch] = self._late_value(i, t - f["latency_s"] + 1e-9)   # a grid's rounding
             elif kind == "inverted":

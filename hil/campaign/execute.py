@@ -45,6 +45,7 @@ def _row_of(run: CampaignRun) -> dict[str, Any]:
 def _no_metrics(status: str, error: str) -> dict[str, Any]:
     return {**dict.fromkeys(METRIC_KEYS, math.nan), "pressure_clamps": 0,
             "saturated_fraction": math.nan, "guard": None, "guard_t_s": None,
+            "residual": None, "residual_t_s": None,
             "loop_wall_s": math.nan, "status": status, "error": error}
 
 
@@ -69,6 +70,8 @@ def execute_run(run: CampaignRun) -> dict[str, Any]:
                    saturated_fraction=float(result.saturated_fraction),
                    guard=None if guard is None else guard.reason,
                    guard_t_s=None if guard is None else float(guard.t_s),
+                   residual=None if result.residual is None else result.residual[1],
+                   residual_t_s=None if result.residual is None else float(result.residual[0]),
                    loop_wall_s=float(result.wall_s), status="ok", error=None)
     row.update(wall_s=time.perf_counter() - start, worker=worker_name(), attempts=1)
     return row

@@ -17,7 +17,8 @@ The table's columns: ``run_id``, ``sample``, ``case``, ``controller``, ``duratio
 column per sampled parameter (its dotted path), the study's tracking metrics in degrees and
 the command's chatter (:data:`hil.campaign.execute.METRIC_KEYS`), ``pressure_clamps``,
 ``saturated_fraction``, ``guard`` and ``guard_t_s`` (the controller guard's first trip, watched
-only: its reason and time), ``status`` (ok, failed, lost), ``error``, then what differs from one
+only: its reason and time), ``residual`` and ``residual_t_s`` (the residual monitor's first
+alarm, watched only), ``status`` (ok, failed, lost), ``error``, then what differs from one
 execution to the next
 (:data:`EXECUTION_COLUMNS`: wall times, the worker, the attempts).
 """
@@ -84,6 +85,7 @@ def table_schema(parameters: tuple[Parameter, ...]) -> pa.Schema:
     fields += [(k, pa.float64()) for k in METRIC_KEYS]
     fields += [("pressure_clamps", pa.int64()), ("saturated_fraction", pa.float64()),
                ("guard", pa.string()), ("guard_t_s", pa.float64()),
+               ("residual", pa.string()), ("residual_t_s", pa.float64()),
                ("status", pa.string()), ("error", pa.string()),
                ("loop_wall_s", pa.float64()), ("wall_s", pa.float64()), ("worker", pa.string()),
                ("attempts", pa.int64())]

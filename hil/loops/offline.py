@@ -16,6 +16,7 @@ from hil.loops.lockstep import run_lockstep
 from hil.loops.motion_files import case_reference
 from hil.loops.metrics import command_metrics, tracking_metrics
 from hil.loops.recording import Recorder, Recording, TrackingRecorder
+from hil.loops.residuals import monitored
 from hil.loops.telemetry_sink import TelemetrySink
 from plant_emulator.faults import FaultSchedule
 from plant_emulator.plant import HydraulicArmPlant
@@ -35,6 +36,8 @@ class OfflineResult:
     guard: GuardTrip | None = None
     """The controller guard's first trip (:mod:`hil.loops.guard`), None if it never tripped
     (or there was no guard: the PID, the policy ``off``)."""
+    residual: tuple[float, str, str] | None = None
+    """The residual monitor's first alarm (t, reason, message; :mod:`hil.loops.residuals`)."""
 
 
 def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
@@ -42,7 +45,7 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
                 telemetry: TelemetrySink | None = None,
                 faults: FaultSchedule | None = None, *, record: bool = True,
                 trajectory: Reference | None = None, truth: Scenario | None = None,
-                fallback: str = "watch") -> OfflineResult:
+                fallback: str = "watch", residuals: str = "watch") -> OfflineResult:
     """Run ``controller_name`` on ``case`` against the truth plant of ``scenario``, in process.
 
     ``scenario.valve`` is the truth valve of the run (see :meth:`Scenario.with_valve`).
@@ -55,7 +58,9 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     plant and its sensors are this scenario's while the controller keeps ``scenario`` as its
     design model (an arm that differs from the one the controller was given). ``fallback`` is
     the controller guard's policy (:data:`hil.loops.guard.POLICIES`; ``watch``, the default,
-    records a trip in the result and changes nothing; the study runs ``fault``).
+    records a trip in the result and changes nothing; the study runs ``fault``). ``residuals``
+    is the residual monitor's (:data:`hil.loops.residuals.RESIDUAL_POLICIES`; ``watch``: its
+    first alarm in the result's ``residual``).
 
     Raises:
         TrajectoryError: the trajectory leaves the workspace, or asks for more rate or
@@ -72,8 +77,12 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
         if telemetry is not None:
             telemetry.event(t, message, "warning")
 
-    controller = guarded(make_controller(controller_name, scenario, trajectory), scenario, fallback,
-                         on_switch)
+    def on_alarm(t: float, reason: str, message: str) -> None:
+        if telemetry is not None:
+            telemetry.event(t, f"residual monitor ({reason}): {message}", "warning")
+
+    controller = monitored(guarded(make_controller(controller_name, scenario, trajectory), scenario, fallback,
+                                   on_switch), scenario, residuals, on_alarm=on_alarm)
     plant_side = scenario if truth is None else truth
     plant = HydraulicArmPlant(plant_side)
     period = scenario.timing.control_period_s
@@ -105,4 +114,5 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     return OfflineResult(recording=rec if record else None, metrics=metrics,
                          wall_s=wall, pressure_clamps=plant.counters.pressure_clamps,
                          saturated_fraction=float(saturated.mean()) if len(saturated) else math.nan,
-                         guard=getattr(controller, "trip", None))
+                         guard=getattr(controller, "trip", None),
+                         residual=getattr(controller, "residual_alarm", None))

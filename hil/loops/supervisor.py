@@ -62,6 +62,10 @@ class FaultReason(enum.StrEnum):
     """The motion cannot be followed from where the arm was at activation (TrajectoryError)."""
     CONTROLLER_GUARD = "controller_guard"
     """The controller guard found the law gone wrong (``--fallback fault``: :mod:`.guard`)."""
+    MODEL_RESIDUAL = "model_residual"
+    """The force balance of eq. (5) does not close: P1/P2 swapped, a leak, a wrong area (:mod:`.residuals`)."""
+    FLOW_RESIDUAL = "flow_residual"
+    """The angle's stroke disagrees with the valve's flow: a wrong scale, a reversed encoder, a lag."""
 
 
 class SupervisorError(ArcHilError):

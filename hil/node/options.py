@@ -13,6 +13,7 @@ from controller.params import VALVE_MODES, Scenario, load_paper_scenario, load_s
 from controller.registry import CONTROLLERS
 from hil.can.native.realtime_link import DRAIN_MODES
 from hil.loops.guard import POLICIES
+from hil.loops.residuals import RESIDUAL_POLICIES
 from hil.telemetry import add_telemetry_arguments
 
 MODES = ("lockstep", "realtime")
@@ -81,6 +82,9 @@ class NodeOptions:
     fallback: str = "pid"
     """The controller guard's policy (:data:`hil.loops.guard.POLICIES`): hand the valve to the
     PID bumplessly, hold the spool in neutral, fault, only watch, or no guard."""
+    residuals: str = "fault"
+    """The residual monitor's policy (:data:`hil.loops.residuals.RESIDUAL_POLICIES`): FAULT
+    with the safe command at an alarm, only watch, or no monitor."""
 
     def check(self) -> None:
         """Raises ConfigError on an unusable option."""
@@ -103,6 +107,8 @@ class NodeOptions:
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {value!r}")
         if self.fallback not in POLICIES:
             raise ConfigError(f"--fallback must be one of {POLICIES}, got {self.fallback!r}")
+        if self.residuals not in RESIDUAL_POLICIES:
+            raise ConfigError(f"--residuals must be one of {RESIDUAL_POLICIES}, got {self.residuals!r}")
         if self.drain not in DRAIN_MODES:
             raise ConfigError(f"--drain must be one of {DRAIN_MODES}, got {self.drain!r}")
         motions = [name for name, given in (("--hold", self.hold), ("--move-to", self.move_to_deg is not None),
@@ -172,6 +178,11 @@ def add_node_arguments(parser: argparse.ArgumentParser, defaults: NodeOptions = 
                              "sustained saturation, an adaptation pinned at a bound): pid (default: "
                              "the PID takes over bumplessly), hold (spool to neutral), fault, watch "
                              "(log only), off (no guard)")
+    parser.add_argument("--residuals", choices=RESIDUAL_POLICIES, default=d.residuals,
+                        help="the model-residual monitor (the force balance of eq. 5, the chamber's "
+                             "flow balance): fault (default: FAULT with the safe command when the rig "
+                             "does not do what the model says: P1/P2 swapped, a wrong scale, a reversed "
+                             "encoder, a lag), watch (log only), off")
     parser.add_argument("--no-plausibility", action="store_true",
                         help="do not check samples for plausibility (angle steps, pressure range, "
                              "frozen channels, supply collapse, tracking limit)")
@@ -216,4 +227,5 @@ def options_from_args(args: argparse.Namespace) -> NodeOptions:
                        v_max_deg_s=getattr(args, "v_max", None), a_max_deg_s2=getattr(args, "a_max", None),
                        j_max_deg_s3=getattr(args, "j_max", None), motion=getattr(args, "motion", None),
                        excite=getattr(args, "excite", False),
-                       fallback=getattr(args, "fallback", NodeOptions.fallback))
+                       fallback=getattr(args, "fallback", NodeOptions.fallback),
+                       residuals=getattr(args, "residuals", NodeOptions.residuals))

@@ -55,6 +55,7 @@ from hil.can.native.realtime_link import RealtimeCanLink
 from hil.can.native.sensor_set import sensor_set
 from hil.loops.clock import LoopClock, gc_paused, realtime_priority
 from hil.loops.guard import guarded
+from hil.loops.residuals import monitored
 from hil.loops.lockstep import run_lockstep_supervised
 from hil.loops.metrics import COMMAND_METRIC_KEYS
 from hil.loops.motion_files import case_reference, load_motion, move_to
@@ -145,8 +146,14 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
         if options.fallback != "fault":
             supervisor.note(t, "fallback", f"{message} (CAN log time {time.time():.6f})")
 
-    controller = guarded(make_controller(options.controller, scenario, trajectory), scenario,
-                         options.fallback, on_switch)
+    def on_alarm(t: float, reason: str, message: str) -> None:
+        """The residual monitor's alarm, watched only, as an event (a fault is the supervisor's)."""
+        if options.residuals == "watch":
+            supervisor.note(t, reason, f"residual monitor: {message} (watched only)")
+
+    controller = monitored(guarded(make_controller(options.controller, scenario, trajectory), scenario,
+                                   options.fallback, on_switch), scenario, options.residuals,
+                           on_alarm=on_alarm)
     rig = None
     if options.rig is not None:
         rig = load_rig(options.rig)
@@ -379,6 +386,7 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
         "rejections": link_stats["rejected_by_reason"],
         "link": link_stats,
         "guard": _guard_metrics(controller, options.fallback),
+        "residuals": _residual_metrics(controller, options.residuals),
         "supervisor": {
             "final_state": str(supervisor.state),
             "fault_reason": None if supervisor.fault_reason is None else str(supervisor.fault_reason),
@@ -510,3 +518,10 @@ def _guard_metrics(controller: Any, policy: str) -> dict[str, Any]:
     return {"policy": policy, "guarded": hasattr(controller, "trip"),
             "active_at_end": getattr(controller, "active", getattr(controller, "name", None)),
             "trip": None if trip is None else trip._asdict()}
+
+
+def _residual_metrics(controller: Any, policy: str) -> dict[str, Any]:
+    """metrics.json's ``residuals``: the policy and the first alarm (None: none, or no monitor)."""
+    alarm = getattr(controller, "residual_alarm", None)
+    return {"policy": policy, "alarm": None if alarm is None else
+            {"t_s": alarm[0], "reason": alarm[1], "message": alarm[2]}}

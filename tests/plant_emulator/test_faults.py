@@ -587,9 +587,12 @@ def test_swapped_exchanges_two_channels_in_its_window():
 
 def test_scale_multiplies_and_inverted_reverses_about_the_start():
     inj = _injector(fault("scale", 1.0, channel="q", factor=2.0))
-    v = _values(1.5)
-    inj.measurement(1.5, v)
-    assert v["q"] == pytest.approx(2 * 1.6)
+    readings = []
+    for t in (0.9, 1.0, 1.5):
+        v = _values(t)
+        inj.measurement(t, v)
+        readings.append(v["q"])
+    assert readings == pytest.approx([1.0, 1.1, 1.1 + 2 * 0.5])   # continuous, then twice as far
     inj = _injector(fault("inverted", 1.0, channel="q"))
     readings = []
     for t in (0.9, 1.0, 1.1, 1.5):
