@@ -143,6 +143,12 @@ class ResidualMonitor:
         count = max(count, RESOLUTION_FLOOR["q"])
         self._sigma_q = math.sqrt(sensors.angle_noise_rad ** 2 + count ** 2 / 12.0)
         self._k = noise_factor(params.false_alarms_per_hour, params.window_s)
+        # the force bound's terms that do not change from period to period
+        self._a1, self._a2 = scenario.cylinder.area1_m2, scenario.cylinder.area2_m2
+        self._u_load = params.load_uncertainty
+        self._d_viscous = self._d_sigma2 + 2.0 * self._sigma1_max        # |sigma1 dz| <= 2 sigma1 |dq|
+        self._fixed_torque = self._d_sigma0 * self._z_max + self._d_max
+        self._force_noise = self._k * self._sigma_p * math.hypot(self._a1, self._a2) * 2.0
         self._flow_usable = not scenario.spool.active
         self._n_window = max(1, int(round(params.window_s / period)))
         self._n_diff = max(1, int(round(params.diff_s / period)))
@@ -164,7 +170,7 @@ class ResidualMonitor:
 
     def _restart(self) -> None:
         """The windows empty (at the start, and after a period without a sample)."""
-        self._angles: deque[tuple[float, float, float, float]] = deque()  # (t, q, P1, P2), 2 x diff_s
+        self._angles: deque[tuple[float, ...]] = deque()   # (t, q, P1, P2, dx_p/dq) of the last 2 x diff_s
         self._samples: deque[tuple[float, float, float, float, float]] = deque()
         self._flow_sum = 0.0                                          # sum of the window's flow volumes
         self._abs_flow_sum = 0.0
@@ -176,17 +182,14 @@ class ResidualMonitor:
 
     def _force(self, q: float, dq: float, ddq: float, p1: float, p2: float, lever: float) -> tuple[float, float]:
         """(r_F, its bound) in N at the rod."""
-        cyl = self._cyl
         n = friction_n(dq, self._fr)
         z_ss = dq / n if n != 0.0 else 0.0
         gravity = self._mgl * math.cos(q + self._b0)
-        torque = self._j * ddq + gravity + self._sigma2 * dq + self._sigma0 * z_ss
-        r = p1 * cyl.area1_m2 - p2 * cyl.area2_m2 - torque / lever
-        u = self.params.load_uncertainty
-        model = (u * (abs(gravity) + self._j * abs(ddq)) + self._d_sigma2 * abs(dq)
-                 + self._d_sigma0 * self._z_max + self._sigma1_max * 2.0 * abs(dq) + self._d_max)
-        noise = self._k * self._sigma_p * math.hypot(cyl.area1_m2, cyl.area2_m2) * 2.0
-        return r, model / abs(lever) + noise
+        j_ddq = self._j * ddq
+        torque = j_ddq + gravity + self._sigma2 * dq + self._sigma0 * z_ss
+        r = p1 * self._a1 - p2 * self._a2 - torque / lever
+        model = (self._u_load * (abs(gravity) + abs(j_ddq)) + self._d_viscous * abs(dq) + self._fixed_torque)
+        return r, model / abs(lever) + self._force_noise
 
     def update(self, t: float, raw: Measurement, u_prev_v: float) -> tuple[str, str] | None:
         """One period: the sample ``raw`` (what the sensors said; NaN channels are not used) and
@@ -205,8 +208,9 @@ class ResidualMonitor:
         if dt > MAX_GAP_PERIODS * self.period_s:       # the loop stood still: start again
             self._restart()
             dt = self.period_s
+        lever, _slope, v1, _v2 = arm_geometry(q, self._arm, self._cyl)
         history = self._angles
-        history.append((t, q, p1, p2))
+        history.append((t, q, p1, p2, lever))
         if len(history) <= 2 * self._n_diff:
             return None
         if len(history) > 2 * self._n_diff + 1:
@@ -215,18 +219,16 @@ class ResidualMonitor:
         # angle alone (central differences): an estimator's, eq. (5) from the same pressures,
         # would close the balance on itself.
         t_old, q_old = history[0][0], history[0][1]
-        t_mid, q_mid, p1_mid, p2_mid = history[self._n_diff]
+        t_mid, q_mid, p1_mid, p2_mid, lever_mid = history[self._n_diff]
         h1, h2 = t_mid - t_old, t - t_mid
         dq = (q - q_old) / (h1 + h2)
         ddq = 2.0 * ((q - q_mid) / h2 - (q_mid - q_old) / h1) / (h1 + h2)
-        lever_mid = arm_geometry(q_mid, self._arm, self._cyl)[0]
         r_f, bound_f = self._force(q_mid, dq, ddq, p1_mid, p2_mid, lever_mid)
         self._last_force = (q_mid, dq, ddq, p1_mid, p2_mid, lever_mid, r_f, bound_f)
-        self.force_ratio = abs(r_f) / bound_f
-        if self._count("model_residual", self.force_ratio > 1.0):
+        self.force_ratio = ratio = abs(r_f) / bound_f
+        if self._count("model_residual", ratio > 1.0):
             return self._raise(t, "model_residual",
                                self._force_message(q_mid, dq, ddq, p1_mid, p2_mid, lever_mid, r_f, bound_f))
-        lever, _slope, v1, _v2 = arm_geometry(q, self._arm, self._cyl)
         # the flow balance of chamber 1 over the window
         x_v = raw.x_v_m if math.isfinite(raw.x_v_m) else (self._ki * u_prev_v if self._flow_usable else math.nan)
         if not math.isfinite(x_v):

@@ -33,7 +33,7 @@ def test_every_row_of_the_fault_matrix_is_as_it_should_be(tmp_path, capsys):
     assert by_name["ENOBUFS, transient"]["counted"] == 3
     assert by_name["controller killed"]["neutral_after_s"] is not None
     assert by_name["CANopen: SDO abort at bring-up"]["reason"] == "ConfigurationError"
-    assert "30 of 30 rows as they should be" in (tmp_path / "faults.txt").read_text()
+    assert f"{len(ROWS)} of {len(ROWS)} rows as they should be" in (tmp_path / "faults.txt").read_text()
 
 
 def test_hil_faults_exits_1_when_a_row_falls_short(tmp_path, monkeypatch, capsys):

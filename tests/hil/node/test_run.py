@@ -309,3 +309,23 @@ def test_a_limit_cycling_law_is_handed_to_the_pid_and_the_switch_is_an_event(tmp
     rec = read_recording(result.rundir.path)
     after = rec["t_s"] > trip["t_s"] + 0.3
     assert np.abs(np.degrees(rec["e_rad"][after])).max() < 0.05
+
+
+@pytest.mark.parametrize(("kind", "params", "hint"), [
+    ("swapped", {"channel": "p1", "other": "p2"}, "P1 and P2 look swapped"),
+    ("inverted", {"channel": "q"}, "reversed"),
+])
+def test_a_commissioning_mistake_faults_the_node_with_what_it_points_at(tmp_path, kind, params, hint):
+    """rig.toml over the bus, the mistake made at 1 s: on main the swap completed at 0.49 deg
+    without an event and the reversed encoder ran 2 deg to the tracking limit."""
+    from plant_emulator.faults import fault, schedule
+
+    rig_path = Path(__file__).resolve().parents[3] / "controller" / "scenarios" / "rig.toml"
+    result = run_demo(NodeOptions(mode="lockstep", duration_s=1.5, scenario=rig_path, no_rrd=True,
+                                  out=tmp_path, rt_priority=None, startup_timeout_s=5.0),
+                      emit=lambda text: None, faults=schedule(fault(kind, 1.0, **params)))
+    m = result.metrics
+    alarm = m["residuals"]["alarm"]
+    assert m["outcome"] == "fault" and m["supervisor"]["fault_reason"] == alarm["reason"]
+    assert alarm["reason"] in ("model_residual", "flow_residual") and hint in alarm["message"]
+    assert 1.0 < alarm["t_s"] <= 1.2 and m["max_abs_deg"] < 0.06
