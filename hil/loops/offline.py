@@ -77,7 +77,7 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
         if telemetry is not None:
             telemetry.event(t, message, "warning")
 
-    def on_alarm(t: float, reason: str, message: str) -> None:
+    def on_alarm(t: float, reason: str, message: str, faults: bool) -> None:
         if telemetry is not None:
             telemetry.event(t, f"residual monitor ({reason}): {message}", "warning")
 

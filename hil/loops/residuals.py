@@ -58,6 +58,10 @@ from controller.params import Scenario
 from controller.types import Measurement
 from hil.loops.plausibility import RESOLUTION_FLOOR, ImplausibleSample
 
+#: A lag is named when the best fit is at least this many periods late ...
+LAG_PERIODS = 5
+#: ... and its error is below this share of the error without a lag.
+LAG_FIT = 0.5
 #: A gap between two samples longer than this many periods empties the windows.
 MAX_GAP_PERIODS = 20
 #: The reasons, as the supervisor names them.
@@ -167,6 +171,12 @@ class ResidualMonitor:
         self._last_force: tuple[float, ...] | None = None
         self.alarm: tuple[float, str, str] | None = None
         """The first alarm: (t, reason, message)."""
+        self.structural_alarm: tuple[float, str, str] | None = None
+        """The first alarm no parameter of the model could explain (P1/P2 exchanged, the angle
+        against the flow, a lag): what the ``fault`` policy faults on."""
+        self.structural = False
+        """Whether the alarm just reported is structural."""
+        self._structural = False
 
     def _restart(self) -> None:
         """The windows empty (at the start, and after a period without a sample)."""
@@ -194,8 +204,9 @@ class ResidualMonitor:
     def update(self, t: float, raw: Measurement, u_prev_v: float) -> tuple[str, str] | None:
         """One period: the sample ``raw`` (what the sensors said; NaN channels are not used) and
         ``u_prev_v``, the command that acted over the period that ended. Returns (reason,
-        message) at the first alarm, else None (and None ever after)."""
-        if self.alarm is not None:
+        message) at the first alarm and at the first structural one (:attr:`structural`), else
+        None; after a structural alarm, None ever after."""
+        if self.structural_alarm is not None:
             return None
         q, p1, p2 = raw.q_rad, raw.p1_pa, raw.p2_pa
         if not math.isfinite(q + p1 + p2):
@@ -287,9 +298,17 @@ class ResidualMonitor:
         self._beyond[reason] = n
         return n >= self._n_hold
 
-    def _raise(self, t: float, reason: str, message: str) -> tuple[str, str]:
-        self.alarm = (t, reason, message)
-        return reason, message
+    def _raise(self, t: float, reason: str, message: str) -> tuple[str, str] | None:
+        """An alarm: the first of any kind and the first structural one are reported."""
+        self._beyond[reason] = 0
+        structural = self._structural
+        first = self.alarm is None
+        if first:
+            self.alarm = (t, reason, message)
+        if structural:
+            self.structural_alarm = (t, reason, message)
+        self.structural = structural
+        return (reason, message) if first or structural else None
 
     # ------------------------------------------------------------------ what it points at
 
@@ -302,7 +321,8 @@ class ResidualMonitor:
         return abs(swapped) <= 0.3 * bound_s and abs(r_f) > 0.8 * bound_f
 
     def _force_message(self, q, dq, ddq, p1, p2, lever, r_f, bound_f) -> str:
-        hint = ("P1 and P2 look swapped: the balance closes with them exchanged" if self._swap_fits()
+        self._structural = swapped = self._swap_fits()
+        hint = ("P1 and P2 look swapped: the balance closes with them exchanged" if swapped
                 else "P1/P2 swapped, a leak, a wrong area or mass, an angle that is not the arm's?")
         return (f"pressure/acceleration inconsistent: P1 A1 - P2 A2 is {r_f / 1e3:+.1f} kN off eq. (5) "
                 f"(the model allows {bound_f / 1e3:.1f} kN at this angle and rate) for "
@@ -311,9 +331,11 @@ class ResidualMonitor:
     def _flow_message(self, stroke: float, flow_stroke: float) -> str:
         ratio = stroke / flow_stroke if flow_stroke != 0.0 else math.inf
         lag = self.best_lag_s()
+        lagging = lag is not None and lag[0] >= LAG_PERIODS * self.period_s and lag[1] < LAG_FIT
+        self._structural = self._swap_fits() or lagging or ratio < 0.0
         if self._swap_fits():
             hint = "P1 and P2 look swapped: the force balance closes with them exchanged"
-        elif lag is not None and lag[0] >= 3 * self.period_s and lag[1] < 0.5:
+        elif lagging:
             hint = (f"the angle lags the valve's flow by ~{lag[0] * 1e3:.0f} ms (the strokes fit "
                     f"{1 / max(lag[1], 1e-9):.1f}x better so): a buffering gateway?")
         elif ratio < 0.0:
@@ -356,9 +378,11 @@ class MonitoredController:
     Args:
         inner: the controller.
         scenario: its design model (:class:`ResidualMonitor`).
-        policy: ``fault`` (raise :class:`ResidualAlarm`: no command from this sample) or
-            ``watch`` (:attr:`residual_alarm` records it, the law goes on).
-        on_alarm: called once at the alarm with (t, reason, message).
+        policy: ``fault`` (at a structural alarm, :attr:`ResidualMonitor.structural`, raise
+            :class:`ResidualAlarm`: no command from this sample; another alarm, which an arm's
+            numbers far from the scenario's could explain before identification, is reported
+            and the law goes on) or ``watch`` (:attr:`residual_alarm` records it, the law goes on).
+        on_alarm: called at each reported alarm with (t, reason, message, faults).
     """
 
     def __init__(self, inner, scenario: Scenario, policy: str = "fault",
@@ -388,12 +412,14 @@ class MonitoredController:
         Raises:
             ResidualAlarm: at the alarm with the ``fault`` policy (and what the inner step raises).
         """
-        found = self.monitor.update(t, measurement, self._u_prev)
+        monitor = self.monitor
+        found = monitor.update(t, measurement, self._u_prev)
         if found is not None:
             reason, message = found
+            fault = self.policy == "fault" and monitor.structural
             if self.on_alarm is not None:
-                self.on_alarm(t, reason, message)
-            if self.policy == "fault":
+                self.on_alarm(t, reason, message, fault)
+            if fault:
                 raise ResidualAlarm(reason, f"{reason}: {message}")
         command = self.inner.step(t, measurement)
         self._u_prev = command.u_v

@@ -146,10 +146,10 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
         if options.fallback != "fault":
             supervisor.note(t, "fallback", f"{message} (CAN log time {time.time():.6f})")
 
-    def on_alarm(t: float, reason: str, message: str) -> None:
-        """The residual monitor's alarm, watched only, as an event (a fault is the supervisor's)."""
-        if options.residuals == "watch":
-            supervisor.note(t, reason, f"residual monitor: {message} (watched only)")
+    def on_alarm(t: float, reason: str, message: str, faults: bool) -> None:
+        """The residual monitor's alarm as an event, unless it faults (the supervisor's own)."""
+        if not faults:
+            supervisor.note(t, reason, f"residual monitor: {message} (the run goes on)")
 
     controller = monitored(guarded(make_controller(options.controller, scenario, trajectory), scenario,
                                    options.fallback, on_switch), scenario, options.residuals,

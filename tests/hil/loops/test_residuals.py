@@ -69,3 +69,21 @@ def test_a_repeated_sample_changes_nothing(rig):
     state = (list(monitor._angles), list(monitor._samples), monitor._flow_sum)
     assert monitor.update(39e-3, m._replace(p1_pa=1e6), 0.0) is None   # the same instant again
     assert (list(monitor._angles), list(monitor._samples), monitor._flow_sum) == state
+
+
+def test_an_arm_far_from_its_scenario_is_reported_but_not_faulted(rig):
+    """identify-bench's draw 3 (every key 20-50 % off, the flow gain among them): its stroke is
+    1.4x what the scenario's valve says, as a wrong scale's would be; before identification no
+    parameter error can be told from that, so the ``fault`` policy reports it and goes on."""
+    import tomllib
+    from pathlib import Path
+
+    from controller.params import load_scenario_mapping
+    from hil.identification.bench import drawn_truth_mapping
+
+    path = Path(__file__).resolve().parents[3] / "controller" / "scenarios" / "rig.toml"
+    truth = load_scenario_mapping(drawn_truth_mapping(tomllib.loads(path.read_text()), 3), "draw 3",
+                                  base_dir=path.parent)
+    result = run_offline(rig, rig.case("case1"), "ARCBF", 2.5, truth=truth, record=False, residuals="fault")
+    t, reason, message = result.residual
+    assert reason == "flow_residual" and "scale" in message and t < 2.5
