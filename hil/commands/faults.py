@@ -17,6 +17,7 @@ Exit status: 0 every row as it should be, 1 a row falls short.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from hil.node.fault_matrix import HUB_ROWS, ROWS, format_table, run_matrix
@@ -31,6 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--only", action="append", default=None, metavar="TEXT",
                         help="only the rows whose name contains TEXT (repeatable)")
     parser.add_argument("--no-rrd", action="store_true", help="no telemetry file per row (faster)")
+    parser.add_argument("--rrd-every", type=int, default=1, metavar="N",
+                        help="telemetry (and its completeness check) on every N-th row only (default 1: all)")
     parser.add_argument("--hub", action="store_true",
                         help="also the subset over the loopback hub: the emulator a second process "
                              "(killed for real in one row), the hub dying in another")
@@ -40,7 +43,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     rows = [r for r in (*ROWS, *(HUB_ROWS if args.hub else ()))
             if not args.only or any(t in r.name for t in args.only)]
-    results = run_matrix(args.out, rows=rows, telemetry=not args.no_rrd,
+    if args.rrd_every < 1:
+        print(f"hil faults: --rrd-every must be >= 1, got {args.rrd_every}", file=sys.stderr)
+        return 2
+    results = run_matrix(args.out, rows=rows, telemetry=not args.no_rrd, telemetry_every=args.rrd_every,
                          emit=lambda line: print(line, flush=True))
     print(format_table(results), flush=True)
     print(f"written: {args.out / 'faults.json'}, {args.out / 'faults.txt'}", flush=True)

@@ -37,7 +37,7 @@ for ``hold_s`` (a single period that does is noise outside the model, a wrong va
 longer is a mistake). The message says what the residual points at: P1/P2 swapped (the
 force balance closes with them exchanged), the angle moving against the valve's flow (a
 reversed encoder or valve), a scale (the measured stroke over the flow's), and, from the
-last half second, the lag at which the angle's stroke matches the flow's best (a buffering
+window, the lag at which the angle's stroke matches the flow's best (a buffering
 gateway).
 
 Pure: time comes in as an argument, plain floats per period (numpy only for the lag, at an
@@ -91,8 +91,6 @@ class ResidualParams:
     a leak beyond it is a fault)."""
     diff_s: float = 0.01
     """dq and ddq of the force balance: the angle's central differences over 2 x this (s)."""
-    lag_window_s: float = 0.5
-    """How far back the stroke-against-flow lag is looked for at an alarm (s)."""
     max_lag_s: float = 0.05
     """The longest lag looked for (s)."""
 
@@ -153,11 +151,16 @@ class ResidualMonitor:
         self._d_viscous = self._d_sigma2 + 2.0 * self._sigma1_max        # |sigma1 dz| <= 2 sigma1 |dq|
         self._fixed_torque = self._d_sigma0 * self._z_max + self._d_max
         self._force_noise = self._k * self._sigma_p * math.hypot(self._a1, self._a2) * 2.0
+        # ... and the flow bound's
+        self._v01 = scenario.cylinder.v01_m3
+        self._inv_beta = 1.0 / self._beta
+        self._u_flow = params.flow_gain_uncertainty
+        self._stroke_noise = self._k * self._a1 * self._sigma_q * 2.0          # times dx_p/dq
+        self._compress_noise = self._k * self._sigma_p * 2.0 / self._beta      # times V1
         self._flow_usable = not scenario.spool.active
         self._n_window = max(1, int(round(params.window_s / period)))
         self._n_diff = max(1, int(round(params.diff_s / period)))
         self._n_hold = max(1, int(round(params.hold_s / period)))
-        self._n_lag = max(self._n_window + 1, int(round(params.lag_window_s / period)))
         self._max_lag = max(1, int(round(params.max_lag_s / period)))
         self.reset()
 
@@ -185,7 +188,6 @@ class ResidualMonitor:
         self._flow_sum = 0.0                                          # sum of the window's flow volumes
         self._abs_flow_sum = 0.0
         self._leak_sum = 0.0
-        self._strokes: deque[tuple[float, float]] = deque()          # (measured stroke, flow stroke) per period
         self._beyond = {"model_residual": 0, "flow_residual": 0}
 
     # ------------------------------------------------------------------ the residuals
@@ -237,29 +239,32 @@ class ResidualMonitor:
         r_f, bound_f = self._force(q_mid, dq, ddq, p1_mid, p2_mid, lever_mid)
         self._last_force = (q_mid, dq, ddq, p1_mid, p2_mid, lever_mid, r_f, bound_f)
         self.force_ratio = ratio = abs(r_f) / bound_f
-        if self._count("model_residual", ratio > 1.0):
+        beyond = self._beyond
+        n = beyond["model_residual"] + 1 if ratio > 1.0 else 0
+        beyond["model_residual"] = n
+        if n >= self._n_hold:
             return self._raise(t, "model_residual",
                                self._force_message(q_mid, dq, ddq, p1_mid, p2_mid, lever_mid, r_f, bound_f))
         # the flow balance of chamber 1 over the window
-        x_v = raw.x_v_m if math.isfinite(raw.x_v_m) else (self._ki * u_prev_v if self._flow_usable else math.nan)
-        if not math.isfinite(x_v):
-            return None
-        cyl = self._cyl
-        x_p = (v1 - cyl.v01_m3) / cyl.area1_m2
-        ps = raw.ps_pa if math.isfinite(raw.ps_pa) else self._ps
-        h = dt                                          # the command held over the time since the last sample
-        flow = self._q1(x_v, p1, ps) * h
-        net = flow - self._ct * (p1 - p2) * h
-        dp_h = abs(p1 - p2) * h
+        x_v = raw.x_v_m
+        if x_v != x_v:                                  # NaN: no report
+            if not self._flow_usable:
+                return None
+            x_v = self._ki * u_prev_v
+        a1 = self._a1
+        x_p = (v1 - self._v01) / a1
+        ps = raw.ps_pa
+        if ps != ps:
+            ps = self._ps
+        flow = self._q1(x_v, p1, ps) * dt               # the command held over the time since the last sample
+        dp = p1 - p2
+        net = flow - self._ct * dp * dt
+        abs_flow = flow if flow >= 0.0 else -flow
+        dp_h = (dp if dp >= 0.0 else -dp) * dt
         samples = self._samples
-        if samples:
-            x_prev, p_prev = samples[-1][0], samples[-1][1]
-            self._strokes.append((cyl.area1_m2 * (x_p - x_prev), net - v1 / self._beta * (p1 - p_prev)))
-            if len(self._strokes) > self._n_lag:
-                self._strokes.popleft()
-        samples.append((x_p, p1, net, abs(flow), dp_h))
+        samples.append((x_p, p1, net, abs_flow, dp_h))
         self._flow_sum += net
-        self._abs_flow_sum += abs(flow)
+        self._abs_flow_sum += abs_flow
         self._leak_sum += dp_h
         if len(samples) <= self._n_window:
             return None
@@ -268,17 +273,18 @@ class ResidualMonitor:
         self._flow_sum -= net_old
         self._abs_flow_sum = max(0.0, self._abs_flow_sum - abs_old)
         self._leak_sum = max(0.0, self._leak_sum - dp_old)
-        stroke = cyl.area1_m2 * (x_p - x0)
-        compress = v1 / self._beta * (p1 - p0)
+        stroke = a1 * (x_p - x0)
+        dp1 = p1 - p0
+        compress = v1 * self._inv_beta * dp1
         r_v = stroke + compress - self._flow_sum
-        model = (self.params.flow_gain_uncertainty * self._abs_flow_sum + v1 * self._d_inv_beta * abs(p1 - p0)
-                 + self._d_ct * self._leak_sum)
-        noise = self._k * (cyl.area1_m2 * abs(lever) * self._sigma_q * 2.0
-                           + v1 / self._beta * self._sigma_p * 2.0)
-        bound_v = model + noise
-        self.flow_ratio = abs(r_v) / bound_v
-        if self._count("flow_residual", self.flow_ratio > 1.0):
-            return self._raise(t, "flow_residual", self._flow_message(stroke, self._flow_sum - compress))
+        bound_v = (self._u_flow * self._abs_flow_sum + v1 * self._d_inv_beta * (dp1 if dp1 >= 0.0 else -dp1)
+                   + self._d_ct * self._leak_sum
+                   + self._stroke_noise * (lever if lever >= 0.0 else -lever) + v1 * self._compress_noise)
+        self.flow_ratio = ratio = (r_v if r_v >= 0.0 else -r_v) / bound_v
+        n = beyond["flow_residual"] + 1 if ratio > 1.0 else 0
+        beyond["flow_residual"] = n
+        if n >= self._n_hold:
+            return self._raise(t, "flow_residual", self._flow_message(stroke, self._flow_sum - compress, v1))
         return None
 
     def _q1(self, x_v: float, p1: float, ps: float) -> float:
@@ -292,11 +298,6 @@ class ResidualMonitor:
             d = p1 - pr
             q1 -= kq * (-x_v + eps) * (math.sqrt(d) if d >= 0.0 else -math.sqrt(-d))
         return q1
-
-    def _count(self, reason: str, beyond: bool) -> bool:
-        n = self._beyond[reason] + 1 if beyond else 0
-        self._beyond[reason] = n
-        return n >= self._n_hold
 
     def _raise(self, t: float, reason: str, message: str) -> tuple[str, str] | None:
         """An alarm: the first of any kind and the first structural one are reported."""
@@ -328,9 +329,9 @@ class ResidualMonitor:
                 f"(the model allows {bound_f / 1e3:.1f} kN at this angle and rate) for "
                 f"{self.params.hold_s * 1e3:.0f} ms: {hint}")
 
-    def _flow_message(self, stroke: float, flow_stroke: float) -> str:
+    def _flow_message(self, stroke: float, flow_stroke: float, v1: float) -> str:
         ratio = stroke / flow_stroke if flow_stroke != 0.0 else math.inf
-        lag = self.best_lag_s()
+        lag = self.best_lag_s(v1)
         lagging = lag is not None and lag[0] >= LAG_PERIODS * self.period_s and lag[1] < LAG_FIT
         self._structural = self._swap_fits() or lagging or ratio < 0.0
         if self._swap_fits():
@@ -346,14 +347,16 @@ class ResidualMonitor:
         return (f"the stroke over the last {self.params.window_s * 1e3:.0f} ms is {ratio:+.2f}x the "
                 f"valve's flow (beyond its bound for {self.params.hold_s * 1e3:.0f} ms): {hint}")
 
-    def best_lag_s(self) -> tuple[float, float] | None:
-        """(the lag in s at which the measured strokes of the last ``lag_window_s`` match the
-        valve's best, least squares over 0 .. ``max_lag_s``; that fit's mean squared error over
-        the one at no lag), None with too little history."""
-        if len(self._strokes) < self._n_window + self._max_lag:
+    def best_lag_s(self, v1: float) -> tuple[float, float] | None:
+        """(the lag in s at which the measured strokes of the window match the valve's best,
+        least squares over 0 .. ``max_lag_s``; that fit's mean squared error over the one at no
+        lag), None with too short a window; ``v1`` the chamber's volume now."""
+        if len(self._samples) < 2 * self._max_lag + 2:
             return None
-        data = np.array(self._strokes)
-        measured, flow = data[:, 0], data[:, 1]
+        data = np.array(self._samples)
+        x_p, p1, net = data[:, 0], data[:, 1], data[:, 2]
+        measured = self._a1 * np.diff(x_p)
+        flow = net[1:] - v1 * self._inv_beta * np.diff(p1)
         n = len(measured)
         errors = [float(np.sum((measured[lag:] - flow[:n - lag]) ** 2)) / (n - lag)
                   for lag in range(self._max_lag + 1)]

@@ -453,20 +453,22 @@ def format_table(results: Sequence[RowResult]) -> str:
     return "\n".join(lines)
 
 
-def run_matrix(out: Path, *, rows: Sequence[Row] = ROWS, telemetry: bool = True,
+def run_matrix(out: Path, *, rows: Sequence[Row] = ROWS, telemetry: bool = True, telemetry_every: int = 1,
                emit: Callable[[str], None] = print) -> list[RowResult]:
     """Every row in ``out`` (hub rows with :func:`run_hub_row`); writes ``faults.json`` and
-    ``faults.txt``; returns the results."""
+    ``faults.txt``; returns the results. ``telemetry_every``: telemetry on every N-th row only
+    (the Rerun worker's start is most of a short row's time)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scenario = matrix_scenario()
     results = []
     for i, row in enumerate(rows):
         where = out / f"{i:02d}-{row.name.replace(' ', '-').replace(',', '').replace(':', '').replace('(', '').replace(')', '')}"
+        with_telemetry = telemetry and i % telemetry_every == 0
         if row.protocol == "hub":
-            r = run_hub_row(row, where, telemetry=telemetry)
+            r = run_hub_row(row, where, telemetry=with_telemetry)
         else:
-            r = run_row(row, where, scenario, telemetry=telemetry)
+            r = run_row(row, where, scenario, telemetry=with_telemetry)
         results.append(r)
         emit(f"hil faults: {row.name}: {'ok' if r.ok else 'FAILS: ' + '; '.join(r.problems)} "
              f"({r.wall_s:.1f} s)")
