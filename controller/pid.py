@@ -72,13 +72,8 @@ class PidController:
         Raises:
             MeasurementError: the angle or rate is not finite.
         """
-        if not (math.isfinite(measurement.q_rad) and math.isfinite(measurement.dq_rad_s)):
-            raise MeasurementError(f"PID: measurement is not finite: {measurement}")
         g = self.gains
-        if self._reference is None:
-            self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
-        ref = self._reference(t)
-        e = ref.q - measurement.q_rad
+        ref, e = self._error(t, measurement)
         others = (g.kp_v_per_rad * e + g.kd_v_s_per_rad * (ref.dq - measurement.dq_rad_s)
                   + g.kff_v_s_per_rad * ref.dq)
         i_term = u_in_force_v - others
@@ -86,19 +81,24 @@ class PidController:
         self._integral = i_term / g.ki_v_per_rad_s if g.ki_v_per_rad_s > 0.0 else 0.0
         self._t_prev, self._e_prev = t, e
 
+    def _error(self, t: float, measurement: Measurement):
+        """(the reference at ``t``, q_d - q), the reference anchored where the arm is at the
+        first call. Raises MeasurementError on a non-finite angle or rate."""
+        if not (math.isfinite(measurement.q_rad) and math.isfinite(measurement.dq_rad_s)):
+            raise MeasurementError(f"PID: measurement is not finite: {measurement}")
+        if self._reference is None:
+            self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
+        ref = self._reference(t)
+        return ref, ref.q - measurement.q_rad
+
     def step(self, t: float, measurement: Measurement) -> ValveCommand:
         """One control period at time ``t`` (s).
 
         Raises:
             MeasurementError: the angle or rate is not finite, or time went backwards.
         """
-        if not (math.isfinite(measurement.q_rad) and math.isfinite(measurement.dq_rad_s)):
-            raise MeasurementError(f"PID: measurement is not finite: {measurement}")
         g = self.gains
-        if self._reference is None:
-            self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
-        ref = self._reference(t)
-        e = ref.q - measurement.q_rad
+        ref, e = self._error(t, measurement)
         if self._t_prev is not None:
             dt = t - self._t_prev
             if dt < 0.0:

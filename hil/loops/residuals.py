@@ -182,7 +182,7 @@ class ResidualMonitor:
         self._structural = False
 
     def _restart(self) -> None:
-        """The windows empty (at the start, and after a period without a sample)."""
+        """The windows empty (at the start, and after a gap of more than MAX_GAP_PERIODS)."""
         self._angles: deque[tuple[float, ...]] = deque()   # (t, q, P1, P2, dx_p/dq) of the last 2 x diff_s
         self._samples: deque[tuple[float, float, float, float, float]] = deque()
         self._flow_sum = 0.0                                          # sum of the window's flow volumes
