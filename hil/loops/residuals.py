@@ -176,7 +176,7 @@ class ResidualMonitor:
         """The first alarm: (t, reason, message)."""
         self.structural_alarm: tuple[float, str, str] | None = None
         """The first alarm no parameter of the model could explain (P1/P2 exchanged, the angle
-        against the flow, a lag): what the ``fault`` policy faults on."""
+        against the valve's flow): what the ``fault`` policy faults on."""
         self.structural = False
         """Whether the alarm just reported is structural."""
         self._structural = False
@@ -333,7 +333,7 @@ class ResidualMonitor:
         ratio = stroke / flow_stroke if flow_stroke != 0.0 else math.inf
         lag = self.best_lag_s(v1)
         lagging = lag is not None and lag[0] >= LAG_PERIODS * self.period_s and lag[1] < LAG_FIT
-        self._structural = self._swap_fits() or lagging or ratio < 0.0
+        self._structural = self._swap_fits() or ratio < 0.0     # a lag is a hint (best_lag_s)
         if self._swap_fits():
             hint = "P1 and P2 look swapped: the force balance closes with them exchanged"
         elif lagging:
@@ -350,7 +350,9 @@ class ResidualMonitor:
     def best_lag_s(self, v1: float) -> tuple[float, float] | None:
         """(the lag in s at which the measured strokes of the window match the valve's best,
         least squares over 0 .. ``max_lag_s``; that fit's mean squared error over the one at no
-        lag), None with too short a window; ``v1`` the chamber's volume now."""
+        lag), None with too short a window; ``v1`` the chamber's volume now. A hint, not
+        evidence: on an arm whose flow gain is 40 % off the scenario's, an excitation's strokes
+        fit 2x better some 40 ms late too."""
         if len(self._samples) < 2 * self._max_lag + 2:
             return None
         data = np.array(self._samples)

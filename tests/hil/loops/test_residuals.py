@@ -87,3 +87,22 @@ def test_an_arm_far_from_its_scenario_is_reported_but_not_faulted(rig):
     result = run_offline(rig, rig.case("case1"), "ARCBF", 2.5, truth=truth, record=False, residuals="fault")
     t, reason, message = result.residual
     assert reason == "flow_residual" and "scale" in message and t < 2.5
+
+
+def test_the_excitation_of_an_arm_far_from_its_scenario_is_not_faulted(rig):
+    """hil run --excite on day one, before identification, on identify-bench's draw 2: its
+    strokes fit the flow 2x better some 40 ms late too, which is why a lag is a hint, not
+    structural evidence."""
+    import tomllib
+    from pathlib import Path
+
+    from controller.motion import excitation_for
+    from controller.params import load_scenario_mapping
+    from hil.identification.bench import drawn_truth_mapping
+
+    path = Path(__file__).resolve().parents[3] / "controller" / "scenarios" / "rig.toml"
+    truth = load_scenario_mapping(drawn_truth_mapping(tomllib.loads(path.read_text()), 2), "draw 2",
+                                  base_dir=path.parent)
+    result = run_offline(rig, rig.cases[0], "PID", 12.0, trajectory=excitation_for(rig, 10.0), truth=truth,
+                         record=False, residuals="fault")
+    assert result.metrics["max_abs_deg"] < 1.0              # it ran to its end
