@@ -58,7 +58,7 @@ def execute_run(run: CampaignRun) -> dict[str, Any]:
         plant = (load_scenario_mapping(run.plant_mapping, f"run {run.run_id} (the plant)")
                  if run.plant_mapping is not None else None)
         result = run_offline(scenario, scenario.case(run.case), run.controller, run.duration_s,
-                             record=False, truth=plant)
+                             record=False, truth=plant, residuals="watch")
     except (ArithmeticError, ArcHilError, ValueError) as exc:   # diverged, refused
         row.update(_no_metrics("failed", f"{type(exc).__name__}: {exc}"))
     except Exception as exc:     # noqa: BLE001 - a bug in one sample must not end the campaign

@@ -45,7 +45,7 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
                 telemetry: TelemetrySink | None = None,
                 faults: FaultSchedule | None = None, *, record: bool = True,
                 trajectory: Reference | None = None, truth: Scenario | None = None,
-                fallback: str = "watch", residuals: str = "watch") -> OfflineResult:
+                fallback: str = "watch", residuals: str = "off") -> OfflineResult:
     """Run ``controller_name`` on ``case`` against the truth plant of ``scenario``, in process.
 
     ``scenario.valve`` is the truth valve of the run (see :meth:`Scenario.with_valve`).
@@ -59,8 +59,9 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     design model (an arm that differs from the one the controller was given). ``fallback`` is
     the controller guard's policy (:data:`hil.loops.guard.POLICIES`; ``watch``, the default,
     records a trip in the result and changes nothing; the study runs ``fault``). ``residuals``
-    is the residual monitor's (:data:`hil.loops.residuals.RESIDUAL_POLICIES`; ``watch``: its
-    first alarm in the result's ``residual``).
+    is the residual monitor's (:data:`hil.loops.residuals.RESIDUAL_POLICIES`; ``off``, the
+    default, costs nothing; ``watch``: its first alarm in the result's ``residual``; campaigns
+    watch).
 
     Raises:
         TrajectoryError: the trajectory leaves the workspace, or asks for more rate or

@@ -16,7 +16,7 @@ from plant_emulator.faults import fault, schedule
 def _run(rig, f=None, seconds=1.4):
     scenario = rig.with_valve(1e-5, "backlash")
     return run_offline(scenario, scenario.case("case1"), "ARCBF", seconds,
-                       faults=schedule(f) if f is not None else None)
+                       faults=schedule(f) if f is not None else None, residuals="watch")
 
 
 def _error_at(result, t):
