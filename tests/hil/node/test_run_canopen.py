@@ -343,7 +343,9 @@ def _fault_run(paper, tmp_path, inject, *, duration_s: float = 3.0, at_s: float 
     safe = [f for f in frames if f.arbitration_id == VALVE_RPDO
             and int.from_bytes(f.data[:2], "little") == CW_DISABLED]
     assert safe, "no safe command (control word DISABLED) went out"
-    assert pair.node.devices["valve"].valve.state in ("DISABLED", "FAULT_HOLD")
+    # not left enabled: disabled, or in its fault reaction or hold (the RPDO watchdog may trip the
+    # reaction just before the pair closes, on a busy host, before the next period ends it)
+    assert pair.node.devices["valve"].valve.state in ("DISABLED", "FAULT_REACTION", "FAULT_HOLD")
     return m, frames, pair
 
 
