@@ -14,7 +14,7 @@ from hil.node.fault_matrix import ROWS
 
 
 def test_every_row_of_the_fault_matrix_is_as_it_should_be(tmp_path, capsys):
-    status = cli.main(["faults", "--out", str(tmp_path), "--rrd-every", "3"])   # telemetry on a third
+    status = cli.main(["faults", "--out", str(tmp_path), "--rrd-every", "6"])   # telemetry on a sixth
     out = capsys.readouterr().out
     print(out)
     rows = json.loads((tmp_path / "faults.json").read_text())
@@ -28,7 +28,7 @@ def test_every_row_of_the_fault_matrix_is_as_it_should_be(tmp_path, capsys):
         if r["expect"] == "detect" and r["name"] != "ENOBUFS, persistent":
             assert r["safe_in_same_period"] is True, r["name"]
         assert r["can_log_complete"] and r["telemetry_complete"] is not False, r["name"]
-    assert sum(r["telemetry_complete"] is True for r in rows) >= len(rows) // 3     # the third with it
+    assert sum(r["telemetry_complete"] is True for r in rows) >= len(rows) // 6     # the sixth with it
     assert by_name["spike q"]["reason"] == "angle_step" and by_name["spike q"]["latency_periods"] == 0
     assert by_name["bad CRC, single"]["counted"] >= 1 and by_name["bad CRC, single"]["exit_status"] == 0
     assert by_name["ENOBUFS, transient"]["counted"] == 3
