@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -74,7 +76,12 @@ def test_move_to_over_the_bus_in_lockstep(tmp_path, rig):
 
 @pytest.mark.slow
 def test_hold_in_real_time(tmp_path):
-    result = run_demo(_options(out=tmp_path, mode="realtime", hold=True, duration_s=1.0),
+    """A hold in real time with the emulator in the same process, with the rig scenario's law:
+    the paper's gains limit-cycle when a busy host leaves periods without a fresh sample (the
+    guard then hands over to the PID, 0.04 deg once in CI); the valve-aware law holds its
+    command over them."""
+    rig_path = Path(__file__).resolve().parents[3] / "controller" / "scenarios" / "rig.toml"
+    result = run_demo(_options(out=tmp_path, mode="realtime", hold=True, duration_s=1.0, scenario=rig_path),
                       emit=lambda text: None)
     assert result.metrics["outcome"] == "completed", result.metrics["supervisor"]
     rec = read_recording(result.rundir.path)
