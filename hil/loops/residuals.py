@@ -53,7 +53,7 @@ from statistics import NormalDist
 
 import numpy as np
 
-from controller.model import arm_geometry, friction_n
+from controller.model import arm_geometry, friction_n, signed_sqrt
 from controller.params import Scenario
 from controller.types import Measurement
 from hil.loops.plausibility import RESOLUTION_FLOOR, ImplausibleSample
@@ -292,11 +292,9 @@ class ResidualMonitor:
         eps, kq, pr = self._eps, self._kq, self._pr
         q1 = 0.0
         if x_v + eps >= 0.0:
-            d = ps - p1
-            q1 += kq * (x_v + eps) * (math.sqrt(d) if d >= 0.0 else -math.sqrt(-d))
+            q1 += kq * (x_v + eps) * signed_sqrt(ps - p1)
         if -x_v + eps >= 0.0:
-            d = p1 - pr
-            q1 -= kq * (-x_v + eps) * (math.sqrt(d) if d >= 0.0 else -math.sqrt(-d))
+            q1 -= kq * (-x_v + eps) * signed_sqrt(p1 - pr)
         return q1
 
     def _raise(self, t: float, reason: str, message: str) -> tuple[str, str] | None:
