@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "hil.commands.run", "hil.commands.demo", "hil.commands.bench_hil",
     "hil.commands.review",
     "hil.commands.rig",
+    "hil.commands.commission",
     "hil.commands.faults",
     "hil.commands.fuzz",
     "hil.commands.soak",

@@ -107,6 +107,8 @@ class Evidence:
     windows: dict[str, tuple[float, float]]
     corrected: dict[str, str] = field(default_factory=dict)
     """Measured channel -> what it was found to carry (a swap undone for the later checks)."""
+    raw: dict[str, np.ndarray] = field(default_factory=dict)
+    """The log as received (``log`` is it with what the checks found undone)."""
 
 
 # --------------------------------------------------------------------------- helpers
@@ -295,7 +297,7 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
 
     q_first = float(log["q_rad"][0])
     twin = twin_from(float(log["p2_pa"][0]), q_first)
-    evidence = Evidence(t_rel_s=t, log=log, twin=twin, windows=w)
+    evidence = Evidence(t_rel_s=t, log=log, twin=twin, windows=w, raw=log)
 
     # -- channels: the pressures' signs in the first milliseconds of the positive pulse (from
     # rest; the negative one starts in the arm's ringing)

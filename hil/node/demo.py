@@ -12,6 +12,7 @@ from __future__ import annotations
 import threading
 import uuid
 from collections.abc import Callable
+from typing import Any
 
 import can
 
@@ -30,7 +31,8 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
              command_timeout_s: float = 0.5, emit=print, faults: FaultSchedule | None = None,
              scenario: Scenario | None = None,
              wrap_controller_bus: Callable[[can.BusABC], can.BusABC] | None = None,
-             on_emulator: Callable[[object], None] | None = None) -> NodeResult:
+             on_emulator: Callable[[object], None] | None = None,
+             emulator_scenario: Scenario | None = None, controller: Any | None = None) -> NodeResult:
     """Emulator thread + controller over a private ``virtual`` channel; returns the NodeResult.
 
     ``command_timeout_s`` is the emulator's valve watchdog (wall time): in one process the
@@ -41,12 +43,17 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
     replaces the options' scenario file on both sides; ``wrap_controller_bus`` puts a proxy
     between the controller and its bus (``hil faults``: a controller killed, a full transmit
     queue); ``on_emulator`` is called with the emulator node before it starts.
+    ``emulator_scenario`` is the truth the emulator plays where it is not the controller's
+    scenario (an arm or valve not quite the file's, another sensor seed); ``controller`` runs
+    instead of the options' law (:func:`~hil.node.run.prepare_controller_node`).
     """
     from plant_emulator.node import EmulatorNode, receive_filters
 
     stop = stop_event if stop_event is not None else threading.Event()
     scenario = node_scenario(options) if scenario is None else scenario.with_valve(options.eps_m,
                                                                                    options.valve_mode)
+    truth = scenario if emulator_scenario is None else emulator_scenario.with_valve(options.eps_m,
+                                                                                 options.valve_mode)
     channel = f"hil-demo-{uuid.uuid4().hex[:8]}"
     period_s = options.period_s if options.mode == "lockstep" else None
     if options.rig is not None:
@@ -55,13 +62,13 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
         rig = load_rig(options.rig)
         emulator_bus = can.Bus(interface="virtual", channel=channel)
         controller_bus = can.Bus(interface="virtual", channel=channel, can_filters=rig_can_filters(rig))
-        node = RigEmulatorNode(emulator_bus, scenario, rig, mode=options.mode,
+        node = RigEmulatorNode(emulator_bus, truth, rig, mode=options.mode,
                                period_s=period_s if options.mode == "lockstep" else 1.0 / options.rate_hz,
                                rpdo_timeout_s=command_timeout_s, faults=faults)
     else:
         emulator_bus = can.Bus(interface="virtual", channel=channel, can_filters=receive_filters())
         controller_bus = can.Bus(interface="virtual", channel=channel, can_filters=controller_can_filters())
-        node = EmulatorNode(emulator_bus, scenario, mode=options.mode, period_s=period_s,
+        node = EmulatorNode(emulator_bus, truth, mode=options.mode, period_s=period_s,
                             sensor_rate_hz=options.rate_hz, command_timeout_s=command_timeout_s,
                             faults=faults)
     if on_emulator is not None:
@@ -79,7 +86,7 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
 
     # The node first (its telemetry worker takes a second or two to start), then the plant.
     try:
-        prepared = prepare_controller_node(options, emit=emit, scenario=scenario)
+        prepared = prepare_controller_node(options, emit=emit, scenario=scenario, controller=controller)
     except BaseException:
         safe_shutdown(controller_bus)
         safe_shutdown(emulator_bus)

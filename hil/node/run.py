@@ -119,12 +119,14 @@ class PreparedNode:
 
 def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | None = None,
                             emit: Callable[[str], None] = print,
-                            scenario: Scenario | None = None) -> PreparedNode:
+                            scenario: Scenario | None = None, controller: Any | None = None) -> PreparedNode:
     """Build a controller node's parts before its bus is opened: the scenario, the controller,
     the run directory and the telemetry (whose worker process takes a second or two to start).
 
     ``can_bitrate_bps`` is the bus's nominal bit rate (telemetry's bus-load estimate);
     ``scenario``, if given, is used instead of the options' scenario file (with the options' valve).
+    ``controller``, if given, runs instead of the options' law, as it is (no guard, no
+    residual monitor, no trajectory of the options): ``hil commission``'s pulse program.
 
     Raises:
         ConfigError: bad options, scenario or case; the run directory cannot be written.
@@ -135,9 +137,8 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
     scenario = node_scenario(options) if scenario is None else scenario.with_valve(options.eps_m,
                                                                                    options.valve_mode)
     case = scenario.case(options.case)
-    if options.controller not in CONTROLLERS:
+    if controller is None and options.controller not in CONTROLLERS:
         raise ConfigError(f"unknown controller {options.controller!r}; choose one of {sorted(CONTROLLERS)}")
-    trajectory = node_trajectory(options, scenario, case)
 
     def on_switch(t: float, reason: str, message: str) -> None:
         """The guard's hand-over as an event (metrics.json, Rerun's events view), with the time
@@ -151,9 +152,11 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
         if not faults:
             supervisor.note(t, reason, f"residual monitor: {message} (the run goes on)")
 
-    controller = monitored(guarded(make_controller(options.controller, scenario, trajectory), scenario,
-                                   options.fallback, on_switch), scenario, options.residuals,
-                           on_alarm=on_alarm)
+    if controller is None:
+        trajectory = node_trajectory(options, scenario, case)
+        controller = monitored(guarded(make_controller(options.controller, scenario, trajectory), scenario,
+                                       options.fallback, on_switch), scenario, options.residuals,
+                               on_alarm=on_alarm)
     rig = None
     if options.rig is not None:
         rig = load_rig(options.rig)
@@ -245,11 +248,12 @@ def run_controller_node(bus: can.BusABC, options: NodeOptions, *,
                         stop_event: threading.Event | None = None,
                         emit: Callable[[str], None] = print,
                         extra_metrics: dict[str, Any] | None = None,
-                        prepared: PreparedNode | None = None) -> NodeResult:
+                        prepared: PreparedNode | None = None, controller: Any | None = None) -> NodeResult:
     """Run the controller node on ``bus`` (already open, with the controller's filters).
 
     ``prepared`` (from :func:`prepare_controller_node` with the same options) is used as
-    built, e.g. prepared before the plant was started; otherwise the node is prepared here.
+    built, e.g. prepared before the plant was started; otherwise the node is prepared here
+    (with ``controller`` instead of the options' law, if given: :func:`prepare_controller_node`).
     Writes the run directory and returns its metrics and summary. The telemetry is closed.
 
     Raises:
@@ -258,7 +262,8 @@ def run_controller_node(bus: can.BusABC, options: NodeOptions, *,
     """
     if prepared is None:
         prepared = prepare_controller_node(
-            options, can_bitrate_bps=getattr(bus, "bitrate", None) or _nominal_bitrate(bus), emit=emit)
+            options, can_bitrate_bps=getattr(bus, "bitrate", None) or _nominal_bitrate(bus), emit=emit,
+            controller=controller)
     try:
         return _run_prepared(bus, prepared, stop_event=stop_event, emit=emit,
                              extra_metrics=extra_metrics)
@@ -491,9 +496,10 @@ def stop_on_signals(stop: threading.Event) -> Iterator[None]:
 
 def run_on_bus(bus_config: dict[str, Any], options: NodeOptions, *,
                stop_event: threading.Event | None = None,
-               emit: Callable[[str], None] = print) -> NodeResult:
+               emit: Callable[[str], None] = print, controller: Any | None = None) -> NodeResult:
     """Open the bus of ``bus_config`` (python-can's settings, :mod:`hil.can.busconfig`) with
-    the controller's receive filters, run the node on it and shut the bus down.
+    the controller's receive filters, run the node on it and shut the bus down. ``controller``
+    runs instead of the options' law (:func:`prepare_controller_node`).
 
     Raises:
         ConfigError: bad options or bus settings. TransportError: the bus cannot be opened.
@@ -507,7 +513,7 @@ def run_on_bus(bus_config: dict[str, Any], options: NodeOptions, *,
             bus = open_bus({**rig.bus, **bus_config}, can_filters=rig_can_filters(rig))
         else:
             bus = open_bus(bus_config, can_filters=controller_can_filters())
-        return run_controller_node(bus, options, stop_event=stop_event, emit=emit)
+        return run_controller_node(bus, options, stop_event=stop_event, emit=emit, controller=controller)
     finally:
         safe_shutdown(bus)
 
