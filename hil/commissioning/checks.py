@@ -226,23 +226,23 @@ def spool_response(commands_v: np.ndarray, spool_gain_m_per_v: float, f_n_hz: fl
     """x_v at each sample of a linear second-order spool (f_n, zeta) whose command k_i u acts
     ``delay_periods`` late, zero-order hold over each period: the sample k taken before
     command k acts, as the loop does."""
+    from scipy.linalg import expm
+    from scipy.signal import lfilter
+
     wn = 2.0 * math.pi * f_n_hz
     a = np.array([[0.0, 1.0], [-wn * wn, -2.0 * zeta * wn]])
-    from scipy.linalg import expm
-
     m = expm(np.block([[a, np.array([[0.0], [wn * wn]])], [np.zeros((1, 3))]]) * period_s)
     phi, gam = m[:2, :2], m[:2, 2]
+    # x_{k+1} = phi x_k + gam c_k, sample x_k[0]: as a filter of c,
+    # (gam0 z^-1 + (phi01 gam1 - phi11 gam0) z^-2) / (1 - tr(phi) z^-1 + det(phi) z^-2)
+    num = [0.0, gam[0], phi[0, 1] * gam[1] - phi[1, 1] * gam[0]]
+    den = [1.0, -(phi[0, 0] + phi[1, 1]), phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]]
     xc = spool_gain_m_per_v * np.concatenate([np.zeros(delay_periods), commands_v])[:len(commands_v)]
-    out = np.empty(len(commands_v))
-    x = np.zeros(2)
-    for k, c in enumerate(xc):
-        out[k] = x[0]
-        x = phi @ x + gam * c
-    return out
+    return lfilter(num, den, xc)
 
 
 def fit_spool(commands_v: np.ndarray, x_v_m: np.ndarray, spool_gain_m_per_v: float, period_s: float,
-              max_delay_periods: int = 6, start_hz: tuple[float, ...] = (15.0, 40.0, 100.0)) -> dict[str, float]:
+              max_delay_periods: int = 5, start_hz: tuple[float, ...] = (20.0, 60.0)) -> dict[str, float]:
     """f_n, zeta and the whole-period delay that best explain the reported spool positions
     (least squares over f_n and zeta from each start for each delay, the best kept)."""
     from scipy.optimize import least_squares
