@@ -35,6 +35,8 @@ from hil.loops.timing import quantiles
 
 #: Plant seconds between two CAN counter samples sent to telemetry (a link with ``stats()``).
 CAN_TELEMETRY_PERIOD_S = 0.1
+#: Period of the supervisor's values in telemetry (the residual monitor's peaks) [s].
+SUPERVISION_TELEMETRY_PERIOD_S = 0.01
 #: A loop faster than real time waits for the telemetry logger beyond this backlog (periods).
 TELEMETRY_MAX_BACKLOG = 8192
 
@@ -73,7 +75,8 @@ def _run_lockstep_telemetry(controller: Controller, link: PlantLink, n_steps: in
     push = telemetry.push
     clock = time.perf_counter_ns
     stats = getattr(link, "stats", None)
-    next_can = 0.0
+    take_supervision = getattr(controller, "take_supervision", None)
+    next_can = next_supervision = 0.0
     for k in range(n_steps):
         t0 = clock()
         sample = link.read()
@@ -95,9 +98,14 @@ def _run_lockstep_telemetry(controller: Controller, link: PlantLink, n_steps: in
             while next_can <= sample.t_s + 1e-9:      # on the 0.1 s grid, skipped slots skipped
                 next_can += CAN_TELEMETRY_PERIOD_S
             can = stats()
+        supervision = None
+        if take_supervision is not None and sample.t_s >= next_supervision - 1e-9:
+            while next_supervision <= sample.t_s + 1e-9:
+                next_supervision += SUPERVISION_TELEMETRY_PERIOD_S
+            supervision = take_supervision()
         push(sample, command, signals,
              {"read_s": (t1 - t0) * 1e-9, "step_s": (t2 - t1) * 1e-9, "write_s": (t3 - t2) * 1e-9,
-              "compute_s": (t3 - t0) * 1e-9}, can, k, used)
+              "compute_s": (t3 - t0) * 1e-9}, can, k, used, supervision)
         if k & 63 == 63 and telemetry.backlog > TELEMETRY_MAX_BACKLOG:
             # a few ms at a time: a lockstep peer has timeouts of its own
             telemetry.wait_for_logger(TELEMETRY_MAX_BACKLOG, timeout_s=0.005)

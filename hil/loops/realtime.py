@@ -55,6 +55,8 @@ from hil.loops.timing import TimingStats
 
 #: Seconds between two frame-count samples a real-time loop sends to telemetry.
 TELEMETRY_CAN_PERIOD_S = 0.1
+#: Period of the supervisor's values in telemetry (the residual monitor's peaks) [s].
+SUPERVISION_TELEMETRY_PERIOD_S = 0.01
 
 
 class RealtimeLink(Protocol):
@@ -162,6 +164,8 @@ class RealtimeLoop:
         gate = self.telemetry_gate
         plausibility = self.plausibility
         can_every = max(1, int(round(TELEMETRY_CAN_PERIOD_S / period)))
+        supervision_every = max(1, int(round(SUPERVISION_TELEMETRY_PERIOD_S / period)))
+        take_supervision = getattr(self.controller, "take_supervision", None)
         stats = self.stats = TimingStats(period_s=period)      # readable while it runs (hil soak)
         n_active = int(round(duration_s / period))
         startup_periods = int(math.ceil(self.startup_timeout_s / period))
@@ -328,7 +332,10 @@ class RealtimeLoop:
                                                         "overruns": stats.overruns,
                                                         "skipped_periods": stats.skipped_periods},
                                                 can=link.stats() if k % can_every == 0 else None,
-                                                tick=k, law_input=used)
+                                                tick=k, law_input=used,
+                                                supervision=take_supervision()
+                                                if take_supervision is not None
+                                                and k % supervision_every == 0 else None)
                                     record_s.append(now() - t3)
 
                 # housekeeping, after the command went out

@@ -395,6 +395,7 @@ class MonitoredController:
         self.inner, self.policy, self.on_alarm = inner, policy, on_alarm
         self.monitor = ResidualMonitor(scenario, params)
         self._u_prev = 0.0
+        self._peaks = [0.0, 0.0]
 
     def __getattr__(self, name: str):
         return getattr(self.inner, name)
@@ -408,6 +409,14 @@ class MonitoredController:
         self.inner.reset()
         self.monitor.reset()
         self._u_prev = 0.0
+        self._peaks = [0.0, 0.0]
+
+    def take_supervision(self) -> dict[str, float]:
+        """Each residual's largest ratio to its bound since the last call (an alarm above 1),
+        for telemetry's ``/supervision`` (a peak, so a plot at a lower rate hides no excursion)."""
+        force, flow = self._peaks
+        self._peaks = [0.0, 0.0]
+        return {"residual/force_balance": force, "residual/flow_balance": flow, "residual/alarm_at": 1.0}
 
     def step(self, t: float, measurement: Measurement):
         """The monitor on the sample, then the inner controller's step.
@@ -417,6 +426,11 @@ class MonitoredController:
         """
         monitor = self.monitor
         found = monitor.update(t, measurement, self._u_prev)
+        peaks = self._peaks
+        if monitor.force_ratio > peaks[0]:
+            peaks[0] = monitor.force_ratio
+        if monitor.flow_ratio > peaks[1]:
+            peaks[1] = monitor.flow_ratio
         if found is not None:
             reason, message = found
             fault = self.policy == "fault" and monitor.structural

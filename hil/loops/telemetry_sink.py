@@ -18,9 +18,11 @@ class TelemetrySink(Protocol):
 
     def push(self, sample: SensorSample, command: ValveCommand, signals: Any,
              timing: Mapping[str, float] | None = None, can: Mapping[str, Any] | None = None,
-             tick: int | None = None, law_input: Measurement | None = None) -> None:
+             tick: int | None = None, law_input: Measurement | None = None,
+             supervision: Mapping[str, float] | None = None) -> None:
         """One period (and, with an estimator in front of the law, what the law stepped
-        with): never blocks, never raises."""
+        with; every few periods the supervisor's values, e.g. the residuals against their
+        bounds): never blocks, never raises."""
 
     @property
     def backlog(self) -> int:

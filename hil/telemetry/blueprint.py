@@ -26,6 +26,9 @@ loop's ``tick``:
 ``/timing/NAME``            per-period loop timing (us) and counters
 ``/can/NAME``               CAN counters (frames received and sent, rejected by
                             reason, ...) and the bus load (%)
+``/supervision/residual``   the residual monitor's force and flow balances as ratios to
+                            their bounds, each the peak of the last 10 ms; ``alarm_at``
+                            is the threshold, 1 (:mod:`hil.loops.residuals`)
 ``/events``                 text log: state changes, faults, saturation
 ``/arm``                    the arm in 3D: ``ground`` (static), ``boom`` (static
                             geometry under a rotating transform), ``cylinder``
@@ -57,6 +60,7 @@ TIMING, CAN, EVENTS, ARM = "/timing", "/can", "/events", "/arm"
 #: The rig's view: the law's dq, ddq (estimated on a rig) beside the truth, and the spool.
 EST_DQ, EST_DDQ, VALVE_SPOOL = "/estimation/dq", "/estimation/ddq", "/valve/spool"
 VALVE_DU = "/valve/du"
+SUPERVISION = "/supervision"
 INFO = "/run/info"
 
 #: theta of Section 3.1 and its unit, for the view titles.
@@ -87,6 +91,8 @@ def run_blueprint() -> rrb.Blueprint:
                                    origin=VALVE_SPOOL),
                 rrb.TimeSeriesView(name="Command change u(k) - u(k-1) (mV)", origin=VALVE_DU),
                 grid_columns=2, name="Estimation, valve"),
+            rrb.TimeSeriesView(name="Residuals / their bounds (alarm above 1)",
+                               origin=f"{SUPERVISION}/residual"),
             rrb.Grid(*_theta_views(), grid_columns=3, name="Adaptation theta_hat"),
             rrb.TimeSeriesView(name="Friction z_hat, z (rad)", origin="/friction"),
             rrb.Grid(*(rrb.TimeSeriesView(origin=p, name=n) for p, n in

@@ -199,7 +199,7 @@ class Telemetry:
 
     def push(self, sample: Any, command: Any, signals: Any, timing: Mapping[str, float] | None = None,
              can: Mapping[str, Any] | None = None, tick: int | None = None,
-             law_input: Any = None) -> None:
+             law_input: Any = None, supervision: Mapping[str, float] | None = None) -> None:
         """Write one period to the ring: a :class:`~hil.loops.link.SensorSample`, the ValveCommand,
         the controller's signals (ArcSignals, PidSignals or None), and the Measurement the law
         stepped with when an estimator stands in front of it (``law_input``: its dq and ddq are
@@ -211,7 +211,9 @@ class Telemetry:
         other through the pipe. ``can`` maps counter names (nested mappings allowed, e.g. a
         CAN link's ``stats()``) to counts, and ``bus_load`` to a fraction (shown in %);
         pass it every few periods, not every one: it is pickled and piped. ``tick`` is the
-        loop's period index (default: a count of pushes). No Rerun call happens here, and
+        loop's period index (default: a count of pushes). ``supervision`` maps names to values
+        shown under ``/supervision`` (the residual monitor's ratios to their bounds; piped, so
+        every few periods). No Rerun call happens here, and
         nothing blocks; call it after the period's command went out.
         """
         n = self._n
@@ -274,6 +276,8 @@ class Telemetry:
         self._n = n + 1
         if can:
             self._send(("can", t, tick, can))
+        if supervision:
+            self._send(("supervision", t, tick, supervision))
 
     def _push_without_timing(self, offset: int, sample: Any, command: Any, signals: Any,
                              z_true: float, rig: tuple, tick: int, n: int) -> bool:

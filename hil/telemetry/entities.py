@@ -342,6 +342,13 @@ class EntityWriter:
                 v = np.round(v * 100.0, 6)
             self.scalars(f"{layout.CAN}/{key}", t_ns, ticks, v, idx)
 
+    def send_supervision(self, samples: list[tuple]) -> None:
+        """(t, tick, mapping) samples of the supervisor's values, each key under ``/supervision``."""
+        t_ns, ticks, keys, values = keyed(list(samples))
+        idx = [rr.TimeColumn(layout.TIME, duration=t_ns), rr.TimeColumn(layout.TICK, sequence=ticks)]
+        for j, key in enumerate(keys):
+            self.scalars(f"{layout.SUPERVISION}/{key}", t_ns, ticks, values[:, j], idx)
+
     def saturation(self, table: np.ndarray) -> None:
         """Events at each saturation onset and end (episodes apart by SATURATION_GAP_S)."""
         sat = table[:, COL_SAT] > 0.5

@@ -63,6 +63,7 @@ class Worker:
         self.held: np.ndarray | None = None          # rows waiting for their timing keys
         self.held_since = math.inf
         self.can: list[tuple] = []
+        self.supervision: list[tuple] = []
         self.timing: list[tuple] = []
         self.events: list[tuple[float, str, str]] = []
         self.errors: list[str] = []
@@ -86,6 +87,8 @@ class Worker:
             self.events.extend(message[1])
         elif kind == "can":
             self.can.append(message[1:])
+        elif kind == "supervision":
+            self.supervision.append(message[1:])
         elif kind == "timing":
             self.timing.append(message[1:])
         elif kind == "timing_keys":
@@ -126,6 +129,7 @@ class Worker:
         w = self.writer
         rows = self.hold_for_keys(rows, final)
         can, self.can = self.can, []
+        supervision, self.supervision = self.supervision, []
         piped, self.timing = self.timing, []
         table = rows[:, :N_COLS]
         every = self.every
@@ -153,6 +157,8 @@ class Worker:
             part("piped timing", lambda: w.send_timing(thin(keyed_groups(piped))))
         if can:
             part("CAN counters", lambda: w.send_can(can))
+        if supervision:
+            part("supervision", lambda: w.send_supervision(supervision))
         if len(table):
             if every > 1:
                 part("saturation", lambda: w.saturation(table))

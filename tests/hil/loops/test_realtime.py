@@ -382,7 +382,8 @@ def test_telemetry_gate_keeps_telemetry_to_the_periods_it_allows():
     pushed = []
 
     class Sink:
-        def push(self, sample, command, signals, timing=None, can=None, tick=None, law_input=None):
+        def push(self, sample, command, signals, timing=None, can=None, tick=None, law_input=None,
+                 supervision=None):
             pushed.append((tick, can is not None))
 
     loop, _ = make_loop(clock, link, telemetry=Sink(), telemetry_gate=lambda k: k % 2 == 0)

@@ -321,7 +321,8 @@ def test_a_commissioning_mistake_faults_the_node_with_what_it_points_at(tmp_path
     from plant_emulator.faults import fault, schedule
 
     rig_path = Path(__file__).resolve().parents[3] / "controller" / "scenarios" / "rig.toml"
-    result = run_demo(NodeOptions(mode="lockstep", duration_s=1.5, scenario=rig_path, no_rrd=True,
+    telemetry = kind == "swapped"            # the residuals in Rerun, once
+    result = run_demo(NodeOptions(mode="lockstep", duration_s=1.5, scenario=rig_path, no_rrd=not telemetry,
                                   out=tmp_path, rt_priority=None, startup_timeout_s=5.0),
                       emit=lambda text: None, faults=schedule(fault(kind, 1.0, **params)))
     m = result.metrics
@@ -329,3 +330,13 @@ def test_a_commissioning_mistake_faults_the_node_with_what_it_points_at(tmp_path
     assert m["outcome"] == "fault" and m["supervisor"]["fault_reason"] == alarm["reason"]
     assert alarm["reason"] in ("model_residual", "flow_residual") and hint in alarm["message"]
     assert 1.0 < alarm["t_s"] <= 1.2 and m["max_abs_deg"] < 0.06
+    if telemetry:
+        from hil.telemetry import RRD_NAME, read_rrd
+
+        data = read_rrd(result.rundir.path / RRD_NAME)
+        force = data["/supervision/residual/force_balance"]
+        flow = data["/supervision/residual/flow_balance"]
+        assert set(data["/supervision/residual/alarm_at"].values.ravel()) == {1.0}
+        before = force.time_s < 1.0
+        assert force.values[before].max() < 1.0 and flow.values[before].max() < 1.0
+        assert max(force.values[~before].max(), flow.values[flow.time_s >= 1.0].max()) > 1.0
