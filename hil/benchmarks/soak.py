@@ -145,17 +145,21 @@ def rms_per_minute(recording: Path, minute_s: float) -> list[float]:
 def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: int | None = 50,
          peer_rt_priority: int | None = 40, disk_budget_mb: float = NodeOptions.disk_budget_mb,
          telemetry_full_s: float = NodeOptions.telemetry_full_s, sensor_timeout_s: float = 0.2,
+         scenario: Path | None = None, no_rrd: bool = False,
          emit=print, progress=lambda line: None) -> dict[str, Any]:
     """The soak run (see the module docstring); returns its rows and verdicts.
 
     ``sensor_timeout_s`` is 0.2 s rather than ``hil run``'s 0.05 s: on a shared machine a
     peer process stalls for 50-90 ms now and then over half an hour, which would end the
     soak in FAULT (a correct reaction, counted in the misses) before it measured anything.
+    ``scenario`` is the scenario file of both processes (default the paper's); ``no_rrd``
+    leaves the telemetry's recording out. The result counts the residual monitor's alarms
+    (events and a FAULT of its reasons, :mod:`hil.loops.residuals`): a healthy run has none.
     """
     options = NodeOptions(mode="realtime", duration_s=duration_s, rate_hz=1000.0, out=out,
                           sensor_timeout_s=sensor_timeout_s,
                           rt_priority=rt_priority, startup_timeout_s=10.0, disk_budget_mb=disk_budget_mb,
-                          telemetry_full_s=telemetry_full_s)
+                          telemetry_full_s=telemetry_full_s, scenario=scenario, no_rrd=no_rrd)
     options.check()
     watcher = Watcher(minute_s, progress)
     try:
@@ -193,11 +197,23 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
         full and all(verdict[f"{p}_rss_growth"] < RSS_GROWTH_BUDGET for p in ("controller", "emulator"))
         and verdict["worst_minute_miss_rate"] < DEADLINE_MISS_BUDGET
         and verdict["disk_mb"] <= disk_budget_mb and figures["outcome"] == "completed")
+    alarms = residual_alarms(rundir / "metrics.json")
     result = {"duration_s": duration_s, "minute_s": minute_s, "rows": rows, "verdict": verdict,
+              "scenario": str(scenario) if scenario else "paper", "residual_alarms": alarms,
               "outcome": figures["outcome"], "run_directory": str(rundir),
               "overall_miss_rate": figures["deadline_miss_rate"], "rms_deg": figures["rms_deg"]}
     (rundir / "soak.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def residual_alarms(metrics_path: Path) -> list[dict[str, Any]]:
+    """The residual monitor's alarms of a run (its events, and a FAULT of its reasons)."""
+    try:
+        m = json.loads(metrics_path.read_text())
+    except (OSError, ValueError):
+        return []
+    reasons = ("model_residual", "flow_residual")
+    return [e for e in m.get("supervisor", {}).get("events", []) if e.get("reason") in reasons]
 
 
 def format_soak(r: dict[str, Any]) -> str:
@@ -214,6 +230,8 @@ def format_soak(r: dict[str, Any]) -> str:
         f"deadline misses, worst minute {v['worst_minute_miss_rate']:.3%} (whole run "
         f"{r['overall_miss_rate']:.3%})   aim < {DEADLINE_MISS_BUDGET:.1%} in every minute",
         f"disk {v['disk_mb']:.1f} MB of the budget {v['disk_budget_mb']:g} MB",
+        f"residual monitor ({r.get('scenario', 'paper')}): {len(r.get('residual_alarms', []))} alarms   aim 0"
+        + "".join(f"\n  {e['t_s']:.3f} s {e['reason']}: {e['message']}" for e in r.get("residual_alarms", [])[:5]),
         f"verdict: {'within the aims' if v['within_aims'] else 'an aim is MISSED'}",
     ]
     return "\n".join(lines)

@@ -29,6 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sensor-timeout-s", type=float, default=0.2,
                    help="sensor frame timeout (default 0.2 s: rides the shared machine's stalls)")
     p.add_argument("--out", type=Path, default=Path("runs"), help="root of run directories")
+    p.add_argument("--scenario", type=Path, default=None,
+                   help="scenario file of both processes (default the paper's; e.g. controller/scenarios/rig.toml)")
+    p.add_argument("--no-rrd", action="store_true", help="no telemetry recording (telemetry.rrd)")
     p.set_defaults(func=run)
 
 
@@ -38,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
         result = soak.soak(args.duration_s, out=args.out, minute_s=args.minute_s,
                            rt_priority=args.rt_priority or None, peer_rt_priority=args.peer_rt_priority or None,
                            disk_budget_mb=args.disk_budget_mb, telemetry_full_s=args.telemetry_full_s,
-                           sensor_timeout_s=args.sensor_timeout_s,
+                           sensor_timeout_s=args.sensor_timeout_s, scenario=args.scenario,
+                           no_rrd=args.no_rrd,
                            emit=lambda text: None, progress=lambda line: print(line, flush=True))
     print(soak.format_soak(result), flush=True)
     return 0 if result["verdict"]["within_aims"] else 1
