@@ -218,6 +218,28 @@ def _power_of_two(ratio: float) -> int | None:
     return n if n != 0 and abs(abs(ratio) / 2.0 ** n - 1.0) < 0.05 else None
 
 
+def on_period_grid(log: dict[str, np.ndarray], period_s: float) -> dict[str, np.ndarray]:
+    """``log`` on the control period's grid from its first sample: as it is where it is on it
+    already (lockstep); else (real time: late periods, repeated samples) the samples
+    interpolated linearly onto it and each step's command in its nearest slot, held to the
+    next."""
+    t = log["t_s"]
+    if len(t) < 2 or np.all(np.abs(np.diff(t) - period_s) <= 1e-6 * period_s):
+        return log
+    grid = t[0] + period_s * np.arange(int(np.floor((t[-1] - t[0]) / period_s + 1e-9)) + 1)
+    out = {"t_s": grid}
+    # a command belongs to the grid slot nearest its step (a step late by less than half a
+    # period is still its period's); a slot without a step holds the command before it
+    held = np.clip(np.searchsorted(t, grid + 0.5 * period_s, side="right") - 1, 0, len(t) - 1)
+    out["u_v"] = log["u_v"][held]
+    for name, x in log.items():
+        if name in out:
+            continue
+        ok = np.isfinite(x)
+        out[name] = np.interp(grid, t[ok], x[ok]) if ok.sum() >= 2 else np.full(len(grid), np.nan)
+    return out
+
+
 # --------------------------------------------------------------------------- the spool fit
 
 
@@ -273,12 +295,14 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
     ``log`` is :attr:`PulseProgram.log`; ``protocol`` (``canopen`` or ``native``) words the fixes.
     """
     tol = tolerances if tolerances is not None else Tolerances()
+    period = scenario.timing.control_period_s
+    log = on_period_grid(log, period)
     u_sent = log["u_v"]
     t = log["t_s"] - log["t_s"][0]
-    period = scenario.timing.control_period_s
     w = plan.windows()
     rest = t < w["rest"][1]
     dyn = t >= w["pulse+"][0]
+    pulsed = bool(dyn.sum() > int(0.1 / period))       # at least 0.1 s of the pulses
     checks: list[Check] = []
     names = {"p1": "P1", "p2": "P2", "ps": "Ps", "q": "the encoder"}
     sensors = scenario.sensors
@@ -288,8 +312,10 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
     # -- envelope
     checks.append(Check("envelope", aborted is None,
                         "the pulses ran within the envelope" if aborted is None else f"aborted: {aborted}",
-                        fix=None if aborted is None else "check the valve's and the encoder's polarity; "
-                                                          "the arm left its envelope"))
+                        fix=None if aborted is None else (
+                            "the arm left its envelope: check the valve's and the encoder's polarity and scale"
+                            if "from rest" in aborted or "workspace" in aborted
+                            else "see the run directory's metrics.json and can.blf")))
 
     # -- the scenario's plant under the same commands, started where the rig rested
     def twin_from(p2_rest: float, q_first: float) -> dict[str, np.ndarray]:
@@ -319,7 +345,7 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
     g_q = _gain(dq_meas[dyn], dq_twin[dyn])
     permutation = sorted(carries.values()) == sorted(carries) and any(c != ch for ch, c in carries.items())
     valve_reversed = carries.get("p1") == "p2" and carries.get("p2") == "p1" and g_q < 0
-    if aborted is not None and not dyn.any():
+    if not pulsed:
         checks.append(Check("channels", True, "no pulse ran", skipped=True, values=values))
     elif all(carries.get(ch) == ch for ch in patterns):
         checks.append(Check("channels", True, "P1 rises and P2 falls as the valve opens"
@@ -345,7 +371,7 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
             checks.append(Check("channels", False, "; ".join(wrong), values=values,
                                 fix="check the transducers' cabling, node IDs and scales"))
     # the later checks read the channels as found (a swap undone)
-    if permutation and not valve_reversed:
+    if permutation and not valve_reversed and pulsed:
         log = dict(log, **{f"{c}_pa": evidence.log[f"{ch}_pa"] for ch, c in carries.items()})
         evidence.corrected = {ch: c for ch, c in carries.items() if c != ch}
         twin = twin_from(float(log["p2_pa"][0]), q_first)
@@ -355,7 +381,7 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
 
     # -- polarity (the arm's direction) and scale
     values = {"gain": g_q}
-    if aborted is not None and not dyn.any():
+    if not pulsed:
         checks.append(Check("polarity", True, "no pulse ran", skipped=True, values=values))
         checks.append(Check("scale", True, "no pulse ran", skipped=True, values=values))
     else:
@@ -451,11 +477,11 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
                             values=values))
 
     # -- latency: the angle against the pressures' acceleration; the pressures' onsets
-    checks.append(_latency(log, twin, t, w, scenario, tol, rest, dyn, aborted))
+    checks.append(_latency(log, twin, t, w, scenario, tol, rest, dyn, pulsed))
 
     # -- spool
     x_v = log["x_v_m"]
-    if scenario.spool.enabled and np.isfinite(x_v).mean() > 0.9 and dyn.any():
+    if scenario.spool.enabled and np.isfinite(x_v).mean() > 0.9 and pulsed:
         fit = fit_spool(u_sent, x_v, scenario.valve.spool_gain_m_per_v, period)
         sp = scenario.spool
         values = {**fit, "scenario_f_n_hz": sp.natural_frequency_hz, "scenario_zeta": sp.damping_ratio,
@@ -504,10 +530,9 @@ def _angle_after_pressures(log: dict[str, np.ndarray], scenario: Scenario,
     return _lag_s(a_q[edge:-edge], a_p[edge:-edge], period, max_lag, -max_lag // 4)
 
 
-def _latency(log, twin, t, w, scenario: Scenario, tol: Tolerances, rest, dyn, aborted) -> Check:
+def _latency(log, twin, t, w, scenario: Scenario, tol: Tolerances, rest, dyn, pulsed: bool) -> Check:
     """The latency check (see the module docstring)."""
-    period = scenario.timing.control_period_s
-    if aborted is not None and not dyn.any():
+    if not pulsed:
         return Check("latency", True, "no pulse ran", skipped=True)
     q_lag, q_corr = _angle_after_pressures(log, scenario, dyn)
     expected_q, _ = _angle_after_pressures(twin, scenario, dyn)

@@ -96,6 +96,9 @@ def run_commission(options: NodeOptions, *, emulate: bool = False, bus_config: d
     if node.exit_status != 0 and aborted is None:
         sup = node.metrics["supervisor"]
         aborted = f"the run ended in FAULT: {sup['fault_reason']}: {sup['operator_message']}"
+    ran_s = float(log["t_s"][-1] - log["t_s"][0])
+    if aborted is None and ran_s < plan.duration_s - 0.01:
+        aborted = f"the run stopped after {ran_s:.2f} s of the pulses' {plan.duration_s:.2f} s"
     protocol = "canopen" if options.rig is not None else "native"
     checks, evidence = judge(log, scenario, plan, aborted, tolerances, protocol=protocol)
     fixes = propose_fixes(checks, scenario, options.rig)

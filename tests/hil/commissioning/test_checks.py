@@ -81,3 +81,38 @@ def test_the_spool_fit_recovers_its_own_response():
     assert fit["f_n_hz"] == pytest.approx(42.0, rel=1e-3)
     assert fit["zeta"] == pytest.approx(0.55, rel=1e-3)
     assert fit["delay_periods"] == 2
+
+
+def test_a_real_time_log_is_judged_on_the_period_grid(rig):
+    """Late periods and repeated samples (as over a busy hub): the samples resampled onto the
+    control period's grid, the command held, and the shipped rig still passes."""
+    from hil.commissioning.checks import judge, on_period_grid
+    from tests.hil.commissioning.helpers import pulse_offline
+
+    program = pulse_offline(rig)
+    log = program.log
+    rng = np.random.default_rng(3)
+    keep = rng.choice(len(log["t_s"]), size=int(0.9 * len(log["t_s"])), replace=False)
+    edges = np.flatnonzero(np.diff(log["u_v"])) + 1             # a command that went out is logged
+    keep = np.unique(np.concatenate([[0], keep, edges]))
+    jittered = {k: v[keep] for k, v in log.items()}
+    jittered["t_s"] = jittered["t_s"] + rng.uniform(0.0, 2e-4, len(keep))
+    jittered["t_s"][0] = log["t_s"][0]
+    grid = on_period_grid(jittered, rig.timing.control_period_s)
+    assert np.allclose(np.diff(grid["t_s"]), rig.timing.control_period_s)
+    assert on_period_grid(log, rig.timing.control_period_s) is log
+    checks, _ = judge(jittered, rig, program.plan)
+    assert [c.line() for c in checks if not c.ok] == []
+
+
+def test_a_run_cut_short_skips_what_it_cannot_judge(rig):
+    from hil.commissioning.checks import judge
+    from tests.hil.commissioning.helpers import pulse_offline
+
+    program = pulse_offline(rig)
+    short = {k: v[:550] for k, v in program.log.items()}          # stopped 0.05 s into the pulse
+    checks, _ = judge(short, rig, program.plan, aborted="the run stopped after 0.55 s")
+    by = {c.name: c for c in checks}
+    assert not by["envelope"].ok and "metrics.json" in by["envelope"].fix
+    assert all(by[n].skipped for n in ("channels", "polarity", "scale", "latency", "spool"))
+    assert by["supply"].ok and by["balance"].ok                   # the rest was long enough
