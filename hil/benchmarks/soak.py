@@ -145,7 +145,7 @@ def rms_per_minute(recording: Path, minute_s: float) -> list[float]:
 def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: int | None = 50,
          peer_rt_priority: int | None = 40, disk_budget_mb: float = NodeOptions.disk_budget_mb,
          telemetry_full_s: float = NodeOptions.telemetry_full_s, sensor_timeout_s: float = 0.2,
-         scenario: Path | None = None, no_rrd: bool = False,
+         scenario: Path | None = None, no_rrd: bool = False, command_timeout_s: float = 0.1,
          emit=print, progress=lambda line: None) -> dict[str, Any]:
     """The soak run (see the module docstring); returns its rows and verdicts.
 
@@ -153,7 +153,8 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
     peer process stalls for 50-90 ms now and then over half an hour, which would end the
     soak in FAULT (a correct reaction, counted in the misses) before it measured anything.
     ``scenario`` is the scenario file of both processes (default the paper's); ``no_rrd``
-    leaves the telemetry's recording out. The result counts the residual monitor's alarms
+    leaves the telemetry's recording out; ``command_timeout_s`` is the emulator's valve
+    watchdog (wall time; a host that stalls longer ends the run in FAULT). The result counts the residual monitor's alarms
     (events and a FAULT of its reasons, :mod:`hil.loops.residuals`): a healthy run has none.
     """
     options = NodeOptions(mode="realtime", duration_s=duration_s, rate_hz=1000.0, out=out,
@@ -163,7 +164,7 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
     options.check()
     watcher = Watcher(minute_s, progress)
     try:
-        figures = bench(options, peer_rt_priority=peer_rt_priority, command_timeout_s=0.1,
+        figures = bench(options, peer_rt_priority=peer_rt_priority, command_timeout_s=command_timeout_s,
                         emit=emit, on_started=watcher.attach)
     finally:
         watcher.stop()

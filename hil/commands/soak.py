@@ -32,6 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", type=Path, default=None,
                    help="scenario file of both processes (default the paper's; e.g. controller/scenarios/rig.toml)")
     p.add_argument("--no-rrd", action="store_true", help="no telemetry recording (telemetry.rrd)")
+    p.add_argument("--command-timeout-s", type=float, default=0.1,
+                   help="the emulator's valve watchdog, wall time (default 0.1)")
     p.set_defaults(func=run)
 
 
@@ -42,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
                            rt_priority=args.rt_priority or None, peer_rt_priority=args.peer_rt_priority or None,
                            disk_budget_mb=args.disk_budget_mb, telemetry_full_s=args.telemetry_full_s,
                            sensor_timeout_s=args.sensor_timeout_s, scenario=args.scenario,
-                           no_rrd=args.no_rrd,
+                           no_rrd=args.no_rrd, command_timeout_s=args.command_timeout_s,
                            emit=lambda text: None, progress=lambda line: print(line, flush=True))
     print(soak.format_soak(result), flush=True)
     return 0 if result["verdict"]["within_aims"] else 1
