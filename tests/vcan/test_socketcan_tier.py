@@ -51,10 +51,11 @@ pytestmark = pytest.mark.vcan
 
 SOCKETCAN = {"interface": "socketcan", "channel": CHANNEL}
 
-LOCKSTEP_DURATION_S = 1.0
-"""Simulated seconds of the two-process lockstep run (2000 ticks at 0.5 ms). Shorter than
+LOCKSTEP_DURATION_S = 0.5
+"""Simulated seconds of the two-process lockstep run (1000 ticks at 0.5 ms). Shorter than
 the paper's 20 s: in the VM (TCG) a lockstep tick takes ~20 ms of wall time (both
-processes, 5 frames, controller and plant steps), so 1 s of plant time is ~40 s of wall."""
+processes, 5 frames, controller and plant steps), so 0.5 s of plant time is ~20 s of wall
+(1 s was; the suite's 15 minutes are the budget)."""
 RMS_TOLERANCE = 0.10
 """The HIL issue's tolerance: RMS tracking error within 10 % of the offline run."""
 
