@@ -66,6 +66,7 @@ def test_projection_property_29_for_any_eta(paper):
         assert (z_hat - z) * (project_rate(z_hat, eta, zmin, zmax) - eta) <= 0.0
 
 
+@pytest.mark.slow
 def test_estimates_stay_in_their_boxes_under_aggressive_adaptation(paper):
     """Adaptation 1e4 times faster than the paper's: the projection must still hold the box."""
     gains = dataclasses.replace(paper.arc, gamma_rates=tuple(g * 1e4 for g in paper.arc.gamma_rates),

@@ -134,12 +134,14 @@ def _loads_or_names(load, path, text) -> None:
 
 @SETTINGS
 @given(_mutations(paper_scenario_path().read_text()))
+@pytest.mark.slow
 def test_the_scenario_loader_gives_a_scenario_or_a_named_error(tmp_path, text):
     _loads_or_names(load_scenario, tmp_path / "scenario.toml", text)
 
 
 @SETTINGS
 @given(_mutations(shipped_rig_path().read_text().replace('"eds/', f'"{shipped_rig_path().parent}/eds/')))
+@pytest.mark.slow
 def test_the_rig_loader_gives_a_rig_or_a_named_error(tmp_path, text):
     _loads_or_names(load_rig, tmp_path / "rig.toml", text)
 

@@ -183,6 +183,7 @@ def vm_ready() -> None:
 
 
 @pytest.mark.vcan
+@pytest.mark.slow
 def test_python_can_frame_crosses_vcan0_in_the_vm(
     vm_ready: None, tmp_path: Path
 ) -> None:
@@ -217,6 +218,7 @@ def test_python_can_frame_crosses_vcan0_in_the_vm(
 
 
 @pytest.mark.vcan
+@pytest.mark.slow
 def test_failing_command_returns_its_exit_status(
     vm_ready: None, tmp_path: Path
 ) -> None:

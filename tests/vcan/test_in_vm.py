@@ -63,6 +63,7 @@ def _summary_counts(output: str) -> dict[str, int]:
     return {kind: int(n) for n, kind in re.findall(r"(\d+) (\w+)", lines[-1])}
 
 
+@pytest.mark.slow
 def test_vcan_tier_in_vm(tmp_path: Path) -> None:
     native, native_reason = vcan0_status()
     if native:

@@ -30,6 +30,7 @@ def cluster_engine():
     engine.close()
 
 
+@pytest.mark.slow
 def test_the_cluster_listens_on_loopback_only(cluster_engine):
     import psutil
 
@@ -54,6 +55,7 @@ def test_same_table_as_the_local_engine_to_the_last_digit(cluster_engine, small_
     assert len(workers) == 2 and os.getpid() not in {int(w.split(":")[1]) for w in workers}
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_campaign_loses_and_repeats_nothing(cluster_engine, tmp_path, quiet):
     campaign = load_campaign(write_small(tmp_path, samples=8, duration=0.5))
     pids = list(cluster_engine.client.run(os.getpid).values())

@@ -103,6 +103,7 @@ def test_the_margins_command_runs_and_says_so(tmp_path, capsys):
     assert cli.main(["margins", "--scenario", "nosuch", "--out", str(tmp_path / "x")]) == 2
 
 
+@pytest.mark.slow
 def test_a_tiny_tuning_writes_a_fragment_that_loads_and_replays_from_its_cache(tmp_path):
     cache = tmp_path / "cache"
     tunables = {"arc.k3_per_s": (5.0, 20.0)}

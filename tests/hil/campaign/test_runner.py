@@ -150,6 +150,7 @@ def test_fifty_runs_of_two_seconds_on_the_local_engine(tmp_path, quiet):
     assert table.num_rows == 50 and len(set(table.column("run_id").to_pylist())) == 50
 
 
+@pytest.mark.slow
 def test_a_killed_command_resumes_where_it_stopped(tmp_path):
     """SIGKILL of ``hil campaign run`` itself (no chance to flush): the same command again
     finishes the campaign; every run is in the table once."""

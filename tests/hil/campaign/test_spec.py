@@ -34,6 +34,7 @@ def _load(parameters: dict, **head):
     return load_campaign_mapping(_campaign(parameters, **head), "test.toml", __import__("pathlib").Path("."))
 
 
+@pytest.mark.slow
 def test_shipped_robustness_campaign_samples_inside_the_theta_box():
     campaign = load_campaign(shipped_campaign_path("robustness"))
     assert campaign.within_theta_bounds

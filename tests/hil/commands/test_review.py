@@ -4,6 +4,8 @@ line errors, the viewer opened on the .rrd and its blueprint.
 
 from __future__ import annotations
 
+import pytest
+
 from pathlib import Path
 
 from hil.cli import main as hil_main
@@ -48,6 +50,7 @@ def _fake_viewer(tmp_path, monkeypatch) -> Path:
     return argv_file
 
 
+@pytest.mark.slow
 def test_review_opens_the_rrd_and_its_blueprint(arcbf_run, tmp_path, monkeypatch):
     path, _, _ = arcbf_run
     argv_file = _fake_viewer(tmp_path, monkeypatch)
@@ -57,6 +60,7 @@ def test_review_opens_the_rrd_and_its_blueprint(arcbf_run, tmp_path, monkeypatch
     assert str(path) in argv and str(path.with_suffix(".rbl")) in argv
 
 
+@pytest.mark.slow
 def test_review_of_a_file_cut_by_a_kill_lists_its_whole_frames(arcbf_run, tmp_path, monkeypatch,
                                                                 capsys):
     path, _, _ = arcbf_run

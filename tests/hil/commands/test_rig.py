@@ -59,6 +59,7 @@ def test_rig_check_of_the_emulated_rig_finds_nothing_wrong(emulated_rig, tmp_pat
     assert not any(f.arbitration_id == 0x000 and f.data[0] == 0x01 for f in frames)   # no NMT start
 
 
+@pytest.mark.slow
 def test_rig_check_names_each_problem_on_one_line(emulated_rig, capsys):
     status = _check(emulated_rig(absent=("p2",), product_codes={"p1": 0x999}))
     out = capsys.readouterr().out

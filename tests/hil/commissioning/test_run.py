@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 import json
 from pathlib import Path
 
@@ -18,6 +20,7 @@ def _run_dir(out: Path) -> Path:
     return run
 
 
+@pytest.mark.slow
 def test_canopen_names_swapped_transducers_and_fixes_the_rig_file(tmp_path, capsys):
     faults = tmp_path / "swap.toml"
     faults.write_text('[[fault]]\nstart_s = 0.0\nkind = "swapped"\nchannel = "p1"\nother = "p2"\n')
@@ -38,6 +41,7 @@ def test_canopen_names_swapped_transducers_and_fixes_the_rig_file(tmp_path, caps
                                                                     before.node("p1").node_id)
 
 
+@pytest.mark.slow
 def test_native_names_a_slower_spool_and_writes_the_corrected_scenario(tmp_path, capsys):
     truth = tmp_path / "slow-valve.toml"
     truth.write_text(_set_key(RIG_SCENARIO.read_text(), "spool", "natural_frequency_hz", 35.0))
@@ -51,6 +55,7 @@ def test_native_names_a_slower_spool_and_writes_the_corrected_scenario(tmp_path,
     assert scenario.spool.natural_frequency_hz == 35.0 == scenario.arc.valve.natural_frequency_hz
 
 
+@pytest.mark.slow
 def test_the_shipped_rig_passes_natively(tmp_path, capsys):
     status = main(["commission", "--emulate", "--seed", "9", "--out", str(tmp_path / "runs")])
     out = capsys.readouterr().out

@@ -26,6 +26,7 @@ def test_the_drawn_arm_is_20_to_50_percent_off_per_parameter():
     assert set(DRAWN) == set(shipped)
 
 
+@pytest.mark.slow
 def test_identify_bench_meets_the_aims_on_the_rig_scenario(capsys):
     """Inertia, mass, k_q, beta within 5 %, sigma2 within 10 %, ARCBF identified / true <= 2.
     Before the fit took the transducers' lag and the encoder's latency from the scenario, this

@@ -27,6 +27,7 @@ def excited(tmp_path_factory, paper):
     return run, truth, identify([run], paper)
 
 
+@pytest.mark.slow
 def test_identification_recovers_the_drawn_arm(excited):
     _run, truth, ident = excited
     true = {"arm.inertia_kg_m2": truth.arm.inertia_kg_m2, "arm.mass_kg": truth.arm.mass_kg,
@@ -45,6 +46,7 @@ def test_identification_recovers_the_drawn_arm(excited):
     assert sigma0.identified and sigma0.value == pytest.approx(truth.truth.sigma0_nm_per_rad, rel=0.05)
 
 
+@pytest.mark.slow
 def test_arcbf_with_the_identified_scenario_tracks_as_with_the_true_one(excited, paper):
     """Within 1.2 times the RMS of ARCBF given the true arm (the issue's aim); the paper's
     scenario on this arm is far worse."""
@@ -68,6 +70,7 @@ def test_arcbf_with_the_identified_scenario_tracks_as_with_the_true_one(excited,
     assert with_paper > 5.0 * with_true
 
 
+@pytest.mark.slow
 def test_a_short_run_says_what_it_cannot_give(excited, paper, tmp_path):
     run, _truth, _ident = excited
     rec = read_recording(run)
@@ -102,6 +105,7 @@ def test_too_short_or_still_runs_are_refused(excited, paper, tmp_path):
         identify([], paper)
 
 
+@pytest.mark.slow
 def test_the_command_line_writes_the_fragment_and_a_whole_scenario(excited, tmp_path, capsys):
     run, truth, _ident = excited
     out, whole = tmp_path / "identified.toml", tmp_path / "scenario.toml"
@@ -126,6 +130,7 @@ def test_the_excitation_stays_within_the_limits_it_was_made_for(excited, paper):
     assert np.ptp(rec["q_rad"]) > 0.3 and rec["saturated"].mean() < 0.001     # the first periods
 
 
+@pytest.mark.slow
 def test_the_friction_shape_is_fitted_from_a_catalogue_off_by_20_to_40_percent(excited):
     """The known side's eq. (8) shape off per parameter; the fit finds fc and c3 within 1 %, fs and
     c1 within 5 %, and says c2 (a knee at 0.67 rad/s, beyond the excitation's rates) is not

@@ -53,6 +53,7 @@ def test_an_estimate_that_runs_to_its_bound_and_stays_is_pinned():
     assert all(watch.update(k * 1e-3, 0.0, False, ((v, 0.0, 1.0, 0.5),)) is None for k, v in enumerate(values))
 
 
+@pytest.mark.slow
 def test_the_campaign_sample_whose_truth_sits_near_a_bound_does_not_trip():
     """The shipped robustness campaign's one trip with a pinned watch of 1 s: LuGre sigma0 at 91 %
     of theta1's box, theta1_hat at its bound in stretches up to a second, ARCBF 2x the PID."""
@@ -66,6 +67,7 @@ def test_the_campaign_sample_whose_truth_sits_near_a_bound_does_not_trip():
     assert result.guard is None
 
 
+@pytest.mark.slow
 def test_the_issues_limit_cycle_is_handed_to_the_pid_in_time_and_tracked_like_it(rig):
     """Measured on main: the paper's gains on rig.toml saturate from 0.058 s, |e| past 0.01 deg
     at 0.27 s. The guard must switch within 0.2 s of the first saturation, with |e| < 0.01 deg

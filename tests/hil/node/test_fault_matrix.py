@@ -7,12 +7,15 @@ ridden through and counted, and every row's CAN log and telemetry file are compl
 
 from __future__ import annotations
 
+import pytest
+
 import json
 
 from hil import cli
 from hil.node.fault_matrix import ROWS
 
 
+@pytest.mark.slow
 def test_every_row_of_the_fault_matrix_is_as_it_should_be(tmp_path, capsys):
     status = cli.main(["faults", "--out", str(tmp_path), "--rrd-every", "6"])   # telemetry on a sixth
     out = capsys.readouterr().out

@@ -238,6 +238,7 @@ def test_lockstep_over_the_bus_with_the_rig_sensor_set_reproduces_offline(tmp_pa
     assert rms_bus == pytest.approx(rms_off, rel=0.05)
 
 
+@pytest.mark.slow
 def test_the_can_log_rotates_by_size_and_keeps_every_frame(tmp_path):
     """``--can-log-part-mb``: the log rotates into numbered parts; together they hold every frame."""
     from hil.can.canlog import log_parts
@@ -251,6 +252,7 @@ def test_the_can_log_rotates_by_size_and_keeps_every_frame(tmp_path):
     assert m["disk"]["can_log_parts_pruned"] == 0 and not m["disk"]["stopped_by_budget"]
 
 
+@pytest.mark.slow
 def test_a_disk_budget_prunes_old_can_log_parts_then_stops_the_run(tmp_path):
     """Over ``--disk-budget-mb`` the oldest CAN log parts go first; when the recording alone
     exceeds it the run stops (safe command, files complete) and says why."""
@@ -267,6 +269,7 @@ def test_a_disk_budget_prunes_old_can_log_parts_then_stops_the_run(tmp_path):
     assert last and str(last[-1]["mode"]) == "safe_stop"                # the run ended with the safe command
 
 
+@pytest.mark.slow
 def test_telemetry_decimates_beyond_its_full_rate_duration(tmp_path):
     """``--telemetry-full-s``: every period for that long, then every 10th, so a long run's .rrd
     grows ten times slower (the recording keeps every period)."""
@@ -315,6 +318,7 @@ def test_a_limit_cycling_law_is_handed_to_the_pid_and_the_switch_is_an_event(tmp
     ("swapped", {"channel": "p1", "other": "p2"}, "P1 and P2 look swapped"),
     ("inverted", {"channel": "q"}, "reversed"),
 ])
+@pytest.mark.slow
 def test_a_commissioning_mistake_faults_the_node_with_what_it_points_at(tmp_path, kind, params, hint):
     """rig.toml over the bus, the mistake made at 1 s: on main the swap completed at 0.49 deg
     without an event and the reversed encoder ran 2 deg to the tracking limit."""

@@ -171,6 +171,7 @@ def _large_heap(full_collection_s: float) -> list:
     return heap
 
 
+@pytest.mark.slow
 def test_a_large_heap_does_not_fault_the_bring_up_on_heartbeats(paper, tmp_path):
     """The collector's full collection (it holds the interpreter: the rig's heartbeats wait)
     comes before the bring-up, not between it and the first SYNC."""
@@ -191,6 +192,7 @@ def test_a_large_heap_does_not_fault_the_bring_up_on_heartbeats(paper, tmp_path)
     assert len(sent) > 500 and max(np.diff(sent)) < rig.valve.heartbeat_timeout_s
 
 
+@pytest.mark.slow
 def test_heartbeats_queued_before_the_first_sync_count(paper, tmp_path, monkeypatch):
     """A pause between the bring-up and the first SYNC while the devices go on (here the loop's
     collection made to take 0.5 s, the consumer time 0.35 s): the heartbeats that came in it
@@ -285,6 +287,7 @@ def _edited_rig(tmp_path: Path, old: str, new: str) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_a_missing_node_at_boot_is_named_and_the_log_kept(paper, tmp_path):
     pair = Pair(paper, absent=("p2",))
     try:
@@ -408,6 +411,7 @@ def test_hil_run_rig_without_devices_fails_at_boot_with_a_clear_line(tmp_path, c
     assert "valve (node 1): no boot-up message within 0.2 s of the NMT reset" in err
 
 
+@pytest.mark.slow
 def test_realtime_supervision_latches_fault_on_heartbeat_loss(paper, tmp_path):
     """The real-time loop over CANopen (SYNC from python-canopen's producer) maps a node's
     lost heartbeat to FAULT device_fault, and the safe command goes out."""

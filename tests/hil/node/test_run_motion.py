@@ -102,6 +102,7 @@ def test_an_excitation_runs_with_the_pid_unless_told(argv, controller):
     assert options_from_args(build_parser().parse_args(argv)).controller == controller
 
 
+@pytest.mark.slow
 def test_the_rig_scenario_s_pid_excites_an_arm_far_from_it_without_limit_cycling():
     """The excitation on an arm 20-50 % away from the rig scenario (the identification bench's
     seed 5). Before issue 19 the scenario's ARCBF saturated 42-67 % of it through a 27 Hz limit

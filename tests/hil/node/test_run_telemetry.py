@@ -16,6 +16,7 @@ def _no_rerun_analytics(monkeypatch):
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.slow
 def test_controller_node_writes_telemetry_that_matches_its_metrics(tmp_path, mode):
     options = NodeOptions(mode=mode, duration_s=1.0, out=tmp_path, rt_priority=None,
                           sensor_timeout_s=0.2, startup_timeout_s=5.0)

@@ -50,6 +50,7 @@ def test_arc_variants_beat_the_pid_baseline(study):
         assert arcbf.metrics["rms_deg"] < pid
 
 
+@pytest.mark.slow
 def test_reproduce_paper_writes_the_metrics_interface_and_figures(tmp_path):
     out = tmp_path / "paper"
     status = hil_main(["reproduce-paper", "--out", str(out), "--duration", "0.5", "--jobs", "2"])

@@ -123,6 +123,7 @@ def _wait_gone(pid: int, timeout_s: float) -> None:
     raise AssertionError(f"the telemetry worker {pid} still runs after {timeout_s:g} s")
 
 
+@pytest.mark.slow
 def test_a_run_killed_with_sigkill_leaves_an_rrd_readable_to_its_last_period(tmp_path):
     path = tmp_path / RRD_NAME
     proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(path)], cwd=REPO,
@@ -209,6 +210,7 @@ def test_timing_of_other_key_sets_and_non_numbers_is_kept(tmp_path):
         TelemetryConfig(buffer_rows=1000)
 
 
+@pytest.mark.slow
 def test_a_loop_faster_than_the_logger_waits_for_it(paper, tmp_path):
     """Offline and lockstep loops set their own pace: they wait for a stalled worker before
     the ring fills, and nothing is lost."""

@@ -69,6 +69,7 @@ def _wait_for_frames(bus: can.BusABC, frame_id: int, n: int, timeout_s: float) -
 
 @pytest.mark.crossprocess
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+@pytest.mark.slow
 def test_signal_leaves_a_complete_readable_log(tmp_path, signum):
     log = tmp_path / "emu.blf"
     encoder_id = protocol.database().get_message_by_name("ArmEncoder").frame_id
@@ -93,6 +94,7 @@ def test_signal_leaves_a_complete_readable_log(tmp_path, signum):
 
 
 @pytest.mark.crossprocess
+@pytest.mark.slow
 def test_lockstep_over_the_hub_matches_the_in_process_node(paper, tmp_path):
     n_ticks = 200
     commands = [3.0 * math.sin(0.05 * k) for k in range(n_ticks)]
