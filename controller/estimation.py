@@ -103,7 +103,7 @@ from operator import mul
 from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 
 from controller.errors import ConfigError, MeasurementError
-from controller.model import dxp_dq_m_per_rad, friction_n
+from controller.model import dxp_dq_m_per_rad, friction_n, valve_rate_bound_rad_s
 from controller.params import EstimationParams, Scenario
 from controller.pressure_observer import PressureObserver
 from controller.types import Measurement, ValveCommand
@@ -111,10 +111,6 @@ from controller.valve import SpoolObserver
 
 if TYPE_CHECKING:
     from controller.registry import Controller
-
-#: Samples of the workspace searched for the smallest lever dx_p/dq (the plausibility bound).
-_LEVER_SAMPLES = 257
-
 
 # --------------------------------------------------------------------------- signals
 
@@ -646,20 +642,6 @@ ESTIMATORS: dict[str, type[Estimator]] = {
     "levant": LevantDifferentiator,
     "savgol": SavitzkyGolayDifferentiator,
 }
-
-
-def valve_rate_bound_rad_s(scenario: Scenario) -> float:
-    """The fastest the arm can move on its valve: full opening, whole supply drop, one orifice.
-
-    k_q (k_i u_max + |eps|) sqrt(Ps - Pr) / (min(A1, A2) min over the workspace of dx_p/dq).
-    """
-    arm, cyl, valve, supply = scenario.arm, scenario.cylinder, scenario.valve, scenario.supply
-    flow = (valve.flow_gain_m2_per_s_sqrt_pa * (valve.spool_gain_m_per_v * valve.u_max_v + valve.eps_m)
-            * math.sqrt(supply.supply_pressure_pa - supply.return_pressure_pa))
-    span = arm.q_max_rad - arm.q_min_rad
-    lever = min(abs(dxp_dq_m_per_rad(arm.q_min_rad + span * i / (_LEVER_SAMPLES - 1), arm))
-                for i in range(_LEVER_SAMPLES))
-    return flow / (min(cyl.area1_m2, cyl.area2_m2) * lever)
 
 
 def make_estimator(scenario: Scenario, params: EstimationParams | None = None) -> Estimator | None:

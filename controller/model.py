@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from controller.params import ArmParams, CylinderParams, FrictionShape, SupplyParams
+from controller.params import ArmParams, CylinderParams, FrictionShape, Scenario, SupplyParams, ValveParams
 
 # --------------------------------------------------------------------------- geometry, eqs. (2)-(3)
 
@@ -60,6 +60,31 @@ def chamber_volumes_m3(q_rad: float, arm: ArmParams, cyl: CylinderParams) -> tup
 
 
 # --------------------------------------------------------------------------- valve flow, eqs. (10)-(19)
+
+
+def full_opening_flow_m3_s(valve: ValveParams, supply: SupplyParams) -> float:
+    """The most a valve passes: k_q (k_i u_max + |eps|) sqrt(Ps - Pr), the whole opening (the
+    band eps included) and the whole supply drop across one orifice. The one source of the
+    arm's rate bounds (plausibility, estimation, the motion's feasibility)."""
+    return (valve.flow_gain_m2_per_s_sqrt_pa * (valve.spool_gain_m_per_v * valve.u_max_v + abs(valve.eps_m))
+            * math.sqrt(supply.supply_pressure_pa - supply.return_pressure_pa))
+
+
+#: Angles over the workspace at which the shortest lever dx_p/dq is sought.
+LEVER_SAMPLES = 257
+
+
+def valve_rate_bound_rad_s(scenario: Scenario) -> float:
+    """The fastest the arm can move on its valve: full opening, whole supply drop, one orifice.
+
+    k_q (k_i u_max + |eps|) sqrt(Ps - Pr) / (min(A1, A2) min over the workspace of dx_p/dq).
+    """
+    arm, cyl = scenario.arm, scenario.cylinder
+    flow = full_opening_flow_m3_s(scenario.valve, scenario.supply)
+    span = arm.q_max_rad - arm.q_min_rad
+    lever = min(abs(dxp_dq_m_per_rad(arm.q_min_rad + span * i / (LEVER_SAMPLES - 1), arm))
+                for i in range(LEVER_SAMPLES))
+    return flow / (min(cyl.area1_m2, cyl.area2_m2) * lever)
 
 
 def signed_sqrt(x: float) -> float:

@@ -29,7 +29,7 @@ import math
 from dataclasses import dataclass
 
 from controller.errors import TrajectoryError
-from controller.model import arm_geometry
+from controller.model import arm_geometry, full_opening_flow_m3_s
 from controller.params import Scenario
 from controller.trajectory import Reference, ReferenceSample, smoothstep7
 
@@ -293,9 +293,7 @@ class ArmLimits:
     def __init__(self, scenario: Scenario):
         self.scenario = scenario
         v, sup, cyl, arm = scenario.valve, scenario.supply, scenario.cylinder, scenario.arm
-        flow = (v.flow_gain_m2_per_s_sqrt_pa * (v.spool_gain_m_per_v * v.u_max_v + v.eps_m)
-                * math.sqrt(sup.supply_pressure_pa - sup.return_pressure_pa))
-        self._rod_speed = flow / max(cyl.area1_m2, cyl.area2_m2)
+        self._rod_speed = full_opening_flow_m3_s(v, sup) / max(cyl.area1_m2, cyl.area2_m2)
         self._force_up = sup.supply_pressure_pa * cyl.area1_m2 - sup.return_pressure_pa * cyl.area2_m2
         self._force_down = sup.return_pressure_pa * cyl.area1_m2 - sup.supply_pressure_pa * cyl.area2_m2
         self._mgl = arm.mass_kg * arm.gravity_m_s2 * arm.l4_m

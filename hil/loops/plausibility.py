@@ -6,8 +6,9 @@ derived from the scenario (:func:`limits_for`), and raises :class:`ImplausibleSa
 naming the supervisor reason:
 
 * ``angle_step``: q moved more since the last sample than the valve can move the arm: the
-  rate at full stroke and supply pressure (Q = k_q k_i u_max sqrt(Ps - Pr), the cylinder's
-  smaller area, the workspace's shortest lever dx_p/dq), times the time between the two
+  rate at full stroke and supply pressure (Q = k_q (k_i u_max + |eps|) sqrt(Ps - Pr),
+  :func:`controller.model.full_opening_flow_m3_s`, the cylinder's smaller area, the
+  workspace's shortest lever dx_p/dq), times the time between the two
   samples (at least one period; in real time plus the oldest a sample may be, the sensor
   timeout, since a backlog after a stall can arrive in a burst) and a margin of 1.5, plus
   the sensor's noise (6 sigma twice) and two resolution steps.
@@ -32,7 +33,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from controller.errors import ArcHilError
-from controller.model import dxp_dq_m_per_rad
+from controller.model import valve_rate_bound_rad_s
 from controller.params import Scenario
 from controller.types import Measurement
 
@@ -81,14 +82,9 @@ class PlausibilityLimits:
 
 
 def max_rate_rad_s(scenario: Scenario) -> float:
-    """The joint rate at full valve opening and supply pressure, at the workspace's shortest lever."""
-    v, sup, cyl, arm = scenario.valve, scenario.supply, scenario.cylinder, scenario.arm
-    flow = v.flow_gain_m2_per_s_sqrt_pa * v.spool_gain_m_per_v * v.u_max_v * math.sqrt(
-        sup.supply_pressure_pa - sup.return_pressure_pa)
-    rod_speed = flow / min(cyl.area1_m2, cyl.area2_m2)
-    levers = [abs(dxp_dq_m_per_rad(arm.q_min_rad + (arm.q_max_rad - arm.q_min_rad) * i / 64, arm))
-              for i in range(65)]
-    return rod_speed / max(min(levers), 1e-9)
+    """The joint rate at full valve opening and supply pressure, at the workspace's shortest
+    lever (:func:`controller.model.valve_rate_bound_rad_s`, the estimator's bound too)."""
+    return valve_rate_bound_rad_s(scenario)
 
 
 def _frozen_periods(noise: float, step: float) -> int | None:

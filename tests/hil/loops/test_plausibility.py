@@ -72,11 +72,13 @@ def test_max_rate_grows_with_supply_pressure(scenario):
 
 
 def test_max_rate_grows_with_u_max(scenario):
-    """The rate is proportional to the valve's full-stroke input u_max."""
+    """The rate is proportional to the valve's whole opening k_i u_max + |eps|."""
     base = max_rate_rad_s(scenario)
-    doubled = dataclasses.replace(scenario, valve=dataclasses.replace(
-        scenario.valve, u_max_v=2 * scenario.valve.u_max_v))
-    assert max_rate_rad_s(doubled) == pytest.approx(2 * base)
+    v = scenario.valve
+    doubled = dataclasses.replace(scenario, valve=dataclasses.replace(v, u_max_v=2 * v.u_max_v))
+    opening = v.spool_gain_m_per_v * v.u_max_v
+    assert max_rate_rad_s(doubled) == pytest.approx(
+        base * (2 * opening + abs(v.eps_m)) / (opening + abs(v.eps_m)))
 
 
 def test_limits_of_the_paper_scenario(scenario, period):
