@@ -42,7 +42,7 @@ from typing import Any
 import can
 
 from controller.types import Measurement, ValveCommand
-from hil.can.busconfig import TRANSPORT_ERRORS
+from hil.can.queued_log import BUS_ERRORS, QueuedLogLink
 from hil.can.canopen.codec import PdoCodec, PdoLengthError
 from hil.can.canopen.network import LoggedNetwork
 from hil.can.canopen.profiles import (
@@ -65,7 +65,6 @@ from hil.loops.link import SensorSample
 
 SYNC_COB_ID = 0x080
 CHANNELS = ("q", "dq", "ddq", "p1", "p2", "ps")
-BUS_ERRORS = TRANSPORT_ERRORS + (ValueError,)
 
 
 def enabled_tpdos(rig: RigFile, channels: Iterable[str]) -> list[tuple[NodeConfig, PdoConfig]]:
@@ -117,23 +116,20 @@ class _Tpdo:
         self.seq = 0
 
 
-class CanopenLinkBase:
-    """What both CANopen links share (see the module docstring)."""
-
-    max_frames_per_poll = 512
-    max_log_queue = 8192
+class CanopenLinkBase(QueuedLogLink):
+    """What both CANopen links share (see the module docstring; the log queue, receiving and
+    closing: :class:`~hil.can.queued_log.QueuedLogLink`)."""
 
     def __init__(self, bus: can.BusABC, rig: RigFile, network: LoggedNetwork, channels: Iterable[str], *,
                  nodes: Iterable[NodeConfig] | None = None, hold_setpoint_counts: int = 0, log=None,
                  clock: Callable[[], float] = time.time,
                  monotonic: Callable[[], float] = time.monotonic) -> None:
-        self.bus, self.rig, self.network = bus, rig, network
+        self._start_log_queue(bus, log)
+        self.rig, self.network = rig, network
         self.channels = tuple(channels)
         rig.check_channels([c for c in self.channels])
         self.nodes = tuple(nodes) if nodes is not None else rig.nodes
-        self.log = log
         self.clock, self._monotonic = clock, monotonic
-        self._pending_log: list[can.Message] = []
         network.log = self                         # sends are queued with the received frames
         self.tpdos = {pdo.cob_id: _Tpdo(node, pdo) for node, pdo in enabled_tpdos(rig, self.channels)
                       if node in self.nodes}
@@ -152,7 +148,6 @@ class CanopenLinkBase:
         self._fault: str | None = None
         self.valve_status: CanopenValveStatus | None = None
         self.spool_position_m = math.nan
-        self.frames_received = 0
         self.pdos_received = 0
         self.emcys: list[dict[str, Any]] = []
         self.length_errors = 0
@@ -160,7 +155,6 @@ class CanopenLinkBase:
         self.last_send_s = math.nan
         self.encoder_rx_s = math.nan
         self._master_id = rig.master.node_id
-        self._closed = False
         self._cw_active = CONTROL_WORDS["ACTIVE"]
 
     # ---------------------------------------------------------------- log
@@ -171,33 +165,11 @@ class CanopenLinkBase:
         if self.log is not None:
             self._pending_log.append(msg)
 
-    def flush_log(self) -> int:
-        pending = self._pending_log
-        if not pending:
-            return 0
-        self._pending_log = []
-        if self.log is not None:
-            write = self.log.on_message_received
-            for msg in pending:
-                write(msg)
-        return len(pending)
-
     @property
     def frames_sent(self) -> int:
         return self.network.frames_sent
 
     # ---------------------------------------------------------------- receive
-
-    def _recv(self, timeout: float) -> can.Message | None:
-        try:
-            msg = self.bus.recv(timeout=timeout)
-        except BUS_ERRORS as exc:
-            raise TransportError(f"receiving from the CAN bus failed: {exc}") from exc
-        if msg is not None:
-            self.frames_received += 1
-            if self.log is not None:
-                self._pending_log.append(msg)
-        return msg
 
     def _handle(self, msg: can.Message) -> _Tpdo | None:
         """Take one frame: a TPDO is decoded into its slots (returned); heartbeats and EMCYs
@@ -362,17 +334,6 @@ class CanopenLinkBase:
 
     # ---------------------------------------------------------------- life cycle
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self.flush_log()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def stats(self) -> dict[str, object]:
         status = self.valve_status

@@ -37,16 +37,16 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
 
 import can
 
-from hil.can.busconfig import TRANSPORT_ERRORS, send_retrying, transmit_queue_full
+from hil.can.busconfig import send_retrying, transmit_queue_full
 from hil.can.native import protocol
 from hil.can.native.heartbeat import HeartbeatSender
 from hil.can.native.protocol import AliveCounter
 from hil.can.native.receiver import Decoded, FrameReceiver, ReceiverCounts
 from hil.can.native.sensor_set import MESSAGE_CHANNELS, SensorSet
+from hil.can.queued_log import BUS_ERRORS, LogWriter, QueuedLogLink
 from hil.errors import ProtocolError, TransportError
 
 #: The sensor frames of the paper's ideal sensor set (a link's default :class:`SensorSet`).
@@ -58,15 +58,6 @@ STATE_MESSAGES = ("ValveStatus", "EmulatorHeartbeat")
 NODE = "CONTROLLER"
 
 
-#: What a bus may raise when its transport fails (ValueError: python-can's complaint about
-#: a bus that was shut down under it).
-BUS_ERRORS = TRANSPORT_ERRORS + (ValueError,)
-
-
-class LogWriter(Protocol):
-    """What a CAN log needs: python-can's writers (``can.Logger(path)``) are listeners."""
-
-    def on_message_received(self, msg: can.Message) -> None: ...
 
 
 def controller_rx_ids() -> tuple[int, ...]:
@@ -101,34 +92,28 @@ class ValveStatusView:
         return self.state == "fault"
 
 
-class CanLinkBase:
-    """What both links share: sending, receiving, counting, logging, closing."""
-
-    max_frames_per_poll = 512
-    max_log_queue = 8192
+class CanLinkBase(QueuedLogLink):
+    """What both native links share: sending, checking, counting (the log queue, receiving
+    and closing: :class:`~hil.can.queued_log.QueuedLogLink`)."""
 
     def __init__(self, bus: can.BusABC, *, log: LogWriter | None = None,
                  clock: Callable[[], float] = time.time,
                  sensor_set: SensorSet | None = None) -> None:
-        self.bus = bus
+        self._start_log_queue(bus, log)
         self.sensor_set = sensor_set if sensor_set is not None else SensorSet()
         """The frames a sample set is made of (the scenario's sensor set; the paper's by default)."""
         self._sensor_messages = self.sensor_set.messages
-        self.log = log
         self.clock = clock
         self.receiver = FrameReceiver(node=NODE)
         self.valve_status: ValveStatusView | None = None
         self.emulator_heartbeat: Decoded | None = None
-        self.frames_received = 0
         self.frames_sent = 0
         self.send_retries = 0
         """Sends retried because the transmit queue was full (ENOBUFS), ridden through."""
         self.last_send_s = math.nan
         """Wall time (``clock``) the last frame was sent."""
-        self._pending_log: list[can.Message] = []
         self._command_counter = AliveCounter()
         self._heartbeat = HeartbeatSender(bus, NODE, node_state="init", send=self._send)
-        self._closed = False
 
     # ---------------------------------------------------------------- counts and log
 
@@ -137,30 +122,7 @@ class CanLinkBase:
         """Accepted and rejected frames (by message and reason) of this link's receiver."""
         return self.receiver.counts
 
-    def flush_log(self) -> int:
-        """Write the frames queued since the last flush to the log; return how many."""
-        pending = self._pending_log
-        if not pending:
-            return 0
-        self._pending_log = []
-        if self.log is not None:
-            write = self.log.on_message_received
-            for msg in pending:
-                write(msg)
-        return len(pending)
-
     # ---------------------------------------------------------------- bus access
-
-    def _recv(self, timeout: float) -> can.Message | None:
-        try:
-            msg = self.bus.recv(timeout=timeout)
-        except BUS_ERRORS as exc:
-            raise TransportError(f"receiving from the CAN bus failed: {exc}") from exc
-        if msg is not None:
-            self.frames_received += 1
-            if self.log is not None:
-                self._pending_log.append(msg)
-        return msg
 
     def _send(self, msg: can.Message) -> float:
         if self._closed:
@@ -279,22 +241,8 @@ class CanLinkBase:
 
     # ---------------------------------------------------------------- life cycle
 
-    def close(self) -> None:
-        """Flush the log queue and refuse further sends. Safe to call twice.
-
-        The bus and the log writer belong to the caller, who closes them.
-        """
-        if self._closed:
-            return
+    def _before_close(self) -> None:
         self._heartbeat.stop()      # kernel: lets the last state (e.g. "stopping") go out first
-        self._closed = True
-        self.flush_log()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def stats(self) -> dict[str, object]:
         """Frame counts for metrics.json."""
