@@ -13,7 +13,8 @@ no controller law, loop or telemetry.
 Imports allowed: controller.errors, controller.params, hil.errors, hil.can.busconfig,
     hil.can.native.protocol, hil.can.native.receiver, hil.can.native.heartbeat,
     hil.can.native.sensor_set,
-    plant_emulator.plant, plant_emulator.sensors, plant_emulator.faults, hil.can.canopen.rig,
+    plant_emulator.plant, plant_emulator.serving, plant_emulator.sensors, plant_emulator.faults,
+    hil.can.canopen.rig,
     plant_emulator.rig
 Imports forbidden: rerun, canopen
 """

@@ -92,7 +92,6 @@ or a thread beside the controller in ``hil demo`` and the tests); :meth:`close` 
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -113,13 +112,14 @@ from plant_emulator.node.frames import EmulatorFrames
 from plant_emulator.node.timing import TIMING_MODES
 from plant_emulator.node.valve import EmulatedValve
 from plant_emulator.plant import HydraulicArmPlant
+from plant_emulator.serving import ServedNode
 from plant_emulator.sensors import SensorModel
 
 HEARTBEAT_PERIOD_S = 0.1
 """EmulatorHeartbeat cycle in wall time (DBC GenMsgCycleTime 100 ms)."""
 
 
-class EmulatorNode:
+class EmulatorNode(ServedNode):
     """The truth plant as a CAN node (see the module docstring for the protocol).
 
     Args:
@@ -158,7 +158,7 @@ class EmulatorNode:
         faults: FaultSchedule | None = None,
     ) -> None:
         self._log: can.io.generic.MessageWriter | None = None
-        self._closed = False
+        self._init_serving()
         try:
             timing_cls = TIMING_MODES[mode]
         except KeyError:
@@ -214,8 +214,6 @@ class EmulatorNode:
         self._heartbeat = HeartbeatSender(
             bus, "EMULATOR", self.heartbeat_period_s, node_state=self.valve.node_state,
             send=lambda msg: self._send(msg, "EmulatorHeartbeat"), clock=clock)
-        self._stop = threading.Event()
-        self._running = threading.Lock()
 
         if self.log_path is not None:
             try:
@@ -292,63 +290,18 @@ class EmulatorNode:
         self._due(self._clock())
         return msg is not None
 
-    def run(self, stop_event: threading.Event | None = None, *, duration_s: float | None = None,
-            max_wait_s: float = 0.02) -> dict[str, Any]:
-        """Serve the bus until ``stop_event`` is set, :meth:`close` is called, or plant time
-        reaches ``duration_s``.
+    def _finished(self, duration_s: float) -> bool:
+        return self._timing.finished(duration_s)
 
-        Args:
-            stop_event: set it (from a signal handler or another thread) to stop.
-            duration_s: stop once this much plant time has passed (None: never).
-            max_wait_s: longest single wait, so a stop is noticed within about that time.
-
-        Returns:
-            :attr:`stats` at the end.
-
-        Raises:
-            TransportError: the bus failed.
-        """
-        stop = stop_event if stop_event is not None else threading.Event()
-        with self._running:
-            if self._closed:
-                return self.stats
-            self.start()
-            while not (stop.is_set() or self._stop.is_set()):
-                if duration_s is not None and self._timing.finished(duration_s):
-                    break
-                self.step_once(max_wait_s)
-        return self.stats
-
-    def close(self) -> None:
-        """Stop :meth:`run`, send a last heartbeat (``stopping``) and close the log.
-
-        Safe to call twice and from another thread than :meth:`run`'s; the bus is left
-        open (its owner shuts it down).
-        """
-        if self._closed:
-            return
-        self._stop.set()
-        got = self._running.acquire(timeout=5.0)  # let run() finish its pass
+    def _release(self) -> None:
+        """A last heartbeat (``stopping``, sent only if the node started), then the log."""
         try:
-            if self._closed:
-                return
-            self._closed = True
-            try:
-                self._heartbeat.stop("stopping")  # sent only if the node started
-            except TransportError:
-                pass  # the bus is gone; the log still closes
-            if self._log is not None:
-                log, self._log = self._log, None
-                log.stop()
-        finally:
-            if got:
-                self._running.release()
-
-    def __enter__(self) -> EmulatorNode:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+            self._heartbeat.stop("stopping")
+        except TransportError:
+            pass  # the bus is gone; the log still closes
+        if self._log is not None:
+            log, self._log = self._log, None
+            log.stop()
 
     # ------------------------------------------------------------------ statistics
 

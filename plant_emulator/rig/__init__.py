@@ -9,8 +9,8 @@ answers each SYNC with the synchronous transmit PDOs, and advances the plant one
 per SYNC (lockstep) or with the wall clock (real time).
 
 Imports allowed: controller.errors, controller.params, controller.types, hil.errors,
-    hil.can.busconfig, hil.can.canopen, plant_emulator.plant, plant_emulator.sensors,
-    plant_emulator.faults
+    hil.can.busconfig, hil.can.canopen, plant_emulator.plant, plant_emulator.serving,
+    plant_emulator.sensors, plant_emulator.faults
 Imports forbidden: rerun, cantools
 """
 

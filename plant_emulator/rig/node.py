@@ -25,7 +25,6 @@ sent or received goes to ``log_path`` (python-can's writer by suffix).
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -41,6 +40,7 @@ from hil.can.canopen.rig import RigFile
 from hil.errors import TransportError
 from plant_emulator.faults import FaultInjector, FaultSchedule
 from plant_emulator.plant import HydraulicArmPlant
+from plant_emulator.serving import ServedNode
 from plant_emulator.rig.devices import EmulatedDevice, EmulatedValve, make_device
 from plant_emulator.sensors import SensorModel
 
@@ -48,7 +48,7 @@ SYNC_COB_ID = 0x080
 MODES = ("lockstep", "realtime")
 
 
-class RigEmulatorNode:
+class RigEmulatorNode(ServedNode):
     """The truth plant behind the rig's CANopen devices (see the module docstring).
 
     Args:
@@ -121,9 +121,7 @@ class RigEmulatorNode:
         self._h = self.period_s / self.substeps
         self.counts = {"syncs": 0, "frames_received": 0, "malformed_frames": 0}
         self._started = False
-        self._closed = False
-        self._stop = threading.Event()
-        self._running = threading.Lock()
+        self._init_serving()
         self._truth_sample()
 
     # ------------------------------------------------------------------ running
@@ -173,46 +171,18 @@ class RigEmulatorNode:
             device.poll(now)
         return msg is not None
 
-    def run(self, stop_event: threading.Event | None = None, *, duration_s: float | None = None,
-            max_wait_s: float = 0.01) -> dict[str, Any]:
-        """Serve the bus until ``stop_event`` is set, :meth:`close` is called, or plant
-        time reaches ``duration_s``. Returns :attr:`stats`.
+    #: The longest single wait of :meth:`run`'s passes.
+    max_wait_s = 0.01
 
-        Raises:
-            TransportError: the bus failed.
-        """
-        stop = stop_event if stop_event is not None else threading.Event()
-        with self._running:
-            if self._closed:
-                return self.stats
-            self.start()
-            while not (stop.is_set() or self._stop.is_set()):
-                if duration_s is not None and self.plant.t >= duration_s * (1.0 - 1e-12):
-                    break
-                self.step_once(max_wait_s)
-        return self.stats
+    def _finished(self, duration_s: float) -> bool:
+        return self.plant.t >= duration_s * (1.0 - 1e-12)
 
-    def close(self) -> None:
-        """Stop :meth:`run` and close the log (the bus stays open); safe to call twice."""
-        if self._closed:
-            return
-        self._stop.set()
-        got = self._running.acquire(timeout=5.0)
-        try:
-            self._closed = True
-            if self._log is not None:
-                log, self._log = self._log, None
-                self.network.log = None
-                log.stop()
-        finally:
-            if got:
-                self._running.release()
-
-    def __enter__(self) -> RigEmulatorNode:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def _release(self) -> None:
+        """The log (the network's sends stop going to it)."""
+        if self._log is not None:
+            log, self._log = self._log, None
+            self.network.log = None
+            log.stop()
 
     # ------------------------------------------------------------------ plant and SYNC
 

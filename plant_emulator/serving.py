@@ -1,0 +1,95 @@
+"""The life cycle of an emulator node that serves a bus in one thread: run, stop, close.
+
+Both emulator nodes (the native protocol's :class:`~plant_emulator.node.EmulatorNode` and
+the CANopen rig's :class:`~plant_emulator.rig.RigEmulatorNode`) serve the bus the same
+way: :meth:`ServedNode.run` loops over the node's ``step_once`` until a stop event is set,
+:meth:`ServedNode.close` is called or plant time reaches a duration; ``close`` (from any
+thread, twice if need be) stops the loop, waits for its pass to end, then lets the node
+release what it holds (its last heartbeat, its log). The bus belongs to the caller.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+
+class ServedNode:
+    """``run`` and ``close`` over a node's ``start``, ``step_once``, ``_finished`` and ``_release``."""
+
+    #: The longest single wait of ``run``'s passes: a stop is noticed within about that.
+    max_wait_s = 0.02
+
+    def _init_serving(self) -> None:
+        self._closed = False
+        self._stop = threading.Event()
+        self._running = threading.Lock()
+
+    # what a node provides
+    def start(self) -> None:
+        raise NotImplementedError
+
+    def step_once(self, timeout_s: float) -> bool:
+        raise NotImplementedError
+
+    def _finished(self, duration_s: float) -> bool:
+        """Whether plant time has reached ``duration_s``."""
+        raise NotImplementedError
+
+    def _release(self) -> None:
+        """What the node lets go at close (under the run lock, once)."""
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    # the life cycle
+    def run(self, stop_event: threading.Event | None = None, *, duration_s: float | None = None,
+            max_wait_s: float | None = None) -> dict[str, Any]:
+        """Serve the bus until ``stop_event`` is set, :meth:`close` is called, or plant time
+        reaches ``duration_s``.
+
+        Args:
+            stop_event: set it (from a signal handler or another thread) to stop.
+            duration_s: stop once this much plant time has passed (None: never).
+            max_wait_s: longest single wait (default :attr:`max_wait_s`).
+
+        Returns:
+            :attr:`stats` at the end.
+
+        Raises:
+            TransportError: the bus failed.
+        """
+        stop = stop_event if stop_event is not None else threading.Event()
+        wait = self.max_wait_s if max_wait_s is None else max_wait_s
+        with self._running:
+            if self._closed:
+                return self.stats
+            self.start()
+            while not (stop.is_set() or self._stop.is_set()):
+                if duration_s is not None and self._finished(duration_s):
+                    break
+                self.step_once(wait)
+        return self.stats
+
+    def close(self) -> None:
+        """Stop :meth:`run` and release the node's log (and last heartbeat). Safe to call
+        twice and from another thread than :meth:`run`'s; the bus is left open."""
+        if self._closed:
+            return
+        self._stop.set()
+        got = self._running.acquire(timeout=5.0)  # let run() finish its pass
+        try:
+            if self._closed:
+                return
+            self._closed = True
+            self._release()
+        finally:
+            if got:
+                self._running.release()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
