@@ -72,6 +72,12 @@ class Tolerances:
     """And its zeta by this much (absolute)."""
     supply_tolerance_fs: float = 0.005
     """The supply may read off its nominal by this fraction of full scale beyond the class."""
+    delay_tolerance_periods: float = 0.5
+    """The spool's fitted delay may differ from the scenario's by this many periods (lockstep)."""
+    realtime_delay_tolerance_periods: float = 2.5
+    """In real time: a sample's age and a command's wait for its SYNC add to the delay the
+    loop sees (the emulated rig in process: 0.3-1.7 periods over the scenario's one, eight
+    runs)."""
 
 
 @dataclass(frozen=True)
@@ -244,43 +250,67 @@ def on_period_grid(log: dict[str, np.ndarray], period_s: float) -> dict[str, np.
 
 
 def spool_response(commands_v: np.ndarray, spool_gain_m_per_v: float, f_n_hz: float, zeta: float,
-                   delay_periods: int, period_s: float) -> np.ndarray:
+                   delay_periods: float, period_s: float, oversample: int = 1) -> np.ndarray:
     """x_v at each sample of a linear second-order spool (f_n, zeta) whose command k_i u acts
-    ``delay_periods`` late, zero-order hold over each period: the sample k taken before
-    command k acts, as the loop does."""
+    ``delay_periods`` late (to 1 / ``oversample`` of a period), zero-order hold over each
+    period: the sample k taken before command k acts, as the loop does."""
     from scipy.linalg import expm
     from scipy.signal import lfilter
 
+    h = period_s / oversample
     wn = 2.0 * math.pi * f_n_hz
     a = np.array([[0.0, 1.0], [-wn * wn, -2.0 * zeta * wn]])
-    m = expm(np.block([[a, np.array([[0.0], [wn * wn]])], [np.zeros((1, 3))]]) * period_s)
+    m = expm(np.block([[a, np.array([[0.0], [wn * wn]])], [np.zeros((1, 3))]]) * h)
     phi, gam = m[:2, :2], m[:2, 2]
-    # x_{k+1} = phi x_k + gam c_k, sample x_k[0]: as a filter of c,
+    # x_{j+1} = phi x_j + gam c_j, sample x_j[0]: as a filter of c,
     # (gam0 z^-1 + (phi01 gam1 - phi11 gam0) z^-2) / (1 - tr(phi) z^-1 + det(phi) z^-2)
     num = [0.0, gam[0], phi[0, 1] * gam[1] - phi[1, 1] * gam[0]]
     den = [1.0, -(phi[0, 0] + phi[1, 1]), phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]]
-    xc = spool_gain_m_per_v * np.concatenate([np.zeros(delay_periods), commands_v])[:len(commands_v)]
-    return lfilter(num, den, xc)
+    fine = np.repeat(np.asarray(commands_v, dtype=float), oversample)
+    shift = int(round(delay_periods * oversample))
+    xc = spool_gain_m_per_v * np.concatenate([np.zeros(shift), fine])[:len(fine)]
+    return lfilter(num, den, xc)[::oversample]
+
+
+#: The fractional delay's resolution in :func:`fit_spool` (a tenth of a period).
+DELAY_OVERSAMPLE = 10
 
 
 def fit_spool(commands_v: np.ndarray, x_v_m: np.ndarray, spool_gain_m_per_v: float, period_s: float,
               max_delay_periods: int = 5, start_hz: tuple[float, ...] = (20.0, 60.0)) -> dict[str, float]:
-    """f_n, zeta and the whole-period delay that best explain the reported spool positions
-    (least squares over f_n and zeta from each start for each delay, the best kept)."""
+    """f_n, zeta and the delay that best explain the reported spool positions: least squares
+    over f_n and zeta from each start for each whole-period delay, then the delay refined to a
+    tenth of a period within one period of the best (a real-time loop's delay is not whole)."""
     from scipy.optimize import least_squares
 
     ok = np.isfinite(x_v_m)
-    best: dict[str, float] | None = None
-    for d in range(max_delay_periods + 1):
-        def residual(p: np.ndarray) -> np.ndarray:
-            return (spool_response(commands_v, spool_gain_m_per_v, p[0], p[1], d, period_s) - x_v_m)[ok]
-        for f0 in start_hz:
-            fit = least_squares(residual, x0=[f0, 0.7], bounds=([2.0, 0.05], [0.45 / period_s, 5.0]),
+
+    def fit_at(d: float, starts, oversample: int) -> dict[str, float]:
+        best: dict[str, float] | None = None
+        for f0, z0 in starts:
+            def residual(p: np.ndarray) -> np.ndarray:
+                return (spool_response(commands_v, spool_gain_m_per_v, p[0], p[1], d, period_s,
+                                       oversample) - x_v_m)[ok]
+            fit = least_squares(residual, x0=[f0, z0], bounds=([2.0, 0.05], [0.45 / period_s, 5.0]),
                                 x_scale=[10.0, 0.1])
             rms = float(np.sqrt(np.mean(fit.fun ** 2)))
             if best is None or rms < best["rms_m"]:
-                best = {"f_n_hz": float(fit.x[0]), "zeta": float(fit.x[1]), "delay_periods": d, "rms_m": rms}
-    assert best is not None
+                best = {"f_n_hz": float(fit.x[0]), "zeta": float(fit.x[1]), "delay_periods": float(d),
+                        "rms_m": rms}
+        assert best is not None
+        return best
+
+    whole = min((fit_at(d, [(f, 0.7) for f in start_hz], 1) for d in range(max_delay_periods + 1)),
+                key=lambda f: f["rms_m"])
+    best = whole
+    start = [(whole["f_n_hz"], whole["zeta"])]
+    for i in range(-DELAY_OVERSAMPLE + 1, DELAY_OVERSAMPLE):
+        d = whole["delay_periods"] + i / DELAY_OVERSAMPLE
+        if i == 0 or d < 0.0:
+            continue
+        fit = fit_at(d, start, DELAY_OVERSAMPLE)
+        if fit["rms_m"] < best["rms_m"] * (1.0 - 1e-9):
+            best = fit
     return best
 
 
@@ -289,10 +319,11 @@ def fit_spool(commands_v: np.ndarray, x_v_m: np.ndarray, spool_gain_m_per_v: flo
 
 def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
           aborted: str | None = None, tolerances: Tolerances | None = None,
-          protocol: str = "canopen") -> tuple[list[Check], Evidence]:
+          protocol: str = "canopen", realtime: bool = False) -> tuple[list[Check], Evidence]:
     """Every check of a commissioning run (see the module docstring), and the evidence.
 
-    ``log`` is :attr:`PulseProgram.log`; ``protocol`` (``canopen`` or ``native``) words the fixes.
+    ``log`` is :attr:`PulseProgram.log`; ``protocol`` (``canopen`` or ``native``) words the
+    fixes; ``realtime``: the log comes from a real-time loop (the spool's delay judged so).
     """
     tol = tolerances if tolerances is not None else Tolerances()
     period = scenario.timing.control_period_s
@@ -487,16 +518,18 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
         values = {**fit, "scenario_f_n_hz": sp.natural_frequency_hz, "scenario_zeta": sp.damping_ratio,
                   "scenario_delay_periods": sp.transport_delay_periods}
         df = fit["f_n_hz"] / sp.natural_frequency_hz - 1.0
+        delay_tol = tol.realtime_delay_tolerance_periods if realtime else tol.delay_tolerance_periods
         bad = (abs(df) > tol.spool_frequency_tolerance
                or abs(fit["zeta"] - sp.damping_ratio) > tol.spool_damping_tolerance
-               or fit["delay_periods"] != sp.transport_delay_periods)
+               or abs(fit["delay_periods"] - sp.transport_delay_periods) > delay_tol)
         text = (f"f_n {fit['f_n_hz']:.1f} Hz ({100 * df:+.0f} %), zeta {fit['zeta']:.2f}, delay "
-                f"{fit['delay_periods']} periods; the scenario's {sp.natural_frequency_hz:g} Hz, "
+                f"{fit['delay_periods']:.1f} periods; the scenario's {sp.natural_frequency_hz:g} Hz, "
                 f"{sp.damping_ratio:g}, {sp.transport_delay_periods}")
         checks.append(Check("spool", not bad, text, values=values,
                             fix=(f"[spool] and [arc.valve] natural_frequency_hz = {fit['f_n_hz']:.1f}, "
                                  f"damping_ratio = {fit['zeta']:.2f}, transport_delay_periods = "
-                                 f"{fit['delay_periods']} in the scenario (hil commission --fix)") if bad else None))
+                                 f"{round(fit['delay_periods'])} in the scenario (hil commission --fix)")
+                            if bad else None))
     else:
         checks.append(Check("spool", True, "the valve does not report its spool (0x6301)", skipped=True))
     return checks, evidence

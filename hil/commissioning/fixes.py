@@ -81,7 +81,7 @@ def propose_fixes(checks: list[Check], scenario: Scenario, rig_path: Path | None
     if sp is not None and not sp.ok and not sp.skipped:
         v = sp.values
         keys = {"natural_frequency_hz": round(v["f_n_hz"], 1), "damping_ratio": round(v["zeta"], 2),
-                "transport_delay_periods": int(v["delay_periods"])}
+                "transport_delay_periods": int(round(v["delay_periods"]))}
         tables = {"spool": dict(keys)}
         if scenario.arc.valve.model != "static":
             tables["arc.valve"] = dict(keys)

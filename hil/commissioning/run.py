@@ -100,7 +100,8 @@ def run_commission(options: NodeOptions, *, emulate: bool = False, bus_config: d
     if aborted is None and ran_s < plan.duration_s - 0.01:
         aborted = f"the run stopped after {ran_s:.2f} s of the pulses' {plan.duration_s:.2f} s"
     protocol = "canopen" if options.rig is not None else "native"
-    checks, evidence = judge(log, scenario, plan, aborted, tolerances, protocol=protocol)
+    checks, evidence = judge(log, scenario, plan, aborted, tolerances, protocol=protocol,
+                             realtime=options.mode == "realtime")
     fixes = propose_fixes(checks, scenario, options.rig)
     written: list[Path] = []
     if fix_path is not None:

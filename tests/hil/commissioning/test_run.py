@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import pytest
-
 import json
 from pathlib import Path
+
+import pytest
 
 from controller.params import load_scenario, paper_scenario_path
 from hil.can.canopen.rig import load_rig, shipped_rig_path
@@ -56,8 +56,11 @@ def test_native_names_a_slower_spool_and_writes_the_corrected_scenario(tmp_path,
 
 
 @pytest.mark.slow
-def test_the_shipped_rig_passes_natively(tmp_path, capsys):
-    status = main(["commission", "--emulate", "--seed", "9", "--out", str(tmp_path / "runs")])
+def test_the_shipped_rig_passes_natively_in_real_time(tmp_path, capsys):
+    """Real time, as on a rig: the samples judged on the period's grid, the spool's delay
+    with the loop's own (1.5-2.7 periods where the scenario says 1, five runs here)."""
+    status = main(["commission", "--emulate", "--mode", "realtime", "--seed", "9",
+                   "--out", str(tmp_path / "runs")])
     out = capsys.readouterr().out
     assert status == 0, out
     assert "hil commission: no problem" in out and "PROBLEM" not in out
