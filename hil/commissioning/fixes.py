@@ -127,20 +127,27 @@ def write_fix(fixes: list[Fix], path: Path, *, rig_path: Path | None, scenario_p
             for fix in scenario_fixes:
                 for table, keys in fix.scenario_keys.items():
                     lines += ["", f"[{table}]"] + [f"{k} = {_toml(v)}" for k, v in keys.items()]
-            target.write_text("\n".join(lines) + "\n")
+            _write(target, "\n".join(lines) + "\n")
         written.append(target)
     return written
 
 
 def _write_checked(path: Path, text: str, loader) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
+    _write(tmp, text)
     try:
         loader(tmp)
     except Exception as exc:
         tmp.unlink(missing_ok=True)
         raise ConfigError(f"hil commission --fix: the corrected {path.name} does not load: {exc}") from exc
     os.replace(tmp, path)
+
+
+def _write(path: Path, text: str) -> None:
+    try:
+        path.write_text(text)
+    except OSError as exc:
+        raise ConfigError(f"hil commission --fix: cannot write {path}: {exc.strerror or exc}") from exc
 
 
 def _toml(value: Any) -> str:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import pytest
 
 from controller.params import load_scenario, paper_scenario_path
@@ -62,4 +60,13 @@ def test_offsets_and_odd_scales_are_not_fixed(rig, tmp_path):
               _check("scale", "", power_of_two=None, ratio=1.6)]
     assert propose_fixes(checks, rig, shipped_rig_path()) == []
     assert write_fix([], tmp_path / "x.toml", rig_path=shipped_rig_path(), scenario_path=None) == []
-    assert math.isfinite(1.0)
+    assert not (tmp_path / "x.toml").exists()
+
+
+def test_a_fix_that_cannot_be_written_is_a_clear_error(rig, tmp_path):
+    from controller.errors import ConfigError
+
+    checks = [_check("channels", "P1/P2 swapped", carries={"p1": "p2", "p2": "p1", "ps": "ps"})]
+    fixes = propose_fixes(checks, rig, shipped_rig_path())
+    with pytest.raises(ConfigError, match="cannot write"):
+        write_fix(fixes, tmp_path / "no-such-dir" / "fixed.toml", rig_path=shipped_rig_path(), scenario_path=None)
