@@ -40,7 +40,7 @@ import math
 import threading
 from pathlib import Path
 
-from controller.params import load_scenario
+from controller.params import load_scenario, paper_scenario_path
 from hil.can.busconfig import add_bus_arguments, bus_config_from_args
 from hil.can.canopen.rig import shipped_rig_path
 from hil.commissioning.matrix import run_matrix
@@ -51,7 +51,7 @@ from hil.node.run import stop_on_signals
 from plant_emulator.faults import load_fault_schedule
 
 #: The scenario a commissioning defaults to: the rig's.
-DEFAULT_SCENARIO = Path(__file__).resolve().parents[2] / "controller" / "scenarios" / "rig.toml"
+DEFAULT_SCENARIO = paper_scenario_path().with_name("rig.toml")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -208,14 +208,6 @@ def _lag_s(a: np.ndarray, b: np.ndarray, period_s: float, max_lag: int, min_lag:
     return (best + frac) * period_s, best_c
 
 
-def _detrend(x: np.ndarray) -> np.ndarray:
-    n = np.arange(len(x), dtype=float)
-    if len(x) < 2:
-        return x - x.mean()
-    slope, icpt = np.polyfit(n, x, 1)
-    return x - (slope * n + icpt)
-
-
 def _power_of_two(ratio: float) -> int | None:
     """n where |ratio| is within 5 % of 2**n, n != 0 (a wrong count per revolution)."""
     if not math.isfinite(ratio) or ratio == 0.0:
@@ -411,7 +403,7 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
         evidence.log, evidence.twin = log, twin
 
     # -- polarity (the arm's direction) and scale
-    values = {"gain": g_q}
+    values = {"gain": g_q, "cause": None}
     if not pulsed:
         checks.append(Check("polarity", True, "no pulse ran", skipped=True, values=values))
         checks.append(Check("scale", True, "no pulse ran", skipped=True, values=values))
@@ -422,7 +414,7 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
         elif valve_reversed:
             checks.append(Check("polarity", False, f"u > 0 moves q down (gain {g_q:+.2f}) and the "
                                                    f"pressures agree: the valve's ports, not the encoder",
-                                fix="see channels", values=values))
+                                fix="see channels", values={**values, "cause": "valve_reversed"}))
             log = dict(log, u_v=-log["u_v"])    # the later checks as if the ports were right
             twin = twin_from(float(log["p2_pa"][0]), q_first)
             dq_meas = -dq_meas
@@ -433,7 +425,7 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
                    else "the encoder counts backwards: reverse its code sequence (or negate its scale)")
             checks.append(Check("polarity", False, f"u > 0 moves q down (gain {g_q:+.2f}) while P1 rises "
                                                    f"and P2 falls: the encoder is reversed",
-                                fix=fix, values=values))
+                                fix=fix, values={**values, "cause": "encoder_reversed"}))
             q0 = _mean(log["q_rad"], rest)
             log = dict(log, q_rad=2.0 * q0 - log["q_rad"])   # the later checks with it undone
             evidence.log = log
@@ -448,7 +440,7 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
         else:
             fix = f"the encoder reads {g:.2f}x the arm's motion"
             if n is not None and protocol == "canopen":
-                bits = _encoder_bits(scenario)
+                bits = scenario.sensors.encoder.resolution_bits
                 fix = (f"the encoder counts 2^{n} times the units per revolution its scale assumes: set "
                        f"0x6001 to match the 0x6004 scale, or divide the scale by {2 ** n if n > 0 else 2.0 ** n:g}"
                        + (f" ({bits + n} bits, not {bits})" if bits else ""))
@@ -535,10 +527,6 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
     return checks, evidence
 
 
-def _encoder_bits(scenario: Scenario) -> int:
-    return scenario.sensors.encoder.resolution_bits
-
-
 def _angle_after_pressures(log: dict[str, np.ndarray], scenario: Scenario,
                            dyn: np.ndarray) -> tuple[float, float]:
     """How late (s) the angle's acceleration (its second difference, smoothed) follows the one
@@ -553,10 +541,12 @@ def _angle_after_pressures(log: dict[str, np.ndarray], scenario: Scenario,
     sel = dyn & np.isfinite(torque) & np.isfinite(q)
     if sel.sum() < 100:
         return math.nan, math.nan
+    from scipy.signal import detrend
+
     smooth = np.ones(15) / 15.0
-    a_p = _detrend(np.convolve(torque[sel] / arm.inertia_kg_m2, smooth, mode="same"))
+    a_p = detrend(np.convolve(torque[sel] / arm.inertia_kg_m2, smooth, mode="same"))
     a_q = np.convolve(np.gradient(np.gradient(q[sel], period), period), smooth, mode="same")
-    a_q = _detrend(np.convolve(a_q, smooth, mode="same"))
+    a_q = detrend(np.convolve(a_q, smooth, mode="same"))
     a_p = np.convolve(a_p, smooth, mode="same")
     edge = len(smooth)
     max_lag = int(round(0.08 / period))
@@ -596,7 +586,8 @@ def _latency(log, twin, t, w, scenario: Scenario, tol: Tolerances, rest, dyn, pu
     p1_late = values["p1_onset_late_s"] if math.isfinite(values["p1_onset_late_s"]) else 0.0
     excess_q = q_lag - expected_q + p1_late
     values["q_late_s"] = excess_q
-    if abs(excess_q) > tol.latency_tolerance_s:
+    values["q_late_problem"] = abs(excess_q) > tol.latency_tolerance_s
+    if values["q_late_problem"]:
         problems.insert(0, f"the angle is {1e3 * excess_q:+.1f} ms later than the scenario's plant "
                            f"(its encoder latency {1e3 * enc.latency_s:g} ms)")
         fixes.insert(0, f"[sensors.encoder] latency_s = {max(0.0, enc.latency_s + excess_q):.4f} in the "

@@ -63,7 +63,7 @@ def propose_fixes(checks: list[Check], scenario: Scenario, rig_path: Path | None
                                  (" node IDs" if same else " roles (the devices differ)"), tuple(edits)))
     enc = rig.node("encoder") if rig is not None else None
     pol = by.get("polarity")
-    if enc is not None and pol is not None and not pol.ok and "encoder is reversed" in pol.finding:
+    if enc is not None and pol is not None and not pol.ok and pol.values.get("cause") == "encoder_reversed":
         fixes.append(Fix("polarity", "negate the encoder's 0x6004 scale", ((enc.name, "scale_0x6004", -1.0),)))
     sc = by.get("scale")
     if enc is not None and sc is not None and not sc.ok and sc.values.get("power_of_two") is not None:
@@ -71,12 +71,10 @@ def propose_fixes(checks: list[Check], scenario: Scenario, rig_path: Path | None
         fixes.append(Fix("scale", f"divide the encoder's 0x6004 scale by 2^{n}",
                          ((enc.name, "scale_0x6004", 2.0 ** -n),)))
     lat = by.get("latency")
-    if lat is not None and not lat.ok and abs(lat.values.get("q_late_s", 0.0)) > 0.0:
-        excess = lat.values["q_late_s"]
-        if "the angle is" in lat.finding:
-            value = round(max(0.0, scenario.sensors.encoder.latency_s + excess), 4)
-            fixes.append(Fix("latency", f"the encoder's latency {value:g} s in the scenario",
-                             scenario_keys={"sensors.encoder": {"latency_s": value}}))
+    if lat is not None and not lat.ok and lat.values.get("q_late_problem"):
+        value = round(max(0.0, scenario.sensors.encoder.latency_s + lat.values["q_late_s"]), 4)
+        fixes.append(Fix("latency", f"the encoder's latency {value:g} s in the scenario",
+                         scenario_keys={"sensors.encoder": {"latency_s": value}}))
     sp = by.get("spool")
     if sp is not None and not sp.ok and not sp.skipped:
         v = sp.values

@@ -14,20 +14,7 @@ import numpy as np
 from controller.params import Scenario
 from hil.commissioning.checks import Check, Evidence
 from hil.commissioning.program import PulsePlan
-
-
-def _plain(value: Any) -> Any:
-    """JSON-safe: numpy scalars as numbers, NaN and infinities as None."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        f = float(value)
-        return f if math.isfinite(f) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
+from hil.node.rundir import json_safe
 
 
 def write_report(json_path: Path, figure_path: Path, checks: list[Check], evidence: Evidence, fixes: list,
@@ -45,7 +32,7 @@ def write_report(json_path: Path, figure_path: Path, checks: list[Check], eviden
         "channels_corrected": evidence.corrected,
         "samples": len(evidence.t_rel_s),
     }
-    json_path.write_text(json.dumps(_plain(report), indent=2) + "\n")
+    json_path.write_text(json.dumps(json_safe(report), indent=2) + "\n")
     try:
         _figure(figure_path, checks, evidence, scenario)
     except ImportError:

@@ -68,6 +68,13 @@ def run_lockstep(controller: Controller, link: PlantLink, n_steps: int,
             on_step(k)
 
 
+def _next_slot(slot_s: float, t_s: float, period_s: float) -> float:
+    """The first slot of the ``period_s`` grid after ``t_s`` from ``slot_s`` (skipped slots skipped)."""
+    while slot_s <= t_s + 1e-9:
+        slot_s += period_s
+    return slot_s
+
+
 def _run_lockstep_telemetry(controller: Controller, link: PlantLink, n_steps: int,
                             recorder: Recorder | None, on_step: Callable[[int], None] | None,
                             telemetry: TelemetrySink,
@@ -93,15 +100,12 @@ def _run_lockstep_telemetry(controller: Controller, link: PlantLink, n_steps: in
             if on_step is not None:
                 on_step(k)
             continue
-        can = None
+        can = supervision = None
         if stats is not None and sample.t_s >= next_can - 1e-9:
-            while next_can <= sample.t_s + 1e-9:      # on the 0.1 s grid, skipped slots skipped
-                next_can += CAN_TELEMETRY_PERIOD_S
+            next_can = _next_slot(next_can, sample.t_s, CAN_TELEMETRY_PERIOD_S)
             can = stats()
-        supervision = None
         if take_supervision is not None and sample.t_s >= next_supervision - 1e-9:
-            while next_supervision <= sample.t_s + 1e-9:
-                next_supervision += SUPERVISION_TELEMETRY_PERIOD_S
+            next_supervision = _next_slot(next_supervision, sample.t_s, SUPERVISION_TELEMETRY_PERIOD_S)
             supervision = take_supervision()
         push(sample, command, signals,
              {"read_s": (t1 - t0) * 1e-9, "step_s": (t2 - t1) * 1e-9, "write_s": (t3 - t2) * 1e-9,

@@ -74,7 +74,7 @@ class RunDirectory:
 
     def write_metrics(self, metrics: dict[str, Any]) -> Path:
         path = self.path / METRICS_NAME
-        path.write_text(json.dumps(_json_safe(metrics), indent=2, sort_keys=False) + "\n")
+        path.write_text(json.dumps(json_safe(metrics), indent=2, sort_keys=False) + "\n")
         return path
 
     def write_summary(self, text: str) -> Path:
@@ -164,16 +164,16 @@ def read_recording(path: str | Path) -> Recording:
     return Recording(out)
 
 
-def _json_safe(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
     """Replace non-finite floats by None (strict JSON) and stringify unknown objects."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
+        return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     if isinstance(value, (np.floating, np.integer)):
-        return _json_safe(value.item())
+        return json_safe(value.item())
     if value is None or isinstance(value, (bool, int, str)):
         return value
     return str(value)

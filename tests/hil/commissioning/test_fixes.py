@@ -34,7 +34,8 @@ def test_a_supply_on_a_chamber_port_moves_the_roles_where_the_devices_differ(rig
 
 
 def test_encoder_sign_and_power_of_two_scale_edit_its_0x6004_scale(rig, tmp_path):
-    checks = [_check("polarity", "the encoder is reversed"), _check("scale", "", power_of_two=1)]
+    checks = [_check("polarity", "the encoder is reversed", cause="encoder_reversed"),
+              _check("scale", "", power_of_two=1)]
     fixes = propose_fixes(checks, rig, shipped_rig_path())
     [path] = write_fix(fixes, tmp_path / "fixed.toml", rig_path=shipped_rig_path(), scenario_path=None)
     scale = lambda r: r.node("encoder").pdo("q")[1].scale      # noqa: E731
@@ -44,7 +45,7 @@ def test_encoder_sign_and_power_of_two_scale_edit_its_0x6004_scale(rig, tmp_path
 
 def test_latency_and_spool_go_into_a_corrected_scenario(rig, tmp_path):
     scenario_path = paper_scenario_path().with_name("rig.toml")
-    checks = [_check("latency", "the angle is +20.0 ms later", q_late_s=0.02),
+    checks = [_check("latency", "the angle is +20.0 ms later", q_late_s=0.02, q_late_problem=True),
               _check("spool", "f_n 35", f_n_hz=35.04, zeta=0.71, delay_periods=1)]
     fixes = propose_fixes(checks, rig, None)
     [path] = write_fix(fixes, tmp_path / "fixed-scenario.toml", rig_path=None, scenario_path=scenario_path)
