@@ -3,7 +3,8 @@
 A page holding the line ``<!-- cli-reference: MODULE:FUNCTION -->`` gets, in its place, the
 ``--help`` of the parser that ``MODULE.FUNCTION()`` returns and of every subcommand below it
 (one heading each, so ``cli.md#hil-run`` is a link), through Sphinx's ``source-read`` event:
-the page is never edited by hand and cannot fall behind the code.
+the page is never edited by hand and cannot fall behind the code (it is read again on every
+build, also an incremental one).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import argparse
 import importlib
 import os
 import re
+from pathlib import Path
 
 MARKER = re.compile(r"^<!-- cli-reference: ([\w.]+):(\w+) -->$", re.MULTILINE)
 WIDTH = "100"       # argparse wraps to $COLUMNS: fixed, so a build does not depend on the terminal
@@ -52,6 +54,13 @@ def _source_read(app, docname: str, source: list[str]) -> None:
     source[0] = MARKER.sub(replace, source[0])
 
 
+def _always_outdated(app, env, added, changed, removed) -> list[str]:
+    """The pages with a marker are read again on every build: the parsers may have changed."""
+    return [doc for doc in env.found_docs
+            if MARKER.search(Path(env.doc2path(doc)).read_text(encoding="utf-8"))]
+
+
 def setup(app):
     app.connect("source-read", _source_read)
+    app.connect("env-get-outdated", _always_outdated)
     return {"parallel_read_safe": True, "parallel_write_safe": True}
