@@ -14,6 +14,12 @@ the terms of the law for telemetry.
 Discretisation: at each step the estimates are first advanced over the elapsed time with
 the rates computed at the previous step (explicit Euler) and clipped into their boxes
 (the discrete form of the projections (24), (28)); then the law is evaluated.
+
+The law's arithmetic is compiled (:mod:`controller.kernels`: :func:`~controller.kernels.arc_law`
+is the implementation, eqs. 24-45 line by line); this class packs the design model and the
+gains into the kernel's parameter array once, keeps the state in its state array, evaluates
+the reference (a Python callable) and turns the kernel's codes into MeasurementError. The
+readable law the kernel is held to, bit for bit, is tests/controller/reference_arc.py.
 """
 
 from __future__ import annotations
@@ -21,16 +27,9 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+from controller import kernels
 from controller.errors import MeasurementError
-from controller.model import (
-    FlowTerms,
-    arm_geometry,
-    dxp_dq_m_per_rad,
-    flow_terms_from_roots,
-    friction_n,
-    friction_n_and_derivative,
-    orifice_roots,
-)
+from controller.model import arm_geometry
 from controller.params import (
     ArcParams,
     ArmParams,
@@ -46,13 +45,8 @@ from controller.types import Measurement, ValveCommand
 REGION_NEG, REGION_BAND, REGION_POS = -1, 0, 1
 
 
-def project_rate(value: float, rate: float, lo: float, hi: float) -> float:
-    """Discontinuous projection of eqs. (24) and (28): no rate pushing out of [lo, hi]."""
-    if value >= hi and rate > 0.0:
-        return 0.0
-    if value <= lo and rate < 0.0:
-        return 0.0
-    return rate
+#: Discontinuous projection of eqs. (24) and (28): no rate pushing out of [lo, hi] (compiled).
+project_rate = kernels.project_rate
 
 
 class ArcSignals(NamedTuple):
@@ -103,6 +97,10 @@ class _RegionModel(NamedTuple):
         return self.slope * u + self.offset - self.target
 
 
+_arc_law = kernels.arc_law
+_check_measurement = kernels.check_measurement
+
+
 class AdaptiveRobustController:
     """Adaptive robust backstepping controller, eqs. (24)-(45), with the errata of the notes.
 
@@ -117,6 +115,9 @@ class AdaptiveRobustController:
         start_blend_s: bumpless start: activated away from x_1d, the controller tracks a
             reference from the measured angle blended into x_1d over this long
             (:func:`controller.trajectory.start_from`; 0: x_1d from the first step).
+
+    The state lives in the kernel's array; :attr:`theta_hat`, :attr:`z_hat` and :attr:`d_hat`
+    read it as lists of floats (and set it, for tests and replays).
     """
 
     def __init__(self, *, arm: ArmParams, cylinder: CylinderParams, supply: SupplyParams,
@@ -135,51 +136,65 @@ class AdaptiveRobustController:
         self._ki = valve.spool_gain_m_per_v
         self._u_band = controller_eps_m / valve.spool_gain_m_per_v   # eps in volts (note 5)
         self._u_max = valve.u_max_v
-        self._ac = cylinder.area2_m2 / cylinder.area1_m2
-        self._mgl = arm.mass_kg * arm.gravity_m_s2 * arm.l4_m
-        self._gamma1 = gains.gamma1 if friction_compensation else 0.0
-        self._gamma2 = gains.gamma2 if friction_compensation else 0.0
-        theta_m = [hi - lo for lo, hi in zip(gains.theta_min, gains.theta_max)]
-        self._theta_m_norm = math.sqrt(sum(d * d for d in theta_m))
-        self._theta1_m, self._theta2_m = theta_m[0], theta_m[1]
-        self._z_m = gains.z_max_rad - gains.z_min_rad
-        p_margin = 0.5 * supply.supply_pressure_pa
-        self._p_lo = supply.return_pressure_pa - p_margin
-        self._p_hi = supply.supply_pressure_pa + p_margin
-        dist = gains.disturbance
-        self._d1n_on = dist.gamma_d1n_pa_per_rad > 0.0
-        self._d2n_on = dist.gamma_d2n_per_s2 > 0.0
+        self._P = self._parameters()
+        self._O = kernels.new_array(kernels.O_COUNT)
         self.reset()
+        kernels.warm_up(self._P, self._S)        # compiled or loaded now, never inside a loop
+
+    def _parameters(self, **valve_aware):
+        """The kernel's parameter array (:func:`controller.kernels.pack_arc_parameters`)."""
+        return kernels.pack_arc_parameters(
+            arm=self.arm, cylinder=self.cylinder, supply=self.supply, friction=self.friction,
+            valve=self.valve, gains=self.gains, controller_eps_m=self.eps_m,
+            controller_valve_mode=self.valve_mode,
+            friction_compensation=self.friction_compensation, **valve_aware)
 
     # ------------------------------------------------------------------ state
 
     def reset(self) -> None:
         """Back to the initial estimates theta_hat(0), z_hat(0)."""
-        g = self.gains
-        self.theta_hat = list(g.theta_hat0)
-        z0 = g.z_hat0_rad if self.friction_compensation else 0.0
-        self.z_hat = [z0, z0]
-        self._rates_theta = [0.0] * 6
-        self._rates_z = [0.0, 0.0]
-        #: Beyond the paper: the adapted lumped disturbances (D1n_hat Pa, D2n_hat Pa/s).
-        self.d_hat = [0.0, 0.0]
-        self._rates_d = [0.0, 0.0]
-        self._d_started = False
-        #: Compensating signals of the valve-aware law's command filter (0 in the paper's law):
-        #: the adaptation runs on the compensated errors e2 - xi2, e3 - xi3.
-        self._xi2 = 0.0
-        self._xi3 = 0.0
-        self._t_prev: float | None = None
+        self._S = kernels.initial_state(self.gains, self.friction_compensation)
         self._reference: Reference | None = None     # set at the first step (bumpless start)
+        self._stepped = False
         self._signals: ArcSignals | None = None
-        self._side_model: _RegionModel | None = None
-        self._last_model: _RegionModel | None = None   # the region model of the last input
-        self._lever = math.nan                          # dx_p/dq where the law last was
+
+    @property
+    def theta_hat(self) -> list[float]:
+        """theta_hat (eq. 20's six parameters) now."""
+        return self._S[kernels.S_TH:kernels.S_TH + 6].tolist()
+
+    @theta_hat.setter
+    def theta_hat(self, values) -> None:
+        self._S[kernels.S_TH:kernels.S_TH + 6] = [float(v) for v in values]
+
+    @property
+    def z_hat(self) -> list[float]:
+        """The dual friction observer's (z1_hat, z2_hat) of eq. (27) now (rad)."""
+        return self._S[kernels.S_Z1:kernels.S_Z2 + 1].tolist()
+
+    @z_hat.setter
+    def z_hat(self, values) -> None:
+        self._S[kernels.S_Z1:kernels.S_Z2 + 1] = [float(v) for v in values]
+
+    @property
+    def d_hat(self) -> list[float]:
+        """Beyond the paper: the adapted lumped disturbances (D1n_hat Pa, D2n_hat Pa/s)."""
+        return self._S[kernels.S_D1N:kernels.S_D2N + 1].tolist()
 
     @property
     def signals(self) -> ArcSignals | None:
         """The terms of the law at the last step (None before the first step)."""
+        if self._signals is None and self._stepped:
+            self._signals = self._law_signals()
         return self._signals
+
+    def _law_signals(self) -> ArcSignals:
+        o = self._O.tolist()
+        return ArcSignals(
+            t=o[0], q_d=o[1], e1=o[2], e2=o[3], e3=o[4], alpha2=o[5], alpha2_dot=o[6],
+            theta_hat=tuple(o[7:13]), z_hat1=o[13], z_hat2=o[14], u_a=o[15], u_s=o[16],
+            u_unsat=o[17], u=o[18], saturated=o[19] != 0.0, region=int(o[20]),
+            d1n_hat=o[21], d2n_hat=o[22])
 
     @property
     def reference(self) -> Reference | None:
@@ -188,80 +203,29 @@ class AdaptiveRobustController:
 
     # ------------------------------------------------------------------ law
 
-    def _advance_estimates(self, t: float) -> None:
-        if self._t_prev is None:
-            self._t_prev = t
-            return
-        dt = t - self._t_prev
-        if dt < 0.0:
-            raise MeasurementError(f"{self.name}: time went backwards ({self._t_prev} -> {t})")
-        self._t_prev = t
-        if dt == 0.0:
-            return
-        g = self.gains
-        th = self.theta_hat
-        for i in range(6):
-            v = th[i] + dt * self._rates_theta[i]
-            lo, hi = g.theta_min[i], g.theta_max[i]
-            th[i] = lo if v < lo else hi if v > hi else v
-        if self.friction_compensation:
-            lo, hi = g.z_min_rad, g.z_max_rad
-            for i in range(2):
-                v = self.z_hat[i] + dt * self._rates_z[i]
-                self.z_hat[i] = lo if v < lo else hi if v > hi else v
-        if self._d1n_on or self._d2n_on:
-            dist = g.disturbance
-            for i, bound in enumerate((dist.d1n_max_pa, dist.d2n_max_pa_per_s)):
-                v = self.d_hat[i] + dt * self._rates_d[i]
-                self.d_hat[i] = -bound if v < -bound else bound if v > bound else v
-
-    def _check(self, m: Measurement) -> None:
-        # the sum is finite only if every value is (and none is absurdly large)
-        if not math.isfinite(m.q_rad + m.dq_rad_s + m.ddq_rad_s2 + m.p1_pa + m.p2_pa):
+    def _raise(self, code: int, t: float, m: Measurement) -> None:
+        if code == kernels.TIME_BACKWARDS:
+            raise MeasurementError(f"{self.name}: time went backwards "
+                                   f"({float(self._S[kernels.S_TPREV])} -> {t})")
+        if code == kernels.NOT_FINITE:
             raise MeasurementError(f"{self.name}: measurement is not finite: {m}")
-        if not self.arm.q_min_rad <= m.q_rad <= self.arm.q_max_rad:
+        if code == kernels.ANGLE_OUT:
             raise MeasurementError(
                 f"{self.name}: arm angle {math.degrees(m.q_rad):.3f} deg is outside the workspace "
                 f"{math.degrees(self.arm.q_min_rad):.1f} .. {math.degrees(self.arm.q_max_rad):.1f} deg")
-        for label, p in (("P1", m.p1_pa), ("P2", m.p2_pa)):
-            if not self._p_lo <= p <= self._p_hi:
-                raise MeasurementError(f"{self.name}: {label} = {p:.0f} Pa is outside the physical "
-                                       f"range {self._p_lo:.0f} .. {self._p_hi:.0f} Pa")
+        label, p = ("P1", m.p1_pa) if code == kernels.P1_OUT else ("P2", m.p2_pa)
+        lo, hi = float(self._P[kernels.A_PLO]), float(self._P[kernels.A_PHI])
+        raise MeasurementError(f"{self.name}: {label} = {p:.0f} Pa is outside the physical "
+                               f"range {lo:.0f} .. {hi:.0f} Pa")
+
+    def _check(self, m: Measurement) -> None:
+        code = _check_measurement(m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa, self._P)
+        if code:
+            self._raise(code, math.nan, m)
 
     def _alpha2_robust(self, x1: float, x2: float, z1: float, z2: float, e2: float) -> float:
         """alpha_2s2 of eq. (36) (0 when the nonlinear robust terms are off)."""
-        rb = self.gains.robust
-        inv = 1.0 / (self.cylinder.area1_m2 * dxp_dq_m_per_rad(x1, self.arm))
-        f3, f4, f5 = inv, friction_n(x2, self.friction) * inv, x2 * inv
-        phi2_norm = math.sqrt((z1 * f3) ** 2 + (z2 * f4) ** 2 + f5 * f5)
-        h = (self._theta_m_norm * phi2_norm + self._theta1_m * self._z_m * abs(f3)
-             + self._theta2_m * self._z_m * abs(f4) + rb.delta1)
-        return -h * h / (4.0 * rb.eps2) * e2
-
-    def _region_model(self, region: int, roots: tuple[float, float, float, float], v1: float,
-                      v2: float, motion: float, f8: float, alpha2_dot: float, e3: float) -> _RegionModel:
-        if region == REGION_POS:
-            s_pos, s_neg = 1.0, 0.0
-        elif region == REGION_NEG:
-            s_pos, s_neg = 0.0, 1.0
-        else:                        # x_v = 0: s(eps) for both (0 for a deadzone's -eps)
-            s_pos = s_neg = 1.0 if self._signed_eps >= 0.0 else 0.0
-        w: FlowTerms = flow_terms_from_roots(roots, s_pos, s_neg, self._signed_eps, self._kq)
-        ac = self._ac
-        f6 = w.w1 / v1 + ac * w.w3 / v2
-        f7 = (w.w2 / v1 + ac * w.w4 / v2) - motion
-        th = self.theta_hat
-        th4min = self.gains.theta_min[3]
-        f6_ua = (alpha2_dot - th[4] * f7 + th[5] * f8) / th[3]
-        us = -self.gains.k3_per_s * e3                                  # u_s1, eq. (39)
-        rb = self.gains.robust
-        if rb.enabled:                                                  # u_s2, eq. (42)
-            phi3_norm = math.sqrt(f6_ua * f6_ua + f7 * f7 + f8 * f8)
-            h = self._theta_m_norm * phi3_norm + rb.delta2
-            us += -h * h / (4.0 * rb.eps3) * e3
-        return _RegionModel(region=region, f6=f6, f7=f7, f8=f8, slope=th[3] * f6, offset=th[4] * f7,
-                            target=alpha2_dot + th[5] * f8 + th[3] / th4min * us,
-                            f6_ua=f6_ua, us_total=us)
+        return kernels.alpha2_robust(x1, x2, z1, z2, e2, self._P)
 
     def solve_input(self, x1: float, x2: float, p1: float, p2: float, alpha2_dot: float,
                     e3: float, geometry: tuple[float, float, float, float] | None = None,
@@ -277,33 +241,13 @@ class AdaptiveRobustController:
         and never dividing by a zero slope (the deadzone band, where f6 = 0). The result
         is monotone in the target. u is +-inf when no region reaches the target.
         ``geometry`` is :func:`controller.model.arm_geometry` at ``x1`` if the caller has it.
+        With the current theta_hat; the kernel :func:`controller.kernels.solve_input` is the law's.
         """
-        cyl = self.cylinder
-        lever, _slope, v1, v2 = geometry or arm_geometry(x1, self.arm, cyl)
-        motion = (cyl.area1_m2 / v1 + self._ac * cyl.area2_m2 / v2) * lever * x2
-        f8 = (1.0 / v1 + self._ac / v2) * (p1 - p2)
-        roots = orifice_roots(p1, p2, self.supply)
-        band = self._region_model(REGION_BAND, roots, v1, v2, motion, f8, alpha2_dot, e3)
-        ub = self._u_band
-        if band.residual(0.0) <= 0.0:        # target at or above the rate at u = 0: u >= 0
-            side = self._region_model(REGION_POS, roots, v1, v2, motion, f8, alpha2_dot, e3)
-            pieces = ((0.0, ub, band), (ub, math.inf, side))
-            sign = 1.0
-        else:
-            side = self._region_model(REGION_NEG, roots, v1, v2, motion, f8, alpha2_dot, e3)
-            pieces = ((0.0, -ub, band), (-ub, -math.inf, side))
-            sign = -1.0
-        self._side_model = side
-        for start, end, model in pieces:
-            if start == end:
-                continue
-            if sign * model.residual(start) >= 0.0:
-                return start, model
-            if model.slope > 0.0:
-                u = (model.target - model.offset) / model.slope
-                if sign * u <= sign * end:
-                    return u, model
-        return sign * math.inf, side
+        lever, _slope, v1, v2 = geometry or arm_geometry(x1, self.arm, self.cylinder)
+        th = self.theta_hat
+        u, model, _side = kernels.solve_input(x1, x2, p1, p2, alpha2_dot, e3, lever, v1, v2,
+                                              th[3], th[4], th[5], self._P)
+        return u, _RegionModel(int(model[0]), *model[1:])
 
     def step(self, t: float, measurement: Measurement) -> ValveCommand:
         """One control period: the law (39) at time ``t`` (s) for ``measurement``.
@@ -312,133 +256,31 @@ class AdaptiveRobustController:
             MeasurementError: the measurement is not finite, the arm is outside its
                 workspace, a pressure is far outside [Pr, Ps], or time went backwards.
         """
-        self._check(measurement)
-        return self._law(t, measurement)
-
-    def _law(self, t: float, measurement: Measurement) -> ValveCommand:
-        """The law of :meth:`step` on a measurement already checked."""
-        if self._reference is None:
-            self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
-        self._advance_estimates(t)
-        g, arm, cyl = self.gains, self.arm, self.cylinder
-        x1, x2, acc = measurement.q_rad, measurement.dq_rad_s, measurement.ddq_rad_s2
-        p1, p2 = measurement.p1_pa, measurement.p2_pa
-        th = self.theta_hat
-        z1, z2 = self.z_hat
-        k1, k2 = g.k1_per_s, g.k2_pa_s_per_rad
-        ref = self._reference(t)
-
-        # Step 1, eq. (31): e1, alpha1, e2 and the known rates of alpha1.
-        e1 = x1 - ref.q
-        alpha1 = ref.dq - k1 * e1
-        e2 = x2 - alpha1
-        alpha1_dot = ref.ddq - k1 * (x2 - ref.dq)
-        alpha1_ddot = ref.dddq - k1 * (acc - ref.ddq)
-
-        # f1..f5 of eq. (20) through D = A1 dx_p/dq; N(x2) of eq. (8) and its slope.
-        geometry = arm_geometry(x1, arm, cyl)
-        lever, lever_slope = geometry[0], geometry[1]
-        self._lever = lever
-        a1 = cyl.area1_m2
-        inv = 1.0 / (a1 * lever)
-        n, n_slope = friction_n_and_derivative(x2, self.friction)
-        f3, f4, f5 = inv, n * inv, x2 * inv
-
-        # The adaptation's error: e2 (the paper), less the command filter's share (xi2) in the
-        # valve-aware law (Farrell et al. 2009: compensated tracking errors).
-        e2a = e2 - self._xi2
-
-        # Dual observer (27) with learning functions (45), plus sign on eta_2 (erratum 1).
-        if self.friction_compensation:
-            eta1 = x2 - n * z1 - self._gamma1 * f3 * e2a
-            eta2 = x2 - n * z2 + self._gamma2 * f4 * e2a
-            z1_dot = project_rate(z1, eta1, g.z_min_rad, g.z_max_rad)
-            z2_dot = project_rate(z2, eta2, g.z_min_rad, g.z_max_rad)
-        else:
-            z1_dot = z2_dot = 0.0
-
-        # theta_1..3 adapt on tau = phi2 e2 (phi3 is 0 there), phi2 of eq. (35); eq. (25).
-        gam = g.gamma_rates
-        th1_dot = project_rate(th[0], gam[0] * (-z1 * f3) * e2a, g.theta_min[0], g.theta_max[0])
-        th2_dot = project_rate(th[1], gam[1] * (z2 * f4) * e2a, g.theta_min[1], g.theta_max[1])
-        th3_dot = project_rate(th[2], gam[2] * (-f5) * e2a, g.theta_min[2], g.theta_max[2])
-
-        # alpha_2 of eq. (33) as G / D - k2 e2 with G = J alpha1_dot + m g L4 cos + friction model.
-        phi = x1 + arm.beta0_rad
-        big_g = (arm.inertia_kg_m2 * alpha1_dot + self._mgl * math.cos(phi)
-                 + th[0] * z1 - th[1] * n * z2 + th[2] * x2)
-        alpha2 = big_g * inv - k2 * e2
-        # alpha_2_dot exactly along the known flow (reading note 7): chain rule.
-        big_g_dot = (arm.inertia_kg_m2 * alpha1_ddot - self._mgl * math.sin(phi) * x2
-                     + th1_dot * z1 + th[0] * z1_dot
-                     - th2_dot * n * z2 - th[1] * n_slope * acc * z2
-                     - th[1] * n * z2_dot
-                     + th3_dot * x2 + th[2] * acc)
-        d_dot = a1 * lever_slope * x2
-        alpha2_dot = (big_g_dot - big_g * d_dot * inv) * inv - k2 * (acc - alpha1_dot)
-        if g.robust.enabled:
-            # alpha_2s2 of eq. (36); its rate by a central difference along the same flow.
-            alpha2 += self._alpha2_robust(x1, x2, z1, z2, e2)
-            h = 1e-6
-            e2_dot = acc - alpha1_dot
-            fwd = self._alpha2_robust(x1 + h * x2, x2 + h * acc, z1 + h * z1_dot, z2 + h * z2_dot,
-                                      e2 + h * e2_dot)
-            bwd = self._alpha2_robust(x1 - h * x2, x2 - h * acc, z1 - h * z1_dot, z2 - h * z2_dot,
-                                      e2 - h * e2_dot)
-            alpha2_dot += (fwd - bwd) / (2.0 * h)
-        dist = g.disturbance
-        if self._d1n_on and self._d_started is False:
-            # A bumpless start: the arm is held by the load pressure in force, so D1n_hat(0)
-            # is what makes e3(0) = 0 (within its box); the paper's theta_hat(0) is a guess
-            # too. On an arm heavier or lighter than the design's the first command then does
-            # not kick (measured: 4.8 V at t = 0 on identify-bench's draw 5 without it).
-            bound = dist.d1n_max_pa
-            self.d_hat[0] = max(-bound, min(bound, alpha2 - (p1 - self._ac * p2)))
-        self._d_started = True
-        d1n, d2n = self.d_hat
-        if self._d1n_on:
-            # Beyond the paper: alpha_2 less the adapted lumped disturbance of eq. (34), its rate
-            # the adaptation's own (theta7_hat' = gamma_d1n e2, projected).
-            d1n_dot = project_rate(d1n, dist.gamma_d1n_pa_per_rad * e2, -dist.d1n_max_pa, dist.d1n_max_pa)
-            alpha2 -= d1n
-            alpha2_dot -= d1n_dot
-        else:
-            d1n_dot = 0.0
-
-        # Step 2: e3 = P_L - alpha_2 and the law (39), solved in its own spool region.
-        e3 = (p1 - self._ac * p2) - alpha2
-        e3a = e3 - self._xi3
-        if self._d2n_on:
-            # Beyond the paper: the pressure rate the law asks for, less the adapted lumped
-            # disturbance of eq. (40) (theta8_hat' = gamma_d2n e3, projected).
-            d2n_dot = project_rate(d2n, dist.gamma_d2n_per_s2 * e3, -dist.d2n_max_pa_per_s,
-                                   dist.d2n_max_pa_per_s)
-            u_unsat, model = self.solve_input(x1, x2, p1, p2, alpha2_dot - d2n, e3, geometry)
-        else:
-            d2n_dot = 0.0
-            u_unsat, model = self.solve_input(x1, x2, p1, p2, alpha2_dot, e3, geometry)
-        u = max(-self._u_max, min(self._u_max, u_unsat))
-        saturated = u != u_unsat
-        if saturated:                        # clipped on the side the target lies on
-            model = self._side_model
-        self._last_model = model
-        if model.f6 > 0.0:
-            u_a = model.f6_ua / model.f6
-            u_s = model.us_total / (g.theta_min[3] * model.f6)
-        else:
-            u_a, u_s = 0.0, 0.0
-
-        # theta_4..6 adapt on tau = phi3 e3, phi3 of eq. (41).
-        th4_dot = project_rate(th[3], gam[3] * model.f6_ua * e3a, g.theta_min[3], g.theta_max[3])
-        th5_dot = project_rate(th[4], gam[4] * model.f7 * e3a, g.theta_min[4], g.theta_max[4])
-        th6_dot = project_rate(th[5], gam[5] * (-model.f8) * e3a, g.theta_min[5], g.theta_max[5])
-        self._rates_theta = [th1_dot, th2_dot, th3_dot, th4_dot, th5_dot, th6_dot]
-        self._rates_z = [z1_dot, z2_dot]
-        self._rates_d = [d1n_dot, d2n_dot]
-
-        self._signals = ArcSignals(
-            t=t, q_d=ref.q, e1=e1, e2=e2, e3=e3, alpha2=alpha2, alpha2_dot=alpha2_dot,
-            theta_hat=tuple(th), z_hat1=z1, z_hat2=z2, u_a=u_a, u_s=u_s,
-            u_unsat=u_unsat, u=u, saturated=saturated, region=model.region,
-            d1n_hat=d1n, d2n_hat=d2n)
+        m = measurement
+        reference = self._reference
+        if reference is None:
+            self._check(m)
+            reference = self._reference = start_from(self.trajectory, t, m.q_rad, self.start_blend_s)
+        r = reference(t)
+        code, u, saturated, _u_unsat = _arc_law(
+            t, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa, r.q, r.dq, r.ddq, r.dddq,
+            True, self._P, self._S, self._O)
+        if code:
+            self._raise(code, t, m)
+        self._stepped = True
+        self._signals = None
         return ValveCommand(u_v=u, saturated=saturated)
+
+    def _law(self, t: float, m: Measurement) -> tuple[float, bool]:
+        """The law of :meth:`step` on a measurement already checked: (u_unsat, saturated)."""
+        if self._reference is None:
+            self._reference = start_from(self.trajectory, t, m.q_rad, self.start_blend_s)
+        r = self._reference(t)
+        code, _u, saturated, u_unsat = _arc_law(
+            t, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa, r.q, r.dq, r.ddq, r.dddq,
+            False, self._P, self._S, self._O)
+        if code:
+            self._raise(code, t, m)
+        self._stepped = True
+        self._signals = None
+        return u_unsat, saturated

@@ -27,8 +27,11 @@ from __future__ import annotations
 
 import math
 
-from controller.model import arm_geometry, flow_terms
+from controller import kernels
+from controller.model import arm_geometry
 from controller.params import Scenario
+
+_chamber_rates = kernels.chamber_rates
 
 
 class ChamberModel:
@@ -44,7 +47,11 @@ class ChamberModel:
     def __init__(self, scenario: Scenario, kq: float, signed_eps: float):
         self.arm, self.cyl, self.supply = scenario.arm, scenario.cylinder, scenario.supply
         self.k_i = scenario.valve.spool_gain_m_per_v
-        self.kq, self.signed_eps = kq, signed_eps
+        self.kq, self.signed_eps = float(kq), float(signed_eps)
+        self._P = kernels.pack_chamber_parameters(self.cyl, self.supply)
+        # compiled or loaded now, never inside a loop
+        _chamber_rates(1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, self.k_i, self.kq, self.signed_eps,
+                       self._P)
 
     def geometry(self, q: float) -> tuple[float, float, float, float]:
         """:func:`controller.model.arm_geometry` at ``q``: what :meth:`rates` takes."""
@@ -53,16 +60,11 @@ class ChamberModel:
     def rates(self, geometry: tuple[float, float, float, float], dq: float, p1: float, p2: float,
               x_v: float, theta: tuple[float, ...] | list[float]) -> tuple[float, float]:
         """(P1', P2') in Pa/s at the arm's ``geometry`` (:meth:`geometry`, the same over a
-        period to 1e-5 of a radian) and rate ``dq``, without the extended states."""
-        cyl = self.cyl
+        period to 1e-5 of a radian) and rate ``dq``, without the extended states
+        (compiled: :func:`controller.kernels.chamber_rates`)."""
         lever, _slope, v1, v2 = geometry
-        w = flow_terms(x_v, p1, p2, self.signed_eps, self.kq, self.supply)
-        th5 = theta[4]
-        spool = theta[3] / self.k_i * x_v
-        motion = th5 * lever * dq
-        leak = theta[5] * (p1 - p2)
-        return ((spool * w.w1 + th5 * w.w2 - motion * cyl.area1_m2 - leak) / v1,
-                (-spool * w.w3 - th5 * w.w4 + motion * cyl.area2_m2 + leak) / v2)
+        return _chamber_rates(lever, v1, v2, dq, p1, p2, x_v, theta[3], theta[4], theta[5],
+                              self.k_i, self.kq, self.signed_eps, self._P)
 
 
 class PressureObserver:

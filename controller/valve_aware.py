@@ -44,13 +44,19 @@ model's is what ``hil margins`` measures.
 
 Everything else is the paper's law (:class:`controller.arc.AdaptiveRobustController`), with
 its ablations ARCF and ARCB as they are.
+
+The arithmetic of the law, of the prediction (VA5) and of the compensated errors (VA4) is
+compiled (:mod:`controller.kernels`); the spool observer and the command filter
+(:mod:`controller.valve`) are plain Python. The readable law the kernels are held to, bit for
+bit, is tests/controller/reference_arc.py.
 """
 
 from __future__ import annotations
 
 import math
 
-from controller.arc import AdaptiveRobustController
+from controller import kernels
+from controller.arc import AdaptiveRobustController, ArcSignals
 from controller.errors import MeasurementError
 from controller.params import ValveModelParams
 from controller.pressure_observer import ChamberModel
@@ -74,11 +80,11 @@ class ValveAwareArc(AdaptiveRobustController):
 
     def __init__(self, *, valve_model: ValveModelParams, period_s: float,
                  chamber_model: ChamberModel, **kwargs):
-        super().__init__(**kwargs)
-        vm = valve_model
-        self.valve_model = vm
+        self.valve_model = vm = valve_model
         self.period_s = period_s
         self.delay_periods = vm.transport_delay_periods
+        super().__init__(**kwargs)
+        self._P = self._parameters(valve_model=vm, period_s=period_s)
         self.spool = SpoolObserver(self._ki, vm.natural_frequency_hz, vm.damping_ratio,
                                    vm.transport_delay_periods, period_s, vm.spool_observer_hz)
         #: The command filter at the spool's own dynamics makes its inverse the identity: the
@@ -90,47 +96,46 @@ class ValveAwareArc(AdaptiveRobustController):
             f_hz, zeta = vm.natural_frequency_hz, vm.damping_ratio
         self.command_filter = CommandFilter(f_hz, zeta, period_s, self._ki * self._u_max, vm.max_rate_m_s)
         self.chambers = chamber_model
-        self._k3_closed = self.gains.k3_per_s / self.gains.theta_min[3]   # times theta4_hat
         self._substeps = vm.prediction_substeps
+        self._path_x = kernels.new_array(self.delay_periods + 1)
 
     def reset(self) -> None:
         super().reset()
         if hasattr(self, "spool"):
             self.spool.reset()
             self.command_filter.reset()
-        self.xi = [0.0, 0.0, 0.0]
         self._t_sample: float | None = None
         self._command: ValveCommand | None = None
+        self._va_signals: tuple | None = None
         self.prediction: tuple[float, Measurement] | None = None
+
+    @property
+    def xi(self) -> list[float]:
+        """The compensated errors' filter states (xi1, xi2, xi3) of (VA4)."""
+        return self._S[kernels.S_XI1:kernels.S_XI3 + 1].tolist()
+
+    @property
+    def signals(self) -> ArcSignals | None:
+        if self._signals is None and self._va_signals is not None:
+            q_d, u_unsat, u, saturated, x_vd, x_c, x_v_hat = self._va_signals
+            self._signals = self._law_signals()._replace(
+                q_d=q_d, u_unsat=u_unsat, u=u, saturated=saturated, x_vd=x_vd, x_c=x_c,
+                x_v_hat=x_v_hat)
+        return self._signals
 
     # ------------------------------------------------------------------ prediction (VA5)
 
     def _predict(self, t: float, m: Measurement,
                  path: list[tuple[float, float]]) -> tuple[float, Measurement]:
-        """The law's input d periods ahead: (t + d T, the predicted Measurement)."""
-        q, dq, acc, p1, p2 = m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa
-        theta = self.theta_hat
-        d2n = self.d_hat[1]
-        rates = self.chambers.rates
-        cyl = self.cylinder
-        geometry = self.chambers.geometry(q)           # over d periods q moves 1e-5 rad
-        lever = geometry[0]
-        jerk_per_pa = lever / self.arm.inertia_kg_m2
-        a1, a2 = cyl.area1_m2, cyl.area2_m2
-        n = self._substeps
-        h = self.period_s / n
-        for k in range(self.delay_periods):
-            x0, x1 = path[k][0], path[k + 1][0]
-            for j in range(n):
-                x_v = x0 + (x1 - x0) * (j + 0.5) / n
-                r1, r2 = rates(geometry, dq, p1, p2, x_v, theta)
-                r1 += d2n                              # the load pressure's share is P1's
-                jerk = jerk_per_pa * (a1 * r1 - a2 * r2)
-                q += h * dq + 0.5 * h * h * acc
-                dq += h * acc
-                acc += h * jerk
-                p1 += h * r1
-                p2 += h * r2
+        """The law's input d periods ahead: (t + d T, the predicted Measurement)
+        (:func:`controller.kernels.predict`)."""
+        px = self._path_x
+        for k, (x, _v) in enumerate(path):
+            px[k] = x
+        ch = self.chambers
+        q, dq, acc, p1, p2 = kernels.predict(m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa,
+                                             px, self.arm.inertia_kg_m2, ch.k_i, ch.kq,
+                                             ch.signed_eps, self._P, self._S)
         return (t + self.delay_periods * self.period_s,
                 Measurement(q, dq, acc, p1, p2, m.ps_pa, path[-1][0]))
 
@@ -164,15 +169,12 @@ class ValveAwareArc(AdaptiveRobustController):
         path = spool.predicted()
         if self._reference is None:               # anchored at the sample, not the prediction
             self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
-        self._xi2, self._xi3 = self.xi[1], self.xi[2]
         t_law, m_law = self._predict(t, measurement, path) if self.delay_periods else (t, measurement)
         #: What the law stepped with: the time and the state predicted d periods ahead.
         self.prediction = (t_law, m_law)
-        self._law(t_law, m_law)
-        law = self._signals
+        u39, law_saturated = self._law(t_law, m_law)
         # Step 2' (VA1) and the command filter (VA2).
         u_max = self._u_max
-        u39 = law.u_unsat
         x_vd = self._ki * (u_max if u39 > u_max else -u_max if u39 < -u_max else u39)
         cmd = self.command_filter.update(x_vd)
         # Step 3 (VA3): the spool loop, where the command will act.
@@ -183,31 +185,13 @@ class ValveAwareArc(AdaptiveRobustController):
         else:
             u_unsat = x_vd / self._ki
         u = u_max if u_unsat > u_max else -u_max if u_unsat < -u_max else u_unsat
-        saturated = law.saturated or u != u_unsat
+        saturated = law_saturated or u != u_unsat
         # Compensated errors (VA4), one period on.
-        self._advance_xi(self._lever, self._side_slope(), cmd.x - x_vd)
+        kernels.advance_xi(cmd.x - x_vd, self._P, self._S)
         spool.push(u)
-        self._signals = law._replace(q_d=self._reference(t).q, u_unsat=u_unsat, u=u,
-                                     saturated=saturated, x_vd=x_vd, x_c=cmd.x, x_v_hat=x_v_now)
+        self._va_signals = (self._reference(t).q, u_unsat, u, saturated, x_vd, cmd.x, x_v_now)
         self._command = ValveCommand(u_v=u, saturated=saturated)
         return self._command
-
-    def _side_slope(self) -> float:
-        """theta4_hat f6 of the region the law's input lies in (Pa/s per V)."""
-        model = self._last_model
-        return model.slope if model is not None else 0.0
-
-    def _advance_xi(self, lever: float, slope_pa_s_per_v: float, filter_error_m: float) -> None:
-        """xi of (VA4) over one period (explicit Euler); ``lever`` dx_p/dq where the law was."""
-        g = self.gains
-        xi1, xi2, xi3 = self.xi
-        f1 = self.arm.inertia_kg_m2 / (self.cylinder.area1_m2 * lever)
-        h = self.period_s
-        dxi1 = -g.k1_per_s * xi1 + xi2
-        dxi2 = (-g.k2_pa_s_per_rad * xi2 + xi3) / f1
-        dxi3 = (-self._k3_closed * self.theta_hat[3] * xi3
-                + slope_pa_s_per_v / self._ki * filter_error_m)
-        self.xi = [xi1 + h * dxi1, xi2 + h * dxi2, xi3 + h * dxi3]
 
     @property
     def spool_estimate_m(self) -> float:

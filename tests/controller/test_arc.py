@@ -118,7 +118,10 @@ def test_law_inverse_is_consistent_with_its_region_and_monotone(paper, mode, the
     inverse must still be monotone and never divide by zero in the deadzone band.
     """
     ctrl = _arc(paper, eps=1e-5, mode=mode)
-    ctrl.theta_hat[3] = theta4_hat
+    theta = ctrl.theta_hat
+    theta[3] = theta4_hat
+    ctrl.theta_hat = theta
+    assert ctrl.theta_hat[3] == theta4_hat
     x1, x2, p1, p2, a2dot = 0.02, 0.01, 9.2e6, 3.0e6, 0.0
     us = []
     for e3 in np.linspace(-1e6, 1e6, 4001):

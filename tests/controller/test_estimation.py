@@ -476,6 +476,8 @@ def test_bad_estimation_settings_name_the_key(table, message):
 #: The controller's modules that design something once with numpy/scipy (an estimator's gains,
 #: the spool model's discretisation); nothing else in controller/ may import them.
 DESIGN_MODULES = ("estimation.py", "valve.py")
+#: ... but the compiled kernels, whose state and parameters are numpy arrays (numpy only).
+KERNEL_MODULES = ("kernels.py",)
 
 
 def test_only_estimation_imports_numpy_or_scipy_and_only_inside_functions():
@@ -489,6 +491,8 @@ def test_only_estimation_imports_numpy_or_scipy_and_only_inside_functions():
             elif isinstance(node, ast.ImportFrom):
                 names = [node.module or ""]
             else:
+                continue
+            if path.name in KERNEL_MODULES and all(n.split(".")[0] != "scipy" for n in names):
                 continue
             if any(n.split(".")[0] in ("numpy", "scipy") for n in names):
                 assert path.name in DESIGN_MODULES, f"{path.name} imports {names}"

@@ -1,0 +1,663 @@
+"""The ARC law's arithmetic as compiled kernels: eqs. (24)-(45), the valve-aware predictor
+(VA5), the compensated errors (VA4) and the chambers' rates (O1).
+
+:class:`controller.arc.AdaptiveRobustController` and :class:`controller.valve_aware.ValveAwareArc`
+keep their parameters in one float array (:func:`pack_arc_parameters`, indices ``A_*``) and
+their state in another (indices ``S_*``), built at construction, and call these functions
+for every number of the law; the signals of a step land in a third array (indices ``O_*``).
+The functions are plain scalar Python written so that numba compiles them (``@njit``, cached
+on disk beside this module, as :mod:`plant_emulator.kernels`); with ``NUMBA_DISABLE_JIT=1``
+they run as they are, the same source. numba compiles without ``fastmath``, so each operation
+rounds as in Python (IEEE 754 double, no fused multiply-adds), and the operations keep the
+order of the readable law held in ``tests/controller/reference_arc.py``, which the tests hold
+these kernels to bit for bit. Two places need care for that:
+
+* ``x ** 2`` in Python is the C library's ``pow(x, 2.0)``, which differs from ``x * x`` in
+  about one case in a thousand; numba folds a constant exponent into ``x * x``. The square of
+  the law is therefore ``x ** P[A_TWO]`` with 2.0 read from the parameter array (:func:`_sq`),
+  which calls the same ``pow``.
+* Python's ``min(a, b)`` keeps ``a`` unless ``b < a`` (and ``max`` unless ``b > a``), NaN
+  included; :func:`_pymin` and :func:`_pymax` say so.
+
+Pure computation: no clock, no I/O. numpy only for the arrays, allocated once.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+
+def _interpreted(fn):
+    return fn
+
+
+#: numba's own switch: with NUMBA_DISABLE_JIT=1 the kernels run as plain Python (numba is not
+#: imported, as for the plant's kernels).
+if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
+    compiled, COMPILED = _interpreted, False
+else:
+    try:
+        from numba import njit as _njit
+
+        def compiled(fn):
+            """``fn`` compiled by numba (cached on disk beside this module)."""
+            return _njit(cache=True, nogil=True)(fn)
+
+        COMPILED = True
+    except ImportError:                               # pragma: no cover - numba is a dependency
+        compiled, COMPILED = _interpreted, False
+
+# --------------------------------------------------------------------------- the parameter array
+
+(A_TWO, A_J, A_MGL, A_B0, A_Q0, A_L13, A_LSQ, A_L2, A_A1, A_A2, A_V01, A_V02, A_AC,
+ A_QMIN, A_QMAX, A_PLO, A_PHI, A_PS, A_PR, A_KQ, A_SEPS, A_UBAND, A_UMAX, A_KI,
+ A_FRIC, A_GAMMA1, A_GAMMA2, A_K1, A_K2, A_K3,
+ A_TH_MIN, _A1, _A2, _A3, _A4, _A5, A_TH_MAX, _B1, _B2, _B3, _B4, _B5,
+ A_GAM, _C1, _C2, _C3, _C4, _C5,
+ A_ZMIN, A_ZMAX, A_ROBUST, A_DELTA1, A_DELTA2, A_EPS2, A_EPS3, A_TMN, A_T1M, A_T2M, A_ZM,
+ A_D1N_ON, A_D2N_ON, A_GD1N, A_GD2N, A_D1N_MAX, A_D2N_MAX,
+ A_FS, A_FC, A_C1, A_C2, A_C3, A_NRAD, A_G1, A_G3,
+ # the valve-aware law (0 for the paper's)
+ A_PERIOD, A_K3C, A_DELAY, A_SUBSTEPS,
+ A_COUNT) = range(78)
+
+# --------------------------------------------------------------------------- the state array
+
+(S_TH, _S1, _S2, _S3, _S4, _S5, S_Z1, S_Z2, S_RTH, _R1, _R2, _R3, _R4, _R5, S_RZ1, S_RZ2,
+ S_D1N, S_D2N, S_RD1N, S_RD2N, S_DSTARTED, S_XI1, S_XI2, S_XI3, S_TPREV, S_HAS_T, S_LEVER,
+ S_HAS_MODEL, S_MODEL, _M1, _M2, _M3, _M4, _M5, _M6, _M7, _M8,
+ S_SIDE, _N1, _N2, _N3, _N4, _N5, _N6, _N7, _N8,
+ S_COUNT) = range(47)
+
+#: Offsets within a region model (S_MODEL + M_*, S_SIDE + M_*): the pieces of the law that
+#: depend on the spool region (controller.arc._RegionModel's fields, in its order).
+M_REGION, M_F6, M_F7, M_F8, M_SLOPE, M_OFFSET, M_TARGET, M_F6_UA, M_US = range(9)
+
+# --------------------------------------------------------------------------- the signals array
+
+(O_T, O_QD, O_E1, O_E2, O_E3, O_ALPHA2, O_ALPHA2_DOT, O_TH, _O1, _O2, _O3, _O4, _O5,
+ O_Z1, O_Z2, O_UA, O_US, O_UUNSAT, O_U, O_SAT, O_REGION, O_D1N, O_D2N,
+ O_COUNT) = range(24)
+
+#: What the law's kernel returns besides the command: 0 for a step taken, else what was wrong.
+OK, NOT_FINITE, ANGLE_OUT, P1_OUT, P2_OUT, TIME_BACKWARDS = range(6)
+
+REGION_NEG, REGION_BAND, REGION_POS = -1, 0, 1
+
+
+def pack_arc_parameters(*, arm, cylinder, supply, friction, valve, gains, controller_eps_m: float,
+                        controller_valve_mode: str, friction_compensation: bool,
+                        valve_model=None, period_s: float = 0.0) -> np.ndarray:
+    """The law's parameter array (indices ``A_*``) from its design model and gains.
+
+    Every derived constant is computed here, once, in the same operations as the readable law
+    computes it (the reference in tests/controller/reference_arc.py), so the kernels see the
+    same doubles. ``valve_model`` and ``period_s``: the valve-aware law's ([arc.valve]).
+    """
+    from controller.model import _n_series, _series_radius
+
+    P = np.zeros(A_COUNT)
+    signed_eps = controller_eps_m if controller_valve_mode == "backlash" else -controller_eps_m
+    theta_m = [hi - lo for lo, hi in zip(gains.theta_min, gains.theta_max)]
+    p_margin = 0.5 * supply.supply_pressure_pa
+    rb, dist = gains.robust, gains.disturbance
+    g1, g3 = _n_series(friction)
+    values = {
+        A_TWO: 2.0, A_J: arm.inertia_kg_m2, A_MGL: arm.mass_kg * arm.gravity_m_s2 * arm.l4_m,
+        A_B0: arm.beta0_rad, A_Q0: arm.q0_rad, A_L13: arm.l1_m * arm.l3_m,
+        A_LSQ: arm.l1_m ** 2 + arm.l3_m ** 2, A_L2: arm.l2_m,
+        A_A1: cylinder.area1_m2, A_A2: cylinder.area2_m2, A_V01: cylinder.v01_m3,
+        A_V02: cylinder.v02_m3, A_AC: cylinder.area2_m2 / cylinder.area1_m2,
+        A_QMIN: arm.q_min_rad, A_QMAX: arm.q_max_rad,
+        A_PLO: supply.return_pressure_pa - p_margin, A_PHI: supply.supply_pressure_pa + p_margin,
+        A_PS: supply.supply_pressure_pa, A_PR: supply.return_pressure_pa,
+        A_KQ: gains.nominal_flow_gain_m2_per_s_sqrt_pa, A_SEPS: signed_eps,
+        A_UBAND: controller_eps_m / valve.spool_gain_m_per_v, A_UMAX: valve.u_max_v,
+        A_KI: valve.spool_gain_m_per_v, A_FRIC: 1.0 if friction_compensation else 0.0,
+        A_GAMMA1: gains.gamma1 if friction_compensation else 0.0,
+        A_GAMMA2: gains.gamma2 if friction_compensation else 0.0,
+        A_K1: gains.k1_per_s, A_K2: gains.k2_pa_s_per_rad, A_K3: gains.k3_per_s,
+        A_ZMIN: gains.z_min_rad, A_ZMAX: gains.z_max_rad,
+        A_ROBUST: 1.0 if rb.enabled else 0.0, A_DELTA1: rb.delta1, A_DELTA2: rb.delta2,
+        A_EPS2: rb.eps2, A_EPS3: rb.eps3, A_TMN: math.sqrt(sum(d * d for d in theta_m)),
+        A_T1M: theta_m[0], A_T2M: theta_m[1], A_ZM: gains.z_max_rad - gains.z_min_rad,
+        A_D1N_ON: 1.0 if dist.gamma_d1n_pa_per_rad > 0.0 else 0.0,
+        A_D2N_ON: 1.0 if dist.gamma_d2n_per_s2 > 0.0 else 0.0,
+        A_GD1N: dist.gamma_d1n_pa_per_rad, A_GD2N: dist.gamma_d2n_per_s2,
+        A_D1N_MAX: dist.d1n_max_pa, A_D2N_MAX: dist.d2n_max_pa_per_s,
+        A_FS: friction.fs_rad, A_FC: friction.fc_rad, A_C1: friction.c1_s_per_rad,
+        A_C2: friction.c2_s_per_rad, A_C3: friction.c3_s_per_rad,
+        A_NRAD: _series_radius(friction), A_G1: g1, A_G3: g3,
+        A_PERIOD: period_s,
+    }
+    for i in range(6):
+        values[A_TH_MIN + i] = gains.theta_min[i]
+        values[A_TH_MAX + i] = gains.theta_max[i]
+        values[A_GAM + i] = gains.gamma_rates[i]
+    if valve_model is not None:
+        values[A_K3C] = gains.k3_per_s / gains.theta_min[3]
+        values[A_DELAY] = float(valve_model.transport_delay_periods)
+        values[A_SUBSTEPS] = float(valve_model.prediction_substeps)
+    for i, v in values.items():
+        P[i] = float(v)
+    return P
+
+
+def pack_chamber_parameters(cylinder, supply) -> np.ndarray:
+    """The parameter array :func:`chamber_rates` reads (A1, A2, Ps, Pr; the rest 0)."""
+    P = np.zeros(A_COUNT)
+    P[A_TWO] = 2.0
+    P[A_A1], P[A_A2] = cylinder.area1_m2, cylinder.area2_m2
+    P[A_PS], P[A_PR] = supply.supply_pressure_pa, supply.return_pressure_pa
+    return P
+
+
+def new_array(n: int, fill: float = math.nan) -> np.ndarray:
+    """A float array of ``n`` (the signals, the spool's path), allocated once."""
+    return np.full(n, fill)
+
+
+def initial_state(gains, friction_compensation: bool) -> np.ndarray:
+    """The state array at theta_hat(0), z_hat(0), no step taken (indices ``S_*``)."""
+    S = np.zeros(S_COUNT)
+    for i in range(6):
+        S[S_TH + i] = gains.theta_hat0[i]
+    z0 = gains.z_hat0_rad if friction_compensation else 0.0
+    S[S_Z1] = S[S_Z2] = z0
+    S[S_LEVER] = math.nan
+    return S
+
+
+# --------------------------------------------------------------------------- scalar helpers
+
+
+@compiled
+def _sq(x, P):
+    """x ** 2 as Python computes it (the C library's pow; see the module docstring)."""
+    return x ** P[A_TWO]
+
+
+@compiled
+def _pymin(a, b):
+    """Python's min(a, b)."""
+    return b if b < a else a
+
+
+@compiled
+def _pymax(a, b):
+    """Python's max(a, b)."""
+    return b if b > a else a
+
+
+@compiled
+def _clip(v, lo, hi):
+    return lo if v < lo else hi if v > hi else v
+
+
+@compiled
+def signed_sqrt(x):
+    """sqrt(|x|) sgn(x) (eqs. 10, 12, 18)."""
+    return math.sqrt(x) if x >= 0.0 else -math.sqrt(-x)
+
+
+@compiled
+def project_rate(value, rate, lo, hi):
+    """Discontinuous projection of eqs. (24) and (28): no rate pushing out of [lo, hi]."""
+    if value >= hi and rate > 0.0:
+        return 0.0
+    if value <= lo and rate < 0.0:
+        return 0.0
+    return rate
+
+
+@compiled
+def geometry(x1, P):
+    """(dx_p/dq, d^2x_p/dq^2, V1, V2) at q = ``x1``: eqs. (2)-(3) and (9) from one cosine law
+    (:func:`controller.model.arm_geometry`)."""
+    phi = x1 + P[A_Q0]
+    l13 = P[A_L13]
+    length = math.sqrt(P[A_LSQ] - 2.0 * l13 * math.cos(phi))
+    lever = l13 * math.sin(phi) / length
+    xp = length - P[A_L2]
+    return (lever, (l13 * math.cos(phi) - lever * lever) / length,
+            P[A_V01] + P[A_A1] * xp, P[A_V02] - P[A_A2] * xp)
+
+
+@compiled
+def friction_n_and_derivative(x2, P):
+    """(N(x2), dN/dx2) of eq. (8), the series at x2 -> 0 (note 3;
+    :func:`controller.model.friction_n_and_derivative`)."""
+    if abs(x2) < P[A_NRAD]:
+        g1 = P[A_G1]
+        g3 = P[A_G3]
+        return 1.0 / g1 - g3 * x2 * x2 / (g1 * g1), -2.0 * g3 * x2 / (g1 * g1)
+    d = P[A_FS] - P[A_FC]
+    c1 = P[A_C1]
+    c2 = P[A_C2]
+    c3 = P[A_C3]
+    t1 = math.tanh(c1 * x2)
+    t2 = math.tanh(c2 * x2)
+    t3 = math.tanh(c3 * x2)
+    g = d * (t1 - t2) + P[A_FC] * t3
+    dg = d * (c1 * (1.0 - _sq(t1, P)) - c2 * (1.0 - _sq(t2, P))) + P[A_FC] * c3 * (1.0 - _sq(t3, P))
+    return x2 / g, (g - x2 * dg) / (g * g)
+
+
+# --------------------------------------------------------------------------- the law, eqs. (24)-(45)
+
+
+@compiled
+def check_measurement(q, dq, ddq, p1, p2, P):
+    """0 for a measurement the law can take, else NOT_FINITE, ANGLE_OUT, P1_OUT or P2_OUT."""
+    if not math.isfinite(q + dq + ddq + p1 + p2):
+        return NOT_FINITE
+    if not P[A_QMIN] <= q <= P[A_QMAX]:
+        return ANGLE_OUT
+    if not P[A_PLO] <= p1 <= P[A_PHI]:
+        return P1_OUT
+    if not P[A_PLO] <= p2 <= P[A_PHI]:
+        return P2_OUT
+    return OK
+
+
+@compiled
+def alpha2_robust(x1, x2, z1, z2, e2, P):
+    """alpha_2s2 of eq. (36)."""
+    inv = 1.0 / (P[A_A1] * geometry(x1, P)[0])
+    f3 = inv
+    f4 = friction_n_and_derivative(x2, P)[0] * inv
+    f5 = x2 * inv
+    phi2_norm = math.sqrt(_sq(z1 * f3, P) + _sq(z2 * f4, P) + f5 * f5)
+    h = (P[A_TMN] * phi2_norm + P[A_T1M] * P[A_ZM] * abs(f3)
+         + P[A_T2M] * P[A_ZM] * abs(f4) + P[A_DELTA1])
+    return -h * h / (4.0 * P[A_EPS2]) * e2
+
+
+@compiled
+def region_model(region, r1, r2, r3, r4, v1, v2, motion, f8, alpha2_dot, e3, th4, th5, th6, P):
+    """The law's pieces in one spool region: (region, f6, f7, f8, slope, offset, target, f6_ua,
+    u_s1 + u_s2), eqs. (15), (18), (38), (39), (42)."""
+    if region == REGION_POS:
+        s_pos = 1.0
+        s_neg = 0.0
+    elif region == REGION_NEG:
+        s_pos = 0.0
+        s_neg = 1.0
+    else:                        # x_v = 0: s(eps) for both (0 for a deadzone's -eps)
+        s_pos = s_neg = 1.0 if P[A_SEPS] >= 0.0 else 0.0
+    kq = P[A_KQ]
+    seps = P[A_SEPS]
+    w1 = r1 * s_pos + r2 * s_neg
+    w2 = kq * seps * (r1 * s_pos - r2 * s_neg)
+    w3 = r3 * s_pos + r4 * s_neg
+    w4 = kq * seps * (r3 * s_pos - r4 * s_neg)
+    ac = P[A_AC]
+    f6 = w1 / v1 + ac * w3 / v2
+    f7 = (w2 / v1 + ac * w4 / v2) - motion
+    th4min = P[A_TH_MIN + 3]
+    f6_ua = (alpha2_dot - th5 * f7 + th6 * f8) / th4
+    us = -P[A_K3] * e3                                              # u_s1, eq. (39)
+    if P[A_ROBUST] != 0.0:                                          # u_s2, eq. (42)
+        phi3_norm = math.sqrt(f6_ua * f6_ua + f7 * f7 + f8 * f8)
+        h = P[A_TMN] * phi3_norm + P[A_DELTA2]
+        us += -h * h / (4.0 * P[A_EPS3]) * e3
+    return (float(region), f6, f7, f8, th4 * f6, th5 * f7,
+            alpha2_dot + th6 * f8 + th4 / th4min * us, f6_ua, us)
+
+
+@compiled
+def _residual(model, u):
+    return model[M_SLOPE] * u + model[M_OFFSET] - model[M_TARGET]
+
+
+@compiled
+def solve_input(x1, x2, p1, p2, alpha2_dot, e3, lever, v1, v2, th4, th5, th6, P):
+    """The unsaturated input of the law (39), the model of its region and the model of the side
+    the target lies on: (u, model, side) (:meth:`controller.arc.AdaptiveRobustController.solve_input`)."""
+    ac = P[A_AC]
+    motion = (P[A_A1] / v1 + ac * P[A_A2] / v2) * lever * x2
+    f8 = (1.0 / v1 + ac / v2) * (p1 - p2)
+    ps = P[A_PS]
+    pr = P[A_PR]
+    r1 = signed_sqrt(ps - p1)
+    r2 = signed_sqrt(p1 - pr)
+    r3 = signed_sqrt(p2 - pr)
+    r4 = signed_sqrt(ps - p2)
+    band = region_model(REGION_BAND, r1, r2, r3, r4, v1, v2, motion, f8, alpha2_dot, e3,
+                        th4, th5, th6, P)
+    ub = P[A_UBAND]
+    if _residual(band, 0.0) <= 0.0:      # target at or above the rate at u = 0: u >= 0
+        side = region_model(REGION_POS, r1, r2, r3, r4, v1, v2, motion, f8, alpha2_dot, e3,
+                            th4, th5, th6, P)
+        sign = 1.0
+    else:
+        side = region_model(REGION_NEG, r1, r2, r3, r4, v1, v2, motion, f8, alpha2_dot, e3,
+                            th4, th5, th6, P)
+        sign = -1.0
+    # the pieces (0, sign ub, band) and (sign ub, sign inf, side)
+    if 0.0 != sign * ub:
+        if sign * _residual(band, 0.0) >= 0.0:
+            return 0.0, band, side
+        if band[M_SLOPE] > 0.0:
+            u = (band[M_TARGET] - band[M_OFFSET]) / band[M_SLOPE]
+            if sign * u <= sign * (sign * ub):
+                return u, band, side
+    start = sign * ub
+    if start != sign * math.inf:
+        if sign * _residual(side, start) >= 0.0:
+            return start, side, side
+        if side[M_SLOPE] > 0.0:
+            u = (side[M_TARGET] - side[M_OFFSET]) / side[M_SLOPE]
+            if sign * u <= sign * (sign * math.inf):
+                return u, side, side
+    return sign * math.inf, side, side
+
+
+@compiled
+def _store_model(S, at, model):
+    for i in range(9):
+        S[at + i] = model[i]
+
+
+@compiled
+def arc_law(t, x1, x2, acc, p1, p2, rq, rdq, rddq, rdddq, check, P, S, O):
+    """One step of the law (39) at time ``t`` for the measurement (x1, x2, acc, p1, p2) and the
+    reference sample (rq, rdq, rddq, rdddq): the estimates advanced over the elapsed time
+    (explicit Euler, clipped into their boxes: the discrete projections (24), (28)), then the
+    law evaluated; the rates for the next step and the terms of the law (``O``) stored.
+
+    ``check``: the measurement checked first (:func:`check_measurement`). Returns (code, u,
+    saturated, u_unsat): code 0, or what was wrong (nothing of ``S`` changed then).
+    """
+    if check:
+        code = check_measurement(x1, x2, acc, p1, p2, P)
+        if code != OK:
+            return code, 0.0, False, 0.0
+    # the estimates over the elapsed time
+    if S[S_HAS_T] == 0.0:
+        S[S_TPREV] = t
+        S[S_HAS_T] = 1.0
+    else:
+        dt = t - S[S_TPREV]
+        if dt < 0.0:
+            return TIME_BACKWARDS, 0.0, False, 0.0
+        S[S_TPREV] = t
+        if dt != 0.0:
+            for i in range(6):
+                v = S[S_TH + i] + dt * S[S_RTH + i]
+                S[S_TH + i] = _clip(v, P[A_TH_MIN + i], P[A_TH_MAX + i])
+            if P[A_FRIC] != 0.0:
+                for i in range(2):
+                    v = S[S_Z1 + i] + dt * S[S_RZ1 + i]
+                    S[S_Z1 + i] = _clip(v, P[A_ZMIN], P[A_ZMAX])
+            if P[A_D1N_ON] != 0.0 or P[A_D2N_ON] != 0.0:
+                for i in range(2):
+                    bound = P[A_D1N_MAX + i]
+                    v = S[S_D1N + i] + dt * S[S_RD1N + i]
+                    S[S_D1N + i] = -bound if v < -bound else bound if v > bound else v
+    th1 = S[S_TH]
+    th2 = S[S_TH + 1]
+    th3 = S[S_TH + 2]
+    th4 = S[S_TH + 3]
+    th5 = S[S_TH + 4]
+    th6 = S[S_TH + 5]
+    z1 = S[S_Z1]
+    z2 = S[S_Z2]
+    k1 = P[A_K1]
+    k2 = P[A_K2]
+
+    # Step 1, eq. (31): e1, alpha1, e2 and the known rates of alpha1.
+    e1 = x1 - rq
+    alpha1 = rdq - k1 * e1
+    e2 = x2 - alpha1
+    alpha1_dot = rddq - k1 * (x2 - rdq)
+    alpha1_ddot = rdddq - k1 * (acc - rddq)
+
+    # f1..f5 of eq. (20) through D = A1 dx_p/dq; N(x2) of eq. (8) and its slope.
+    lever, lever_slope, v1, v2 = geometry(x1, P)
+    S[S_LEVER] = lever
+    a1 = P[A_A1]
+    inv = 1.0 / (a1 * lever)
+    n, n_slope = friction_n_and_derivative(x2, P)
+    f3 = inv
+    f4 = n * inv
+    f5 = x2 * inv
+
+    # The adaptation's error: e2 less the command filter's share (xi2, valve-aware law).
+    e2a = e2 - S[S_XI2]
+
+    # Dual observer (27) with learning functions (45), plus sign on eta_2 (erratum 1).
+    if P[A_FRIC] != 0.0:
+        eta1 = x2 - n * z1 - P[A_GAMMA1] * f3 * e2a
+        eta2 = x2 - n * z2 + P[A_GAMMA2] * f4 * e2a
+        z1_dot = project_rate(z1, eta1, P[A_ZMIN], P[A_ZMAX])
+        z2_dot = project_rate(z2, eta2, P[A_ZMIN], P[A_ZMAX])
+    else:
+        z1_dot = 0.0
+        z2_dot = 0.0
+
+    # theta_1..3 adapt on tau = phi2 e2, phi2 of eq. (35); eq. (25).
+    g = A_GAM
+    lo = A_TH_MIN
+    hi = A_TH_MAX
+    th1_dot = project_rate(th1, P[g] * (-z1 * f3) * e2a, P[lo], P[hi])
+    th2_dot = project_rate(th2, P[g + 1] * (z2 * f4) * e2a, P[lo + 1], P[hi + 1])
+    th3_dot = project_rate(th3, P[g + 2] * (-f5) * e2a, P[lo + 2], P[hi + 2])
+
+    # alpha_2 of eq. (33) as G / D - k2 e2 with G = J alpha1_dot + m g L4 cos + friction model.
+    phi = x1 + P[A_B0]
+    J = P[A_J]
+    mgl = P[A_MGL]
+    big_g = (J * alpha1_dot + mgl * math.cos(phi)
+             + th1 * z1 - th2 * n * z2 + th3 * x2)
+    alpha2 = big_g * inv - k2 * e2
+    # alpha_2_dot exactly along the known flow (reading note 7): chain rule.
+    big_g_dot = (J * alpha1_ddot - mgl * math.sin(phi) * x2
+                 + th1_dot * z1 + th1 * z1_dot
+                 - th2_dot * n * z2 - th2 * n_slope * acc * z2
+                 - th2 * n * z2_dot
+                 + th3_dot * x2 + th3 * acc)
+    d_dot = a1 * lever_slope * x2
+    alpha2_dot = (big_g_dot - big_g * d_dot * inv) * inv - k2 * (acc - alpha1_dot)
+    if P[A_ROBUST] != 0.0:
+        # alpha_2s2 of eq. (36); its rate by a central difference along the same flow.
+        alpha2 += alpha2_robust(x1, x2, z1, z2, e2, P)
+        h = 1e-6
+        e2_dot = acc - alpha1_dot
+        fwd = alpha2_robust(x1 + h * x2, x2 + h * acc, z1 + h * z1_dot, z2 + h * z2_dot,
+                            e2 + h * e2_dot, P)
+        bwd = alpha2_robust(x1 - h * x2, x2 - h * acc, z1 - h * z1_dot, z2 - h * z2_dot,
+                            e2 - h * e2_dot, P)
+        alpha2_dot += (fwd - bwd) / (2.0 * h)
+    ac = P[A_AC]
+    d1n_on = P[A_D1N_ON] != 0.0
+    if d1n_on and S[S_DSTARTED] == 0.0:
+        # A bumpless start: D1n_hat(0) makes e3(0) = 0 (within its box).
+        bound = P[A_D1N_MAX]
+        S[S_D1N] = _pymax(-bound, _pymin(bound, alpha2 - (p1 - ac * p2)))
+    S[S_DSTARTED] = 1.0
+    d1n = S[S_D1N]
+    d2n = S[S_D2N]
+    if d1n_on:
+        # Beyond the paper: alpha_2 less the adapted lumped disturbance of eq. (34).
+        d1n_dot = project_rate(d1n, P[A_GD1N] * e2, -P[A_D1N_MAX], P[A_D1N_MAX])
+        alpha2 -= d1n
+        alpha2_dot -= d1n_dot
+    else:
+        d1n_dot = 0.0
+
+    # Step 2: e3 = P_L - alpha_2 and the law (39), solved in its own spool region.
+    e3 = (p1 - ac * p2) - alpha2
+    e3a = e3 - S[S_XI3]
+    if P[A_D2N_ON] != 0.0:
+        # Beyond the paper: less the adapted lumped disturbance of eq. (40).
+        d2n_dot = project_rate(d2n, P[A_GD2N] * e3, -P[A_D2N_MAX], P[A_D2N_MAX])
+        u_unsat, model, side = solve_input(x1, x2, p1, p2, alpha2_dot - d2n, e3, lever, v1, v2,
+                                           th4, th5, th6, P)
+    else:
+        d2n_dot = 0.0
+        u_unsat, model, side = solve_input(x1, x2, p1, p2, alpha2_dot, e3, lever, v1, v2,
+                                           th4, th5, th6, P)
+    u_max = P[A_UMAX]
+    u = _pymax(-u_max, _pymin(u_max, u_unsat))
+    saturated = u != u_unsat
+    if saturated:                        # clipped on the side the target lies on
+        model = side
+    _store_model(S, S_MODEL, model)
+    _store_model(S, S_SIDE, side)
+    S[S_HAS_MODEL] = 1.0
+    f6 = model[M_F6]
+    th4min = P[A_TH_MIN + 3]
+    if f6 > 0.0:
+        u_a = model[M_F6_UA] / f6
+        u_s = model[M_US] / (th4min * f6)
+    else:
+        u_a = 0.0
+        u_s = 0.0
+
+    # theta_4..6 adapt on tau = phi3 e3, phi3 of eq. (41).
+    th4_dot = project_rate(th4, P[g + 3] * model[M_F6_UA] * e3a, P[lo + 3], P[hi + 3])
+    th5_dot = project_rate(th5, P[g + 4] * model[M_F7] * e3a, P[lo + 4], P[hi + 4])
+    th6_dot = project_rate(th6, P[g + 5] * (-model[M_F8]) * e3a, P[lo + 5], P[hi + 5])
+    S[S_RTH] = th1_dot
+    S[S_RTH + 1] = th2_dot
+    S[S_RTH + 2] = th3_dot
+    S[S_RTH + 3] = th4_dot
+    S[S_RTH + 4] = th5_dot
+    S[S_RTH + 5] = th6_dot
+    S[S_RZ1] = z1_dot
+    S[S_RZ2] = z2_dot
+    S[S_RD1N] = d1n_dot
+    S[S_RD2N] = d2n_dot
+
+    O[O_T] = t
+    O[O_QD] = rq
+    O[O_E1] = e1
+    O[O_E2] = e2
+    O[O_E3] = e3
+    O[O_ALPHA2] = alpha2
+    O[O_ALPHA2_DOT] = alpha2_dot
+    for i in range(6):
+        O[O_TH + i] = S[S_TH + i]
+    O[O_Z1] = z1
+    O[O_Z2] = z2
+    O[O_UA] = u_a
+    O[O_US] = u_s
+    O[O_UUNSAT] = u_unsat
+    O[O_U] = u
+    O[O_SAT] = 1.0 if saturated else 0.0
+    O[O_REGION] = model[M_REGION]
+    O[O_D1N] = d1n
+    O[O_D2N] = d2n
+    return OK, u, saturated, u_unsat
+
+
+# --------------------------------------------------------------------------- the valve-aware law
+
+
+@compiled
+def chamber_rates(lever, v1, v2, dq, p1, p2, x_v, th4, th5, th6, ki, kq, seps, P):
+    """(P1', P2') of (O1) in Pa/s at the arm's geometry (lever, V1, V2) and rate ``dq``, the
+    spool at ``x_v``, with theta_4..6 (:meth:`controller.pressure_observer.ChamberModel.rates`).
+    ``P`` gives A1, A2, Ps, Pr and 2.0; ``ki``, ``kq``, ``seps``: k_i, k_q and +-eps."""
+    ps = P[A_PS]
+    pr = P[A_PR]
+    s_pos = 1.0 if x_v + seps >= 0.0 else 0.0
+    s_neg = 1.0 if -x_v + seps >= 0.0 else 0.0
+    r1 = signed_sqrt(ps - p1)
+    r2 = signed_sqrt(p1 - pr)
+    r3 = signed_sqrt(p2 - pr)
+    r4 = signed_sqrt(ps - p2)
+    w1 = r1 * s_pos + r2 * s_neg
+    w2 = kq * seps * (r1 * s_pos - r2 * s_neg)
+    w3 = r3 * s_pos + r4 * s_neg
+    w4 = kq * seps * (r3 * s_pos - r4 * s_neg)
+    spool = th4 / ki * x_v
+    motion = th5 * lever * dq
+    leak = th6 * (p1 - p2)
+    return ((spool * w1 + th5 * w2 - motion * P[A_A1] - leak) / v1,
+            (-spool * w3 - th5 * w4 + motion * P[A_A2] + leak) / v2)
+
+
+@compiled
+def predict(q, dq, acc, p1, p2, path_x, inertia, ki, kq, seps, P, S):
+    """The law's input d periods ahead (VA5): (q, dq, ddq, P1, P2) advanced over the delay on
+    the spool's path ``path_x`` (x_v at t(k), ..., t(k + d)), the chambers by (O1) with
+    theta_hat and D2n_hat, the arm by its rate and acceleration (jerk from the pressures' rates).
+    The arm's geometry is held at q's over the delay (it moves 1e-5 rad)."""
+    th4 = S[S_TH + 3]
+    th5 = S[S_TH + 4]
+    th6 = S[S_TH + 5]
+    d2n = S[S_D2N]
+    lever, _slope, v1, v2 = geometry(q, P)
+    jerk_per_pa = lever / inertia
+    a1 = P[A_A1]
+    a2 = P[A_A2]
+    n = int(P[A_SUBSTEPS])
+    h = P[A_PERIOD] / n
+    for k in range(int(P[A_DELAY])):
+        x0 = path_x[k]
+        x1 = path_x[k + 1]
+        for j in range(n):
+            x_v = x0 + (x1 - x0) * (j + 0.5) / n
+            r1, r2 = chamber_rates(lever, v1, v2, dq, p1, p2, x_v, th4, th5, th6, ki, kq, seps, P)
+            r1 += d2n                              # the load pressure's share is P1's
+            jerk = jerk_per_pa * (a1 * r1 - a2 * r2)
+            q += h * dq + 0.5 * h * h * acc
+            dq += h * acc
+            acc += h * jerk
+            p1 += h * r1
+            p2 += h * r2
+    return q, dq, acc, p1, p2
+
+
+@compiled
+def advance_xi(filter_error_m, P, S):
+    """The compensated errors xi of (VA4) over one period (explicit Euler), at the lever where
+    the law was and theta4_hat f6 of the region its input lies in."""
+    xi1 = S[S_XI1]
+    xi2 = S[S_XI2]
+    xi3 = S[S_XI3]
+    f1 = P[A_J] / (P[A_A1] * S[S_LEVER])
+    h = P[A_PERIOD]
+    slope = S[S_MODEL + M_SLOPE] if S[S_HAS_MODEL] != 0.0 else 0.0
+    dxi1 = -P[A_K1] * xi1 + xi2
+    dxi2 = (-P[A_K2] * xi2 + xi3) / f1
+    dxi3 = (-P[A_K3C] * S[S_TH + 3] * xi3 + slope / P[A_KI] * filter_error_m)
+    S[S_XI1] = xi1 + h * dxi1
+    S[S_XI2] = xi2 + h * dxi2
+    S[S_XI3] = xi3 + h * dxi3
+
+
+# --------------------------------------------------------------------------- compiled before a loop
+
+_warm = False
+
+
+def warm_up(P: np.ndarray, S: np.ndarray) -> None:
+    """Compile every kernel for the argument types the laws pass, or load it from numba's cache
+    (a few seconds the first time after an install, milliseconds after), so that it never
+    happens inside a running loop. Called by every law's constructor with its own parameter
+    and state arrays (copies are stepped, not these); idempotent."""
+    global _warm
+    if _warm or not COMPILED:
+        return
+    S = S.copy()
+    O = new_array(O_COUNT)
+    q = 0.5 * (P[A_QMIN] + P[A_QMAX])
+    p = 0.5 * P[A_PS]
+    check_measurement(q, 0.0, 0.0, p, p, P)
+    arc_law(0.0, q, 0.0, 0.0, p, p, q, 0.0, 0.0, 0.0, True, P, S, O)
+    arc_law(1e-3, q, 0.0, 0.0, p, p, q, 0.0, 0.0, 0.0, False, P, S, O)
+    solve_input(q, 0.0, p, p, 0.0, 0.0, 1.0, 1.0, 1.0, S[S_TH + 3], S[S_TH + 4], S[S_TH + 5], P)
+    alpha2_robust(q, 0.0, 0.0, 0.0, 0.0, P)
+    project_rate(0.0, 0.0, -1.0, 1.0)
+    chamber_rates(1.0, 1.0, 1.0, 0.0, p, p, 0.0, 1.0, 1.0, 0.0, 1e-4, 1e-3, 0.0, P)
+    Pv = P.copy()
+    Pv[A_DELAY], Pv[A_SUBSTEPS], Pv[A_PERIOD] = 1.0, 1.0, 1e-3
+    predict(q, 0.0, 0.0, p, p, new_array(2, 0.0), 1.0, 1e-4, 1e-3, 0.0, Pv, S)
+    advance_xi(0.0, Pv, S)
+    _warm = True
