@@ -27,6 +27,14 @@ from hil.errors import TransportError
 #: python-can-remote: the hub must be on this machine (loopback only).
 REMOTE_INTERFACE = "remote"
 
+#: Lockstep's dead-peer timeout [s of wall time]. A lockstep run is a simulation: plant time
+#: moves only when both sides have answered, so every age that decides its outcome is in
+#: plant time (CANopen heartbeats, sensor ages), and the wall clock only tells a peer that is
+#: gone from one that is slow (a busy host, a process stopped for a while, a laptop that
+#: suspends). The controller's wait for its next sample and the emulated valve's watchdog use
+#: this by default in lockstep; real time keeps a real valve's 0.1 s.
+DEAD_PEER_S = 2.0
+
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """Add python-can's usual bus options to ``parser``."""

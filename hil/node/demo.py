@@ -16,7 +16,7 @@ from typing import Any
 
 import can
 
-from hil.can.busconfig import safe_shutdown
+from hil.can.busconfig import DEAD_PEER_S, safe_shutdown
 from hil.can.canopen.links import rig_can_filters
 from hil.can.canopen.rig import load_rig
 from hil.can.native.links import controller_can_filters
@@ -27,17 +27,23 @@ from plant_emulator.faults import FaultSchedule
 from hil.node.run import NodeResult, prepare_controller_node, run_controller_node
 
 
+#: Real time in one process: the emulator's valve watchdog [s of wall time].
+ONE_PROCESS_COMMAND_TIMEOUT_S = 0.5
+
+
 def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
-             command_timeout_s: float = 0.5, emit=print, faults: FaultSchedule | None = None,
+             command_timeout_s: float | None = None, emit=print, faults: FaultSchedule | None = None,
              scenario: Scenario | None = None,
              wrap_controller_bus: Callable[[can.BusABC], can.BusABC] | None = None,
              on_emulator: Callable[[object], None] | None = None,
              emulator_scenario: Scenario | None = None, controller: Any | None = None) -> NodeResult:
     """Emulator thread + controller over a private ``virtual`` channel; returns the NodeResult.
 
-    ``command_timeout_s`` is the emulator's valve watchdog (wall time): in one process the
-    controller shares the interpreter with the emulator, so a little more than the 0.1 s
-    default keeps a scheduling hiccup from tripping it.
+    ``command_timeout_s`` is the emulator's valve watchdog (wall time); by default the
+    dead-peer :data:`~hil.can.busconfig.DEAD_PEER_S` in lockstep (a busy or stopped host
+    changes nothing in a lockstep run) and :data:`ONE_PROCESS_COMMAND_TIMEOUT_S` in real
+    time (in one process the controller shares the interpreter with the emulator, so a
+    little more than a real valve's 0.1 s keeps a scheduling hiccup from tripping it).
 
     ``faults`` is the emulator's fault schedule (:mod:`plant_emulator.faults`); ``scenario``
     replaces the options' scenario file on both sides; ``wrap_controller_bus`` puts a proxy
@@ -49,6 +55,8 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
     """
     from plant_emulator.node import EmulatorNode, receive_filters
 
+    if command_timeout_s is None:
+        command_timeout_s = DEAD_PEER_S if options.mode == "lockstep" else ONE_PROCESS_COMMAND_TIMEOUT_S
     stop = stop_event if stop_event is not None else threading.Event()
     scenario = node_scenario(options) if scenario is None else scenario.with_valve(options.eps_m,
                                                                                    options.valve_mode)

@@ -11,6 +11,7 @@ from controller.errors import ConfigError
 from controller.motion import EXCITATION_CONTROLLER
 from controller.params import VALVE_MODES, Scenario, load_paper_scenario, load_scenario
 from controller.registry import CONTROLLERS
+from hil.can.busconfig import DEAD_PEER_S
 from hil.can.native.realtime_link import DRAIN_MODES
 from hil.loops.guard import POLICIES
 from hil.loops.residuals import RESIDUAL_POLICIES
@@ -35,8 +36,10 @@ class NodeOptions:
     """Lockstep: plant period (default the scenario's)."""
     sensor_timeout_s: float = 0.05
     """Real time: maximum age of a sensor frame."""
-    lockstep_timeout_s: float = 1.0
-    """Lockstep: wall time to wait for a tick (the emulator re-sends every ~50 ms)."""
+    lockstep_timeout_s: float = DEAD_PEER_S
+    """Lockstep: wall time to wait for a tick before the emulator counts as gone (the
+    dead-peer timeout; the emulator re-sends every ~50 ms). A slow or stopped host is not
+    a dead peer: the plant waits for the controller in lockstep."""
     startup_timeout_s: float = 10.0
     """How long to wait for the emulator's first frames."""
     scenario: Path | None = None
@@ -148,7 +151,8 @@ def add_node_arguments(parser: argparse.ArgumentParser, defaults: NodeOptions = 
     parser.add_argument("--sensor-timeout-s", type=float, default=d.sensor_timeout_s,
                         help=f"real time: safe state when a sensor frame is older (default {d.sensor_timeout_s:g})")
     parser.add_argument("--lockstep-timeout-s", type=float, default=d.lockstep_timeout_s,
-                        help=f"lockstep: safe state when a tick does not come (default {d.lockstep_timeout_s:g})")
+                        help=f"lockstep: safe state when a tick does not come within this wall time, "
+                             f"a dead peer (default {d.lockstep_timeout_s:g})")
     parser.add_argument("--startup-timeout-s", type=float, default=d.startup_timeout_s,
                         help=f"wait this long for the emulator's first frames (default {d.startup_timeout_s:g})")
     parser.add_argument("--scenario", type=Path, default=d.scenario,

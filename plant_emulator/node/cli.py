@@ -32,6 +32,7 @@ from pathlib import Path
 from controller.errors import ArcHilError, ConfigError
 from controller.params import VALVE_MODES, Scenario, load_scenario, paper_scenario_path
 from hil.can.busconfig import (
+    DEAD_PEER_S,
     add_bus_arguments,
     bus_config_from_args,
     open_bus,
@@ -63,9 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--period-s", type=float, help="control period in s (default: the scenario's)")
     parser.add_argument("--sensor-rate-hz", type=float, default=1000.0,
                         help="real time: sensor frame rate (default 1000)")
-    parser.add_argument("--command-timeout-s", type=float, default=0.1,
+    parser.add_argument("--command-timeout-s", type=float, default=None,
                         help="valve to neutral and fault after this long without a command "
-                             "(wall clock, default 0.1; 'inf' disables)")
+                             "(wall clock; default 0.1 in real time, a real valve's, and the "
+                             f"dead-peer {DEAD_PEER_S:g} s in lockstep; 'inf' disables)")
     parser.add_argument("--republish-s", type=float, default=0.05,
                         help="lockstep: re-send the waiting sample set this often (default 0.05)")
     parser.add_argument("--fault-recovery", choices=FAULT_RECOVERY_POLICIES, default="fault_reset",

@@ -64,7 +64,10 @@ Both modes
   is a ``modify_data``, and ``uptime_ms`` is that of the last change), elsewhere from the
   node's loop. ``stats["heartbeat"]`` says which (``"kernel"`` or ``"software"``).
 * Command timeout (a valve's watchdog): while the valve is active (driven by an enabled
-  command), no taken command for ``command_timeout_s`` of wall time puts it in fault:
+  command), no taken command for ``command_timeout_s`` of wall time puts it in fault
+  (default: a real valve's 0.1 s in real time; in lockstep, where the plant waits for the
+  command, the dead-peer timeout :data:`hil.can.busconfig.DEAD_PEER_S`, so a busy or
+  stopped host changes nothing and a controller that is gone is still caught):
   u = 0 (neutral), ``ValveStatus`` state=fault fault_code=command_timeout, sent at once;
   counted as ``command_timeouts``. In real time the plant keeps integrating with u = 0.
   A disabled valve (before the first command, or after a safe-stop or disabling command)
@@ -101,7 +104,7 @@ import can
 
 from controller.errors import ConfigError
 from controller.params import Scenario
-from hil.can.busconfig import TRANSPORT_ERRORS
+from hil.can.busconfig import DEAD_PEER_S, TRANSPORT_ERRORS
 from hil.can.native import protocol
 from hil.can.native.heartbeat import HeartbeatSender
 from hil.can.native.receiver import Decoded, FrameReceiver
@@ -117,6 +120,8 @@ from plant_emulator.sensors import SensorModel
 
 HEARTBEAT_PERIOD_S = 0.1
 """EmulatorHeartbeat cycle in wall time (DBC GenMsgCycleTime 100 ms)."""
+REALTIME_COMMAND_TIMEOUT_S = 0.1
+"""The valve's command watchdog in real time [s of wall time], a real valve's."""
 
 
 class EmulatorNode(ServedNode):
@@ -129,7 +134,8 @@ class EmulatorNode(ServedNode):
         period_s: control period [s]; default ``scenario.timing.control_period_s``.
         sensor_rate_hz: real time only: sensor frame rate [Hz].
         command_timeout_s: wall time without a taken command before an active valve faults [s]
-            (``math.inf`` disables the watchdog).
+            (``math.inf`` disables the watchdog); default :data:`REALTIME_COMMAND_TIMEOUT_S`
+            in real time, :data:`~hil.can.busconfig.DEAD_PEER_S` in lockstep.
         republish_s: lockstep only: wall time between re-sends of a sample set [s].
         log_path: python-can log file of every frame sent and received (format by suffix).
         fault_recovery: ``"fault_reset"`` or ``"enable"`` (:data:`~.valve.FAULT_RECOVERY_POLICIES`).
@@ -149,7 +155,7 @@ class EmulatorNode(ServedNode):
         mode: str = "lockstep",
         period_s: float | None = None,
         sensor_rate_hz: float = 1000.0,
-        command_timeout_s: float = 0.1,
+        command_timeout_s: float | None = None,
         republish_s: float = 0.05,
         log_path: str | Path | None = None,
         fault_recovery: str = "fault_reset",
@@ -163,6 +169,8 @@ class EmulatorNode(ServedNode):
             timing_cls = TIMING_MODES[mode]
         except KeyError:
             raise ConfigError(f"unknown emulator mode {mode!r}; modes are {sorted(TIMING_MODES)}") from None
+        if command_timeout_s is None:
+            command_timeout_s = DEAD_PEER_S if timing_cls.name == "lockstep" else REALTIME_COMMAND_TIMEOUT_S
         self.valve = EmulatedValve(scenario.valve.u_max_v, fault_recovery)
         self.period_s = scenario.timing.control_period_s if period_s is None else float(period_s)
         for name, value in (("period_s", self.period_s), ("sensor_rate_hz", sensor_rate_hz),

@@ -174,6 +174,19 @@ class EmulatedDevice:
                 self.counts["heartbeats_sent"] += 1
             self._next_heartbeat = max(self._next_heartbeat + self.heartbeat_period_s, now)
 
+    def rephase_heartbeat(self, now: float) -> None:
+        """The next heartbeat one 0x1017 period after ``now`` (lockstep's SYNC 0)."""
+        self._next_heartbeat = now + self.heartbeat_period_s
+
+    def beat_if_silent(self, now: float) -> None:
+        """Lockstep: a device out of OPERATIONAL does not answer a SYNC, and plant time, on
+        which its heartbeat counts, stands still until it does; so it sends the heartbeat it
+        would have sent while the master waited, now (``now`` starts its next period)."""
+        if self.nmt_state != NMT_OPERATIONAL and self.heartbeat_period_s > 0.0 and not self.heartbeat_muted:
+            self.network.send_message(0x700 + self.node_id, [self.nmt_state])
+            self.counts["heartbeats_sent"] += 1
+            self._next_heartbeat = now + self.heartbeat_period_s
+
     def send_emcy(self, code: int, register: int = ERROR_REGISTER_GENERIC, data: bytes = b"") -> None:
         """An emergency message (CiA 301) from this device."""
         self.local.emcy.send(code, register, data)

@@ -19,8 +19,18 @@ RK4 sub-steps (at most one behind); a SYNC samples it now and the transmit PDOs 
 receive PDO changes the valve input from the moment it arrives.
 
 Both: the valve's RPDO watchdog (``rpdo_timeout_s`` of wall time without a receive PDO
-while ACTIVE) trips FAULT_REACTION with EMCY 0x8250; heartbeats per 0x1017; every frame
-sent or received goes to ``log_path`` (python-can's writer by suffix).
+while ACTIVE) trips FAULT_REACTION with EMCY 0x8250 (default: a real valve's 0.1 s in real
+time; in lockstep the dead-peer timeout :data:`hil.can.busconfig.DEAD_PEER_S`, since the
+plant waits for the controller); heartbeats per 0x1017; every frame sent or received goes
+to ``log_path`` (python-can's writer by suffix).
+
+Heartbeats in lockstep are in plant time once the first SYNC has come: a device's 0x1017
+period counts on the clock ``wall time of SYNC 0 + plant time``, which stands still while
+the pair waits, so a busy or stopped host sends no burst and skips no beat, and the master
+(which judges the ages on the same clock, :class:`~hil.can.canopen.links.CanopenLockstepLink`)
+sees the same heartbeats at the same ticks in every run. A device out of OPERATIONAL, which
+does not answer the SYNC, beats at once instead (what it would have sent while the master
+waited). Before SYNC 0 (boot, the SDO configuration) they are in wall time, as on a rig.
 """
 
 from __future__ import annotations
@@ -34,7 +44,7 @@ import can
 
 from controller.errors import ConfigError
 from controller.params import Scenario
-from hil.can.busconfig import TRANSPORT_ERRORS
+from hil.can.busconfig import DEAD_PEER_S, TRANSPORT_ERRORS
 from hil.can.canopen.network import LoggedNetwork
 from hil.can.canopen.rig import RigFile
 from hil.errors import TransportError
@@ -46,6 +56,8 @@ from plant_emulator.sensors import SensorModel
 
 SYNC_COB_ID = 0x080
 MODES = ("lockstep", "realtime")
+REALTIME_RPDO_TIMEOUT_S = 0.1
+"""The valve's RPDO watchdog in real time [s of wall time], a real valve's."""
 
 
 class RigEmulatorNode(ServedNode):
@@ -57,7 +69,8 @@ class RigEmulatorNode(ServedNode):
         rig: the rig file whose nodes the emulator plays.
         mode: ``"lockstep"`` or ``"realtime"``.
         period_s: the control period (one SYNC in lockstep) [s]; default the scenario's.
-        rpdo_timeout_s: wall time without a receive PDO before an ACTIVE valve faults [s].
+        rpdo_timeout_s: wall time without a receive PDO before an ACTIVE valve faults [s];
+            default 0.1 in real time, :data:`~hil.can.busconfig.DEAD_PEER_S` in lockstep.
         log_path: python-can log file of every frame sent and received.
         absent: names of rig nodes the emulator does not play (a test's missing device).
         product_codes: node name -> product code its 0x1018 reports instead of the EDS's.
@@ -69,7 +82,7 @@ class RigEmulatorNode(ServedNode):
     """
 
     def __init__(self, bus: can.BusABC, scenario: Scenario, rig: RigFile, *, mode: str = "lockstep",
-                 period_s: float | None = None, rpdo_timeout_s: float = 0.1,
+                 period_s: float | None = None, rpdo_timeout_s: float | None = None,
                  log_path: str | Path | None = None, absent: tuple[str, ...] = (),
                  product_codes: Mapping[str, int] | None = None,
                  clock: Callable[[], float] = time.perf_counter,
@@ -77,6 +90,8 @@ class RigEmulatorNode(ServedNode):
         if mode not in MODES:
             raise ConfigError(f"unknown emulator mode {mode!r}; modes are {list(MODES)}")
         self.period_s = scenario.timing.control_period_s if period_s is None else float(period_s)
+        if rpdo_timeout_s is None:
+            rpdo_timeout_s = DEAD_PEER_S if mode == "lockstep" else REALTIME_RPDO_TIMEOUT_S
         for name, value in (("period_s", self.period_s), ("rpdo_timeout_s", rpdo_timeout_s)):
             if not (value > 0.0):
                 raise ConfigError(f"emulator {name} must be > 0, got {value!r}")
@@ -116,6 +131,7 @@ class RigEmulatorNode(ServedNode):
         self.network.subscribe(SYNC_COB_ID, self._on_sync)
         self.tick = 0
         self._synced = False
+        self._sync0_wall = 0.0
         self._t0 = 0.0
         self._steps = 0
         self._h = self.period_s / self.substeps
@@ -167,8 +183,9 @@ class RigEmulatorNode(ServedNode):
             self._device_faults()
         if self.valve is not None:
             self.valve.watchdog(now, self.rpdo_timeout_s)
+        beat_now = self._sync0_wall + self.plant.t if self.mode == "lockstep" and self._synced else now
         for device in self.devices.values():
-            device.poll(now)
+            device.poll(beat_now)
         return msg is not None
 
     #: The longest single wait of :meth:`run`'s passes.
@@ -242,6 +259,10 @@ class RigEmulatorNode(ServedNode):
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
         self.counts["syncs"] += 1
         if self.mode == "lockstep":
+            if not self._synced:                      # heartbeats in plant time from here on,
+                self._sync0_wall = self._clock()      # each a whole period after SYNC 0
+                for device in self.devices.values():
+                    device.rephase_heartbeat(self._sync0_wall)
             if self._synced:
                 self.plant.advance(self.u_v, self.period_s, self.substeps)
                 self.tick += 1
@@ -250,6 +271,10 @@ class RigEmulatorNode(ServedNode):
         self._measure()
         for device in self.devices.values():
             device.on_sync()
+        if self.mode == "lockstep":
+            beat_now = self._sync0_wall + self.plant.t
+            for device in self.devices.values():
+                device.beat_if_silent(beat_now)
 
     # ------------------------------------------------------------------ statistics
 

@@ -19,7 +19,11 @@ supervisor, telemetry and recordings do not know which protocol runs. After
 * Supervision, which python-canopen leaves to the application (it stores heartbeats and
   EMCYs, it watches nothing): every read checks each node's last heartbeat against its
   consumer time, and an EMCY from any node or a heartbeat in a state other than
-  OPERATIONAL raises :class:`~hil.errors.DeviceFault`. The valve's status word leaving
+  OPERATIONAL raises :class:`~hil.errors.DeviceFault`. In lockstep the ages are in plant
+  time once the first SYNC is out (the clock ``wall time of SYNC 0 + k * period``, which
+  stands still while the pair waits, as the emulated devices' heartbeats do): a busy or
+  stopped host cannot age a heartbeat, and a device that stops beating is caught at the
+  same tick in every run. Real time judges them on the wall clock. The valve's status word leaving
   ACTIVE makes :attr:`valve_status` a fault (the loops' VALVE_FAULT).
 * ``write_safe`` sends the control word DISABLED with the hold setpoint (FAULT, in the
   period it latched); ``write_stop`` sends HOLD (the end of a run; the master then takes
@@ -42,6 +46,7 @@ from typing import Any
 import can
 
 from controller.types import Measurement, ValveCommand
+from hil.can.busconfig import DEAD_PEER_S
 from hil.can.queued_log import BUS_ERRORS, QueuedLogLink
 from hil.can.canopen.codec import PdoCodec, PdoLengthError
 from hil.can.canopen.network import LoggedNetwork
@@ -205,7 +210,7 @@ class CanopenLinkBase(QueuedLogLink):
         node = self._heartbeat_ids.get(can_id)
         if node is not None and msg.data:
             state = msg.data[0] & 0x7F
-            self.last_heartbeat_s[node.node_id] = self._monotonic()
+            self.last_heartbeat_s[node.node_id] = self._beat_clock()
             self.nmt_states[node.node_id] = state
             if state != NMT_OPERATIONAL and self._fault is None:
                 self._fault = (f"{node.label} left OPERATIONAL: its heartbeat says "
@@ -229,7 +234,7 @@ class CanopenLinkBase(QueuedLogLink):
         its node's consumer time."""
         if self._fault is not None:
             raise DeviceFault(self._fault)
-        now = self._monotonic()
+        now = self._beat_clock()
         last = self.last_heartbeat_s
         for node in self.nodes:
             age = now - last[node.node_id]
@@ -237,6 +242,10 @@ class CanopenLinkBase(QueuedLogLink):
                 self._fault = (f"{node.label}: no heartbeat for {age:.3f} s (consumer time "
                                f"{node.heartbeat_timeout_s:g} s)")
                 raise DeviceFault(self._fault)
+
+    def _beat_clock(self) -> float:
+        """The clock heartbeat ages are judged on [s]: the wall clock (lockstep: plant time)."""
+        return self._monotonic()
 
     def poll(self) -> int:
         """Take what the bus holds without blocking (supervision data, PDOs); return the count."""
@@ -358,12 +367,13 @@ class CanopenLockstepLink(CanopenLinkBase):
 
     Args:
         period_s: the control period; sample k is at ``t = k * period_s``.
-        timeout_s: wall time a read waits for the PDOs answering its SYNC.
+        timeout_s: wall time a read waits for the PDOs answering its SYNC (a dead peer:
+            default :data:`~hil.can.busconfig.DEAD_PEER_S`).
         stop_event: when set during a wait, :meth:`read` raises StopRequested.
     """
 
     def __init__(self, bus: can.BusABC, rig: RigFile, network: LoggedNetwork, channels: Iterable[str],
-                 period_s: float, timeout_s: float = 0.5, *, stop_event: threading.Event | None = None,
+                 period_s: float, timeout_s: float = DEAD_PEER_S, *, stop_event: threading.Event | None = None,
                  wait_slice_s: float = 0.05, **kwargs) -> None:
         super().__init__(bus, rig, network, channels, **kwargs)
         if not (period_s > 0.0 and timeout_s > 0.0):
@@ -373,6 +383,13 @@ class CanopenLockstepLink(CanopenLinkBase):
         self.ticks = 0
         self._pending = False
         self.wait_s = 0.0
+        self._sync0_s: float | None = None
+
+    def _beat_clock(self) -> float:
+        """Plant time once SYNC 0 is out (wall time of SYNC 0 + ticks * period), else the wall."""
+        if self._sync0_s is None:
+            return self._monotonic()
+        return self._sync0_s + self.ticks * self.period_s
 
     def read(self) -> SensorSample:
         """Send SYNC k, wait for every enabled TPDO answering it; return sample k.
@@ -389,6 +406,8 @@ class CanopenLockstepLink(CanopenLinkBase):
         start = self._monotonic()
         deadline = start + self.timeout_s
         waiting = set(self.tpdos)
+        if self._sync0_s is None:
+            self._sync0_s = start
         self._sync()
         stop = self.stop_event
         while waiting:

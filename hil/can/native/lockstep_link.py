@@ -12,6 +12,7 @@ from collections.abc import Callable
 import can
 
 from controller.types import ValveCommand
+from hil.can.busconfig import DEAD_PEER_S
 from hil.can.native import protocol
 from hil.can.native.links import CanLinkBase, LogWriter
 from hil.can.native.receiver import Decoded
@@ -44,7 +45,8 @@ class LockstepCanLink(CanLinkBase):
     Args:
         bus: an open bus; the caller shuts it down.
         period_s: plant period; the sample of tick k is at ``t_s = k * period_s``.
-        timeout_s: wall time a read may wait for its tick.
+        timeout_s: wall time a read may wait for its tick (a dead peer; default
+            :data:`~hil.can.busconfig.DEAD_PEER_S`).
         log: python-can writer every frame sent and received goes to.
         startup_timeout_s: wall time the first read may wait (the emulator may start later).
         start_tick: the first tick expected.
@@ -53,7 +55,7 @@ class LockstepCanLink(CanLinkBase):
         sensor_set: the frames of a sample set (the scenario's; the paper's by default).
     """
 
-    def __init__(self, bus: can.BusABC, period_s: float, timeout_s: float = 0.5, *,
+    def __init__(self, bus: can.BusABC, period_s: float, timeout_s: float = DEAD_PEER_S, *,
                  log: LogWriter | None = None, startup_timeout_s: float = 10.0,
                  start_tick: int = 0, stop_event: threading.Event | None = None,
                  wait_slice_s: float = 0.05, clock: Callable[[], float] = time.time,
