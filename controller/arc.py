@@ -98,6 +98,7 @@ class _RegionModel(NamedTuple):
 
 
 _arc_law = kernels.arc_law
+_make_signals = ArcSignals._make
 _check_measurement = kernels.check_measurement
 
 
@@ -190,11 +191,9 @@ class AdaptiveRobustController:
 
     def _law_signals(self) -> ArcSignals:
         o = self._O.tolist()
-        return ArcSignals(
-            t=o[0], q_d=o[1], e1=o[2], e2=o[3], e3=o[4], alpha2=o[5], alpha2_dot=o[6],
-            theta_hat=tuple(o[7:13]), z_hat1=o[13], z_hat2=o[14], u_a=o[15], u_s=o[16],
-            u_unsat=o[17], u=o[18], saturated=o[19] != 0.0, region=int(o[20]),
-            d1n_hat=o[21], d2n_hat=o[22])
+        return _make_signals((o[0], o[1], o[2], o[3], o[4], o[5], o[6], tuple(o[7:13]), o[13], o[14],
+                              o[15], o[16], o[17], o[18], o[19] != 0.0, int(o[20]), o[21], o[22],
+                              math.nan, math.nan, math.nan))
 
     @property
     def reference(self) -> Reference | None:

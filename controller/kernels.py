@@ -632,9 +632,191 @@ def advance_xi(filter_error_m, P, S):
     S[S_XI3] = xi3 + h * dxi3
 
 
+# --------------------------------------------------------------------------- the spool (S1) and the command filter
+
+#: The spool observer's array (:class:`controller.valve.SpoolObserver`): its constants, its
+#: state, then the commands in flight, oldest first (SP_QUEUE on, SP_QLEN of them).
+(SP_P11, SP_P12, SP_P21, SP_P22, SP_G1, SP_G2, SP_KI, SP_LBIAS, SP_DELAY, SP_OMEGA, SP_ZETA,
+ SP_CAPACITY, SP_X, SP_V, SP_BIAS, SP_ACTING, SP_MEASURED, SP_QLEN, SP_QUEUE) = range(19)
+
+#: The command filter's array (:class:`controller.valve.CommandFilter`).
+(CF_P11, CF_P12, CF_P21, CF_P22, CF_G1, CF_G2, CF_PERIOD, CF_STROKE, CF_RATE, CF_STARTED,
+ CF_X, CF_V, CF_COUNT) = range(13)
+
+
+@compiled
+def spool_step(x, v, u, SP):
+    """(S1) over one period with ``u`` held: s(k + 1) = Phi s(k) + Gamma k_i u."""
+    c = SP[SP_KI] * u
+    return (SP[SP_P11] * x + SP[SP_P12] * v + SP[SP_G1] * c,
+            SP[SP_P21] * x + SP[SP_P22] * v + SP[SP_G2] * c)
+
+
+@compiled
+def spool_advance(SP, periods):
+    """Over the ``periods`` that ended, each under the command that acted over it (out of the
+    queue; a period without a new command in flight holds the last one)."""
+    for _ in range(periods):
+        n = int(SP[SP_QLEN])
+        if n > SP[SP_DELAY]:                      # the oldest command came due
+            SP[SP_ACTING] = SP[SP_QUEUE]
+            for i in range(n - 1):
+                SP[SP_QUEUE + i] = SP[SP_QUEUE + i + 1]
+            SP[SP_QLEN] = n - 1
+        SP[SP_X], SP[SP_V] = spool_step(SP[SP_X], SP[SP_V], SP[SP_ACTING], SP)
+
+
+@compiled
+def spool_correct(SP, x_v_m):
+    """Take a measured spool position (NaN: none; the model goes on alone)."""
+    if not math.isfinite(x_v_m) or SP[SP_LBIAS] <= 0.0:
+        SP[SP_MEASURED] = 0.0
+        return
+    SP[SP_BIAS] += SP[SP_LBIAS] * (x_v_m - SP[SP_X] - SP[SP_BIAS])
+    SP[SP_MEASURED] = 1.0
+
+
+@compiled
+def spool_predicted(SP, path_x, path_v):
+    """(x_v, x_v') at t(k), ..., t(k + d) into ``path_x``, ``path_v``: the commands in flight
+    played out (the last one held where fewer than d are in flight)."""
+    x = SP[SP_X]
+    v = SP[SP_V]
+    bias = SP[SP_BIAS]
+    path_x[0] = x + bias
+    path_v[0] = v
+    u = SP[SP_ACTING]
+    n = int(SP[SP_QLEN])
+    for i in range(int(SP[SP_DELAY])):
+        if i < n:
+            u = SP[SP_QUEUE + i]
+        x, v = spool_step(x, v, u, SP)
+        path_x[i + 1] = x + bias
+        path_v[i + 1] = v
+
+
+@compiled
+def spool_push(SP, u_v):
+    """Queue the command just sent; False (nothing queued) when the queue is full."""
+    n = int(SP[SP_QLEN])
+    if n >= SP[SP_CAPACITY]:
+        return False
+    SP[SP_QUEUE + n] = u_v
+    SP[SP_QLEN] = n + 1
+    return True
+
+
+@compiled
+def command_filter_update(CF, x_vd_m):
+    """The command filter one period toward ``x_vd_m``: (x_c, x_c', x_c''), x_c'' the mean
+    acceleration over the period (:meth:`controller.valve.CommandFilter.update`)."""
+    lim = CF[CF_STROKE]
+    r = lim if x_vd_m > lim else -lim if x_vd_m < -lim else x_vd_m
+    if CF[CF_STARTED] == 0.0:
+        CF[CF_STARTED] = 1.0
+        CF[CF_X] = r
+        CF[CF_V] = 0.0
+        return r, 0.0, 0.0
+    x = CF[CF_X]
+    v0 = CF[CF_V]
+    x, v = (CF[CF_P11] * x + CF[CF_P12] * v0 + CF[CF_G1] * r,
+            CF[CF_P21] * x + CF[CF_P22] * v0 + CF[CF_G2] * r)
+    rate = CF[CF_RATE]
+    v = rate if v > rate else -rate if v < -rate else v
+    CF[CF_X] = x
+    CF[CF_V] = v
+    return x, v, (v - v0) / CF[CF_PERIOD]
+
+
+@compiled
+def spool_command(x, v, a, omega, zeta, ki, x_pred_m, v_pred_m_s, feedback, lead_s):
+    """The command u (V) that makes the spool of (S1) follow x_c, its inverse
+    (:func:`controller.valve.spool_command`)."""
+    w = omega
+    z = zeta
+    if lead_s != 0.0:
+        x, v = x + lead_s * (v + 0.5 * lead_s * a), v + lead_s * a
+    c = x + 2.0 * z / w * v + a / (w * w)
+    if feedback != 0.0:
+        c += feedback * ((x - x_pred_m) + 2.0 * z / w * (v - v_pred_m_s))
+    return c / ki
+
+
+# --------------------------------------------------------------------------- the valve-aware step
+
+#: What the valve-aware step returns besides the law's codes: the last command held.
+HOLD = 10
+#: ... the spool's command queue is full (a step that failed again and again; never in a run).
+QUEUE_FULL = 11
+
+#: The valve-aware step's own outputs (its array VA_*): the prediction (t and the state), the
+#: spool law's terms.
+(V_T, V_Q, V_DQ, V_ACC, V_P1, V_P2, V_XV, V_QD, V_UUNSAT, V_U, V_SAT, V_XVD, V_XC, V_XVHAT,
+ V_COUNT) = range(15)
+
+
+@compiled
+def valve_aware_step(advance, t_law, q, dq, acc, p1, p2, x_v_m, rq, rdq, rddq, rdddq, q_d_now,
+                     invert, feedback, chamber_ki, chamber_kq, chamber_seps,
+                     P, S, O, SP, CF, path_x, path_v, V):
+    """One period of the valve-aware law on a checked measurement, after the sample's time was
+    taken (``advance`` periods of the spool since the last sample, 0 at the first): observe
+    (VA6), predict (VA5) to ``t_law`` = t + d T, the law (39) there with the reference sample
+    (rq..rdddq), Step 2' (VA1), the command filter (VA2), the spool loop (VA3), the compensated
+    errors (VA4). Returns (code, u, saturated); the rest lands in ``V`` (indices V_*)."""
+    if advance > 0:
+        spool_advance(SP, advance)
+    spool_correct(SP, x_v_m)
+    x_v_now = SP[SP_X] + SP[SP_BIAS]
+    spool_predicted(SP, path_x, path_v)
+    d = int(P[A_DELAY])
+    if d > 0:
+        q, dq, acc, p1, p2 = predict(q, dq, acc, p1, p2, path_x, P[A_J], chamber_ki, chamber_kq,
+                                     chamber_seps, P, S)
+    V[V_T] = t_law
+    V[V_Q] = q
+    V[V_DQ] = dq
+    V[V_ACC] = acc
+    V[V_P1] = p1
+    V[V_P2] = p2
+    V[V_XV] = path_x[d]
+    code, _u, law_saturated, u39 = arc_law(t_law, q, dq, acc, p1, p2, rq, rdq, rddq, rdddq,
+                                            False, P, S, O)
+    if code != OK:
+        return code, 0.0, False
+    # Step 2' (VA1) and the command filter (VA2).
+    u_max = P[A_UMAX]
+    ki = P[A_KI]
+    x_vd = ki * (u_max if u39 > u_max else -u_max if u39 < -u_max else u39)
+    x_c, v_c, a_c = command_filter_update(CF, x_vd)
+    # Step 3 (VA3): the spool loop, where the command will act.
+    if invert:
+        u_unsat = spool_command(x_c, v_c, a_c, SP[SP_OMEGA], SP[SP_ZETA], SP[SP_KI], path_x[d],
+                                path_v[d], feedback, 0.5 * P[A_PERIOD])
+    else:
+        u_unsat = x_vd / ki
+    u = u_max if u_unsat > u_max else -u_max if u_unsat < -u_max else u_unsat
+    saturated = law_saturated or u != u_unsat
+    # Compensated errors (VA4), one period on.
+    advance_xi(x_c - x_vd, P, S)
+    if not spool_push(SP, u):
+        return QUEUE_FULL, 0.0, False
+    V[V_QD] = q_d_now
+    V[V_UUNSAT] = u_unsat
+    V[V_U] = u
+    V[V_SAT] = 1.0 if saturated else 0.0
+    V[V_XVD] = x_vd
+    V[V_XC] = x_c
+    V[V_XVHAT] = x_v_now
+    return OK, u, saturated
+
+
 # --------------------------------------------------------------------------- compiled before a loop
 
 _warm = False
+_warm_spool = False
+_warm_filter = False
+_warm_valve_aware = False
 
 
 def warm_up(P: np.ndarray, S: np.ndarray) -> None:

@@ -23,15 +23,23 @@ matrix exponential of the augmented system (computed once, :func:`discrete_secon
 * :func:`spool_command` inverts (S1) for the command that makes the spool follow x_c.
 
 Pure: no clock, no I/O; plain floats per step (numpy and scipy only in the design, once).
+The arithmetic per step is compiled (:mod:`controller.kernels`: ``spool_*``,
+``command_filter_update``, ``spool_command``); the classes keep their state in the kernels'
+arrays, and :class:`controller.valve_aware.ValveAwareArc` steps those arrays inside its own
+kernel. The readable Python they are held to, bit for bit, is tests/controller/reference_arc.py.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 from typing import NamedTuple
 
-from controller.errors import ConfigError
+from controller import kernels
+from controller.errors import ArcHilError, ConfigError
+
+#: Commands a spool observer holds in flight beyond its delay (a period without a fresh
+#: sample adds none; only a step failing again and again after its push could add more).
+QUEUE_SLACK = 64
 
 
 def discrete_second_order(omega_rad_s: float, zeta: float,
@@ -87,63 +95,90 @@ class SpoolObserver:
         self.phi, self.gamma = discrete_second_order(self.omega_rad_s, damping_ratio, period_s)
         self.correction_hz = correction_hz
         self._l_bias = 1.0 - math.exp(-2.0 * math.pi * correction_hz * period_s) if correction_hz > 0.0 else 0.0
+        self._capacity = self.delay_periods + 1 + QUEUE_SLACK
+        self._path_x = kernels.new_array(self.delay_periods + 1)
+        self._path_v = kernels.new_array(self.delay_periods + 1)
         self.reset()
 
     def reset(self) -> None:
         """The spool at rest in neutral, no command in flight (the valve holds 0 V)."""
-        self.x_model_m = 0.0
-        self.v_m_s = 0.0
-        self.bias_m = 0.0
-        #: commands in flight, oldest first: the next period's command is the oldest
-        self._queue: deque[float] = deque([0.0] * self.delay_periods)
-        self._acting = 0.0
-        self.measured = False
+        K = kernels
+        SP = self._SP = K.new_array(K.SP_QUEUE + self._capacity, 0.0)
+        (SP[K.SP_P11], SP[K.SP_P12], SP[K.SP_P21], SP[K.SP_P22]), (SP[K.SP_G1], SP[K.SP_G2]) = (
+            self.phi, self.gamma)
+        SP[K.SP_KI], SP[K.SP_LBIAS], SP[K.SP_DELAY] = self.k_i, self._l_bias, self.delay_periods
+        SP[K.SP_OMEGA], SP[K.SP_ZETA], SP[K.SP_CAPACITY] = self.omega_rad_s, self.zeta, self._capacity
+        SP[K.SP_QLEN] = self.delay_periods         # d zeros in flight: the valve held 0 V
+        if not K._warm_spool:
+            self._warm()
+
+    def _warm(self) -> None:
+        """Compile (or load) the spool's kernels now, on a copy, never inside a loop."""
+        K = kernels
+        SP, self._SP = self._SP, self._SP.copy()
+        self.advance()
+        self.correct(0.0)
+        self.correct(math.nan)
+        self.predicted()
+        self.push(0.0)
+        K.spool_command(0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0)
+        K._warm_spool = True
+        self._SP = SP
+
+    @property
+    def x_model_m(self) -> float:
+        """The model's spool position (m), without the measured offset."""
+        return float(self._SP[kernels.SP_X])
+
+    @property
+    def v_m_s(self) -> float:
+        """The model's spool velocity (m/s)."""
+        return float(self._SP[kernels.SP_V])
+
+    @property
+    def bias_m(self) -> float:
+        """The measured offset (m) the model's position is corrected by."""
+        return float(self._SP[kernels.SP_BIAS])
+
+    @property
+    def measured(self) -> bool:
+        """Whether the last :meth:`correct` took a measured position."""
+        return self._SP[kernels.SP_MEASURED] != 0.0
+
+    @property
+    def queue(self) -> list[float]:
+        """The commands in flight, oldest first (V)."""
+        n = int(self._SP[kernels.SP_QLEN])
+        return self._SP[kernels.SP_QUEUE:kernels.SP_QUEUE + n].tolist()
 
     @property
     def x_m(self) -> float:
         """The spool's estimated position now (m): the model's plus the measured offset."""
-        return self.x_model_m + self.bias_m
-
-    def _step(self, x: float, v: float, u: float) -> tuple[float, float]:
-        p11, p12, p21, p22 = self.phi
-        g1, g2 = self.gamma
-        c = self.k_i * u
-        return p11 * x + p12 * v + g1 * c, p21 * x + p22 * v + g2 * c
+        return float(self._SP[kernels.SP_X] + self._SP[kernels.SP_BIAS])
 
     def advance(self, periods: int = 1) -> None:
         """Over the ``periods`` that ended, each under the command that acted over it (out of
         the queue; a period without a new command in flight holds the last one, as a valve does)."""
-        for _ in range(periods):
-            if len(self._queue) > self.delay_periods:       # the oldest command came due
-                self._acting = self._queue.popleft()
-            self.x_model_m, self.v_m_s = self._step(self.x_model_m, self.v_m_s, self._acting)
+        kernels.spool_advance(self._SP, int(periods))
 
     def correct(self, x_v_m: float) -> None:
         """Take a measured spool position (NaN: none; the model goes on alone)."""
-        if not math.isfinite(x_v_m) or self._l_bias <= 0.0:
-            self.measured = False
-            return
-        self.bias_m += self._l_bias * (x_v_m - self.x_model_m - self.bias_m)
-        self.measured = True
+        kernels.spool_correct(self._SP, float(x_v_m))
 
     def predicted(self) -> list[tuple[float, float]]:
         """(x_v, x_v') at t(k), t(k + 1), ..., t(k + d): the commands in flight played out
         (the last one held where fewer than d are in flight, after a skipped period)."""
-        x, v = self.x_model_m, self.v_m_s
-        bias = self.bias_m
-        out = [(x + bias, v)]
-        u = self._acting
-        queue = self._queue
-        for i in range(self.delay_periods):
-            if i < len(queue):
-                u = queue[i]
-            x, v = self._step(x, v, u)
-            out.append((x + bias, v))
-        return out
+        kernels.spool_predicted(self._SP, self._path_x, self._path_v)
+        return list(zip(self._path_x.tolist(), self._path_v.tolist()))
 
     def push(self, u_v: float) -> None:
-        """Queue the command just sent (it acts d periods from now)."""
-        self._queue.append(u_v)
+        """Queue the command just sent (it acts d periods from now).
+
+        Raises:
+            ArcHilError: more than :data:`QUEUE_SLACK` commands beyond the delay in flight.
+        """
+        if not kernels.spool_push(self._SP, float(u_v)):
+            raise ArcHilError(f"spool observer: more than {self._capacity} commands in flight")
 
 
 class FilteredCommand(NamedTuple):
@@ -173,7 +208,16 @@ class CommandFilter:
         self.reset()
 
     def reset(self) -> None:
-        self._state: tuple[float, float] | None = None
+        K = kernels
+        CF = self._CF = K.new_array(K.CF_COUNT, 0.0)
+        (CF[K.CF_P11], CF[K.CF_P12], CF[K.CF_P21], CF[K.CF_P22]), (CF[K.CF_G1], CF[K.CF_G2]) = (
+            self.phi, self.gamma)
+        CF[K.CF_PERIOD], CF[K.CF_STROKE], CF[K.CF_RATE] = self.period_s, self.stroke_m, self.rate_m_s
+        if not K._warm_filter:
+            copy = CF.copy()
+            K.command_filter_update(copy, 0.0)
+            K.command_filter_update(copy, 0.0)
+            K._warm_filter = True
 
     def update(self, x_vd_m: float) -> FilteredCommand:
         """Advance one period toward ``x_vd_m``; returns (x_c, x_c', x_c'').
@@ -182,19 +226,7 @@ class CommandFilter:
         instantaneous one of the held input, omega_f^2 (x_vd - x_c) - 2 zeta_f omega_f x_c', is
         the difference of two terms ten times larger than it, each off by the hold.
         """
-        lim = self.stroke_m
-        r = lim if x_vd_m > lim else -lim if x_vd_m < -lim else x_vd_m
-        if self._state is None:
-            self._state = (r, 0.0)
-            return FilteredCommand(r, 0.0, 0.0)
-        x, v0 = self._state
-        p11, p12, p21, p22 = self.phi
-        g1, g2 = self.gamma
-        x, v = p11 * x + p12 * v0 + g1 * r, p21 * x + p22 * v0 + g2 * r
-        rate = self.rate_m_s
-        v = rate if v > rate else -rate if v < -rate else v
-        self._state = (x, v)
-        return FilteredCommand(x, v, (v - v0) / self.period_s)
+        return FilteredCommand(*kernels.command_filter_update(self._CF, float(x_vd_m)))
 
 
 def spool_command(cmd: FilteredCommand, observer: SpoolObserver, x_pred_m: float, v_pred_m_s: float,
@@ -207,11 +239,6 @@ def spool_command(cmd: FilteredCommand, observer: SpoolObserver, x_pred_m: float
     (0: the inverse alone), and x_c taken ``lead_s`` ahead (half a period: the command is held
     over the period it acts in). With the model exact, the spool then follows x_c.
     """
-    w, z = observer.omega_rad_s, observer.zeta
-    x, v, a = cmd.x, cmd.v, cmd.a
-    if lead_s:
-        x, v = x + lead_s * (v + 0.5 * lead_s * a), v + lead_s * a
-    c = x + 2.0 * z / w * v + a / (w * w)
-    if feedback:
-        c += feedback * ((x - x_pred_m) + 2.0 * z / w * (v - v_pred_m_s))
-    return c / observer.k_i
+    return kernels.spool_command(float(cmd.x), float(cmd.v), float(cmd.a), observer.omega_rad_s,
+                                 observer.zeta, observer.k_i, float(x_pred_m), float(v_pred_m_s),
+                                 float(feedback), float(lead_s))

@@ -45,9 +45,10 @@ model's is what ``hil margins`` measures.
 Everything else is the paper's law (:class:`controller.arc.AdaptiveRobustController`), with
 its ablations ARCF and ARCB as they are.
 
-The arithmetic of the law, of the prediction (VA5) and of the compensated errors (VA4) is
-compiled (:mod:`controller.kernels`); the spool observer and the command filter
-(:mod:`controller.valve`) are plain Python. The readable law the kernels are held to, bit for
+The whole step is compiled (:func:`controller.kernels.valve_aware_step`: the spool observer,
+the prediction, the law, the command filter, the spool loop and the compensated errors in one
+call); the spool observer and the command filter keep their state in the arrays of
+:mod:`controller.valve`'s classes, which the step's kernel advances. The readable law the kernels are held to, bit for
 bit, is tests/controller/reference_arc.py.
 """
 
@@ -57,12 +58,14 @@ import math
 
 from controller import kernels
 from controller.arc import AdaptiveRobustController, ArcSignals
-from controller.errors import MeasurementError
+
+_make_signals = ArcSignals._make
+from controller.errors import ArcHilError, MeasurementError
 from controller.params import ValveModelParams
 from controller.pressure_observer import ChamberModel
 from controller.trajectory import start_from
 from controller.types import Measurement, ValveCommand
-from controller.valve import CommandFilter, SpoolObserver, spool_command
+from controller.valve import CommandFilter, SpoolObserver
 
 
 class ValveAwareArc(AdaptiveRobustController):
@@ -98,6 +101,25 @@ class ValveAwareArc(AdaptiveRobustController):
         self.chambers = chamber_model
         self._substeps = vm.prediction_substeps
         self._path_x = kernels.new_array(self.delay_periods + 1)
+        self._path_v = kernels.new_array(self.delay_periods + 1)
+        self._V = kernels.new_array(kernels.V_COUNT)
+        self._chamber = (float(chamber_model.k_i), chamber_model.kq, chamber_model.signed_eps)
+        self._warm_step()
+
+    def _warm_step(self) -> None:
+        """The step's kernel compiled (or loaded) now, on copies of the state, never in a loop."""
+        if kernels._warm_valve_aware or not kernels.COMPILED:
+            return
+        P = self._P
+        q = 0.5 * (self.arm.q_min_rad + self.arm.q_max_rad)
+        p = 0.5 * self.supply.supply_pressure_pa
+        for advance in (0, 1):
+            kernels.valve_aware_step(advance, 1e-3 * advance, q, 0.0, 0.0, p, p, math.nan, q, 0.0,
+                                     0.0, 0.0, q, self._invert, 0.0, *self._chamber, P,
+                                     self._S.copy(), self._O.copy(), self.spool._SP.copy(),
+                                     self.command_filter._CF.copy(), self._path_x.copy(),
+                                     self._path_v.copy(), self._V.copy())
+        kernels._warm_valve_aware = True
 
     def reset(self) -> None:
         super().reset()
@@ -106,8 +128,8 @@ class ValveAwareArc(AdaptiveRobustController):
             self.command_filter.reset()
         self._t_sample: float | None = None
         self._command: ValveCommand | None = None
-        self._va_signals: tuple | None = None
-        self.prediction: tuple[float, Measurement] | None = None
+        self._va_stepped = False
+        self._prediction: tuple[float, Measurement] | None = None
 
     @property
     def xi(self) -> list[float]:
@@ -115,34 +137,34 @@ class ValveAwareArc(AdaptiveRobustController):
         return self._S[kernels.S_XI1:kernels.S_XI3 + 1].tolist()
 
     @property
+    def prediction(self) -> tuple[float, Measurement] | None:
+        """What the law stepped with last: the time and the state predicted d periods ahead
+        (the measurement itself without a delay)."""
+        if self._prediction is None and self._va_stepped:
+            if self.delay_periods:
+                v = self._V.tolist()
+                K = kernels
+                self._prediction = (v[K.V_T], Measurement(v[K.V_Q], v[K.V_DQ], v[K.V_ACC], v[K.V_P1],
+                                                          v[K.V_P2], self._measurement.ps_pa, v[K.V_XV]))
+            else:
+                self._prediction = (self._t_sample, self._measurement)
+        return self._prediction
+
+    @property
     def signals(self) -> ArcSignals | None:
-        if self._signals is None and self._va_signals is not None:
-            q_d, u_unsat, u, saturated, x_vd, x_c, x_v_hat = self._va_signals
-            self._signals = self._law_signals()._replace(
-                q_d=q_d, u_unsat=u_unsat, u=u, saturated=saturated, x_vd=x_vd, x_c=x_c,
-                x_v_hat=x_v_hat)
+        if self._signals is None and self._va_stepped:
+            o, v = self._O.tolist(), self._V.tolist()
+            self._signals = _make_signals((
+                o[0], v[kernels.V_QD], o[2], o[3], o[4], o[5], o[6], tuple(o[7:13]), o[13], o[14],
+                o[15], o[16], v[kernels.V_UUNSAT], v[kernels.V_U], v[kernels.V_SAT] != 0.0,
+                int(o[20]), o[21], o[22], v[kernels.V_XVD], v[kernels.V_XC], v[kernels.V_XVHAT]))
         return self._signals
-
-    # ------------------------------------------------------------------ prediction (VA5)
-
-    def _predict(self, t: float, m: Measurement,
-                 path: list[tuple[float, float]]) -> tuple[float, Measurement]:
-        """The law's input d periods ahead: (t + d T, the predicted Measurement)
-        (:func:`controller.kernels.predict`)."""
-        px = self._path_x
-        for k, (x, _v) in enumerate(path):
-            px[k] = x
-        ch = self.chambers
-        q, dq, acc, p1, p2 = kernels.predict(m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa,
-                                             px, self.arm.inertia_kg_m2, ch.k_i, ch.kq,
-                                             ch.signed_eps, self._P, self._S)
-        return (t + self.delay_periods * self.period_s,
-                Measurement(q, dq, acc, p1, p2, m.ps_pa, path[-1][0]))
 
     # ------------------------------------------------------------------ the step
 
     def step(self, t: float, measurement: Measurement) -> ValveCommand:
-        """One control period at time ``t`` (s): observe, predict, the law, the spool loop.
+        """One control period at time ``t`` (s): observe, predict, the law, the spool loop
+        (:func:`controller.kernels.valve_aware_step`).
 
         A repeated instant (the sample the last step had: a real-time loop's period without a
         fresh one) holds the last command and changes nothing: the spool model and the
@@ -153,8 +175,9 @@ class ValveAwareArc(AdaptiveRobustController):
             MeasurementError: as the base class (the measurement is checked before it is
                 predicted), or time went backwards.
         """
-        self._check(measurement)
-        spool = self.spool
+        m = measurement
+        self._check(m)
+        advance = 0
         if self._t_sample is not None:
             dt = t - self._t_sample
             if dt < 0.0:
@@ -162,34 +185,31 @@ class ValveAwareArc(AdaptiveRobustController):
             if dt == 0.0 and self._command is not None:
                 return self._command
             if dt > 0.0:
-                spool.advance(max(1, round(dt / self.period_s)))
+                advance = max(1, round(dt / self.period_s))
         self._t_sample = t
-        spool.correct(measurement.x_v_m)
-        x_v_now = spool.x_m
-        path = spool.predicted()
-        if self._reference is None:               # anchored at the sample, not the prediction
-            self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
-        t_law, m_law = self._predict(t, measurement, path) if self.delay_periods else (t, measurement)
-        #: What the law stepped with: the time and the state predicted d periods ahead.
-        self.prediction = (t_law, m_law)
-        u39, law_saturated = self._law(t_law, m_law)
-        # Step 2' (VA1) and the command filter (VA2).
-        u_max = self._u_max
-        x_vd = self._ki * (u_max if u39 > u_max else -u_max if u39 < -u_max else u39)
-        cmd = self.command_filter.update(x_vd)
-        # Step 3 (VA3): the spool loop, where the command will act.
-        x_p, v_p = path[-1]
-        if self._invert:
-            u_unsat = spool_command(cmd, spool, x_p, v_p, self.valve_model.spool_feedback,
-                                    lead_s=0.5 * self.period_s)
+        reference = self._reference
+        if reference is None:                     # anchored at the sample, not the prediction
+            reference = self._reference = start_from(self.trajectory, t, m.q_rad, self.start_blend_s)
+        if self.delay_periods:
+            t_law = t + self.delay_periods * self.period_s
+            r = reference(t_law)
+            q_d = reference(t).q
         else:
-            u_unsat = x_vd / self._ki
-        u = u_max if u_unsat > u_max else -u_max if u_unsat < -u_max else u_unsat
-        saturated = law_saturated or u != u_unsat
-        # Compensated errors (VA4), one period on.
-        kernels.advance_xi(cmd.x - x_vd, self._P, self._S)
-        spool.push(u)
-        self._va_signals = (self._reference(t).q, u_unsat, u, saturated, x_vd, cmd.x, x_v_now)
+            t_law = t
+            r = reference(t)
+            q_d = r.q
+        code, u, saturated = kernels.valve_aware_step(
+            advance, t_law, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa, m.x_v_m,
+            r.q, r.dq, r.ddq, r.dddq, q_d, self._invert, self.valve_model.spool_feedback,
+            *self._chamber, self._P, self._S, self._O, self.spool._SP, self.command_filter._CF,
+            self._path_x, self._path_v, self._V)
+        if code:
+            if code == kernels.QUEUE_FULL:
+                raise ArcHilError(f"{self.name}: the spool observer's command queue is full")
+            self._raise(code, t_law, m)
+        self._stepped = self._va_stepped = True
+        self._signals = self._prediction = None
+        self._measurement = m
         self._command = ValveCommand(u_v=u, saturated=saturated)
         return self._command
 

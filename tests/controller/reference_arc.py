@@ -9,13 +9,16 @@ must give the same numbers, bit for bit (tests/controller/test_kernels.py); this
 specification of the operations and their order, not a second implementation to maintain:
 change the law here and in the kernels together.
 
-The spool observer and the command filter are :mod:`controller.valve`'s (plain Python, one
-implementation), as are the model functions of :mod:`controller.model`.
+:class:`ReferenceSpoolObserver`, :class:`ReferenceCommandFilter` and
+:func:`reference_spool_command` are :mod:`controller.valve`'s spool model and command filter as
+they were written in plain Python. The model functions are :mod:`controller.model`'s (one
+implementation, plain Python).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import NamedTuple
 
 from controller.arc import ArcSignals
@@ -42,7 +45,7 @@ from controller.params import (
 )
 from controller.trajectory import Reference, start_from
 from controller.types import Measurement, ValveCommand
-from controller.valve import CommandFilter, SpoolObserver, spool_command
+from controller.valve import discrete_second_order
 
 
 #: Spool region of the flow model: -1 (x_v < -eps), 0 (within the band), +1 (x_v > eps).
@@ -416,6 +419,162 @@ class ReferenceArc:
         return ValveCommand(u_v=u, saturated=saturated)
 
 
+class ReferenceSpoolObserver:
+    """The spool (S1) run on the commands sent, corrected by a measured spool position.
+
+    Args:
+        spool_gain_m_per_v: k_i.
+        natural_frequency_hz, damping_ratio: the law's spool model.
+        delay_periods: whole control periods between a command and the valve acting on it.
+        period_s: the control period T.
+        correction_hz: bandwidth of the offset's correction by a measured x_v (0: the model alone).
+
+    The command u(k) given at step k acts over [t(k + d), t(k + d + 1)). At each step the
+    observer first advances over the period that ended (:meth:`advance`), then takes the
+    measurement (:meth:`correct`); :meth:`predicted` gives the spool at t(k), ..., t(k + d)
+    from the commands already sent, and :meth:`push` queues the new command.
+    """
+
+    def __init__(self, spool_gain_m_per_v: float, natural_frequency_hz: float, damping_ratio: float,
+                 delay_periods: int, period_s: float, correction_hz: float = 0.0):
+        self.k_i = spool_gain_m_per_v
+        self.omega_rad_s = 2.0 * math.pi * natural_frequency_hz
+        self.zeta = damping_ratio
+        self.delay_periods = int(delay_periods)
+        self.period_s = period_s
+        self.phi, self.gamma = discrete_second_order(self.omega_rad_s, damping_ratio, period_s)
+        self.correction_hz = correction_hz
+        self._l_bias = 1.0 - math.exp(-2.0 * math.pi * correction_hz * period_s) if correction_hz > 0.0 else 0.0
+        self.reset()
+
+    def reset(self) -> None:
+        """The spool at rest in neutral, no command in flight (the valve holds 0 V)."""
+        self.x_model_m = 0.0
+        self.v_m_s = 0.0
+        self.bias_m = 0.0
+        #: commands in flight, oldest first: the next period's command is the oldest
+        self._queue: deque[float] = deque([0.0] * self.delay_periods)
+        self._acting = 0.0
+        self.measured = False
+
+    @property
+    def x_m(self) -> float:
+        """The spool's estimated position now (m): the model's plus the measured offset."""
+        return self.x_model_m + self.bias_m
+
+    def _step(self, x: float, v: float, u: float) -> tuple[float, float]:
+        p11, p12, p21, p22 = self.phi
+        g1, g2 = self.gamma
+        c = self.k_i * u
+        return p11 * x + p12 * v + g1 * c, p21 * x + p22 * v + g2 * c
+
+    def advance(self, periods: int = 1) -> None:
+        """Over the ``periods`` that ended, each under the command that acted over it (out of
+        the queue; a period without a new command in flight holds the last one, as a valve does)."""
+        for _ in range(periods):
+            if len(self._queue) > self.delay_periods:       # the oldest command came due
+                self._acting = self._queue.popleft()
+            self.x_model_m, self.v_m_s = self._step(self.x_model_m, self.v_m_s, self._acting)
+
+    def correct(self, x_v_m: float) -> None:
+        """Take a measured spool position (NaN: none; the model goes on alone)."""
+        if not math.isfinite(x_v_m) or self._l_bias <= 0.0:
+            self.measured = False
+            return
+        self.bias_m += self._l_bias * (x_v_m - self.x_model_m - self.bias_m)
+        self.measured = True
+
+    def predicted(self) -> list[tuple[float, float]]:
+        """(x_v, x_v') at t(k), t(k + 1), ..., t(k + d): the commands in flight played out
+        (the last one held where fewer than d are in flight, after a skipped period)."""
+        x, v = self.x_model_m, self.v_m_s
+        bias = self.bias_m
+        out = [(x + bias, v)]
+        u = self._acting
+        queue = self._queue
+        for i in range(self.delay_periods):
+            if i < len(queue):
+                u = queue[i]
+            x, v = self._step(x, v, u)
+            out.append((x + bias, v))
+        return out
+
+    def push(self, u_v: float) -> None:
+        """Queue the command just sent (it acts d periods from now)."""
+        self._queue.append(u_v)
+
+
+class _ReferenceFilteredCommand(NamedTuple):
+    """The command filter's output: x_c and its first two derivatives (m, m/s, m/s^2)."""
+
+    x: float
+    v: float
+    a: float
+
+
+class ReferenceCommandFilter:
+    """x_c'' = omega_f^2 (sat(x_vd) - x_c) - 2 zeta_f omega_f x_c', |x_c'| <= rate (Farrell 2009).
+
+    Exact over a period for the held input (:func:`discrete_second_order`); the magnitude limit
+    clips the input to the stroke, the rate limit the filter's velocity. The first call starts
+    the filter at rest on its input.
+    """
+
+    def __init__(self, natural_frequency_hz: float, damping: float, period_s: float,
+                 stroke_m: float, rate_m_s: float = 0.0):
+        self.omega_rad_s = 2.0 * math.pi * natural_frequency_hz
+        self.zeta = damping
+        self.phi, self.gamma = discrete_second_order(self.omega_rad_s, damping, period_s)
+        self.period_s = period_s
+        self.stroke_m = stroke_m
+        self.rate_m_s = rate_m_s if rate_m_s > 0.0 else math.inf
+        self.reset()
+
+    def reset(self) -> None:
+        self._state: tuple[float, float] | None = None
+
+    def update(self, x_vd_m: float) -> _ReferenceFilteredCommand:
+        """Advance one period toward ``x_vd_m``; returns (x_c, x_c', x_c'').
+
+        x_c'' is the filter's mean acceleration over the period, (x_c'(k) - x_c'(k-1)) / T: the
+        instantaneous one of the held input, omega_f^2 (x_vd - x_c) - 2 zeta_f omega_f x_c', is
+        the difference of two terms ten times larger than it, each off by the hold.
+        """
+        lim = self.stroke_m
+        r = lim if x_vd_m > lim else -lim if x_vd_m < -lim else x_vd_m
+        if self._state is None:
+            self._state = (r, 0.0)
+            return _ReferenceFilteredCommand(r, 0.0, 0.0)
+        x, v0 = self._state
+        p11, p12, p21, p22 = self.phi
+        g1, g2 = self.gamma
+        x, v = p11 * x + p12 * v0 + g1 * r, p21 * x + p22 * v0 + g2 * r
+        rate = self.rate_m_s
+        v = rate if v > rate else -rate if v < -rate else v
+        self._state = (x, v)
+        return _ReferenceFilteredCommand(x, v, (v - v0) / self.period_s)
+
+
+def reference_spool_command(cmd, observer, x_pred_m: float, v_pred_m_s: float,
+                  feedback: float = 0.0, lead_s: float = 0.0) -> float:
+    """The command u (V) that makes the spool of (S1) follow x_c: its inverse,
+
+    k_i u = x_c + 2 zeta / omega_n x_c' + x_c'' / omega_n^2 + kappa ((x_c - x_v) + 2 zeta / omega_n (x_c' - x_v'))
+
+    with (x_v, x_v') the spool predicted where the command will act, kappa = ``feedback``
+    (0: the inverse alone), and x_c taken ``lead_s`` ahead (half a period: the command is held
+    over the period it acts in). With the model exact, the spool then follows x_c.
+    """
+    w, z = observer.omega_rad_s, observer.zeta
+    x, v, a = cmd.x, cmd.v, cmd.a
+    if lead_s:
+        x, v = x + lead_s * (v + 0.5 * lead_s * a), v + lead_s * a
+    c = x + 2.0 * z / w * v + a / (w * w)
+    if feedback:
+        c += feedback * ((x - x_pred_m) + 2.0 * z / w * (v - v_pred_m_s))
+    return c / observer.k_i
+
+
 class ReferenceChamberModel:
     """The chambers' pressure rates of (O1) at one state, with a given theta: eq. (9) with the
     flows of eqs. (14)-(19) at the spool position, as eq. (20) writes them.
@@ -470,7 +629,7 @@ class ReferenceValveAwareArc(ReferenceArc):
         self.valve_model = vm
         self.period_s = period_s
         self.delay_periods = vm.transport_delay_periods
-        self.spool = SpoolObserver(self._ki, vm.natural_frequency_hz, vm.damping_ratio,
+        self.spool = ReferenceSpoolObserver(self._ki, vm.natural_frequency_hz, vm.damping_ratio,
                                    vm.transport_delay_periods, period_s, vm.spool_observer_hz)
         #: The command filter at the spool's own dynamics makes its inverse the identity: the
         #: command is then x_vd / k_i itself (the filter still gives x_c, where the spool will be).
@@ -479,7 +638,7 @@ class ReferenceValveAwareArc(ReferenceArc):
             f_hz, zeta = vm.filter_frequency_hz, vm.filter_damping
         else:
             f_hz, zeta = vm.natural_frequency_hz, vm.damping_ratio
-        self.command_filter = CommandFilter(f_hz, zeta, period_s, self._ki * self._u_max, vm.max_rate_m_s)
+        self.command_filter = ReferenceCommandFilter(f_hz, zeta, period_s, self._ki * self._u_max, vm.max_rate_m_s)
         self.chambers = chamber_model
         self._k3_closed = self.gains.k3_per_s / self.gains.theta_min[3]   # times theta4_hat
         self._substeps = vm.prediction_substeps
@@ -569,7 +728,7 @@ class ReferenceValveAwareArc(ReferenceArc):
         # Step 3 (VA3): the spool loop, where the command will act.
         x_p, v_p = path[-1]
         if self._invert:
-            u_unsat = spool_command(cmd, spool, x_p, v_p, self.valve_model.spool_feedback,
+            u_unsat = reference_spool_command(cmd, spool, x_p, v_p, self.valve_model.spool_feedback,
                                     lead_s=0.5 * self.period_s)
         else:
             u_unsat = x_vd / self._ki

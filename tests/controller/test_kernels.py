@@ -22,10 +22,14 @@ from controller.registry import CONTROLLERS
 from controller.trajectory import PaperTrajectory
 from controller.types import Measurement
 from controller.valve_aware import ValveAwareArc
+from controller.valve import CommandFilter, SpoolObserver, spool_command
 from tests.controller.reference_arc import (
     ReferenceArc,
     ReferenceChamberModel,
+    ReferenceCommandFilter,
+    ReferenceSpoolObserver,
     ReferenceValveAwareArc,
+    reference_spool_command,
 )
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "controller" / "scenarios"
@@ -85,6 +89,11 @@ def _assert_same_step(law, ref, t, m):
                                                                 getattr(sr, field))
     assert law.theta_hat == list(ref.theta_hat) and law.z_hat == list(ref.z_hat)
     assert law.d_hat == list(ref.d_hat)
+    if isinstance(ref, ReferenceValveAwareArc):
+        assert _same(law.prediction[0], ref.prediction[0])
+        assert _same(tuple(law.prediction[1]), tuple(ref.prediction[1]))
+        assert law.xi == list(ref.xi) and law.spool.queue == list(ref.spool._queue)
+        assert law.spool.x_m == ref.spool.x_m and law.spool.v_m_s == ref.spool.v_m_s
     return True
 
 
@@ -315,3 +324,38 @@ def test_the_production_classes_keep_their_contract(paper):
     assert law.signals is None and law.reference is None
     law.step(0.0, Measurement(0.0, 0.0, 0.0, 9e6, 3e6, 21e6))
     assert law.signals == first
+
+
+# ---------------------------------------------------------------- the spool model and the command filter
+
+
+@given(commands=st.lists(st.tuples(st.floats(-12.0, 12.0), st.integers(0, 3),
+                                   st.one_of(st.just(math.nan), st.floats(-1e-3, 1e-3))),
+                         min_size=1, max_size=30),
+       delay=st.integers(0, 3), correction_hz=st.sampled_from([0.0, 100.0]),
+       filter_hz=st.sampled_from([40.0, 150.0]), rate=st.sampled_from([0.0, 0.154]),
+       feedback=st.sampled_from([0.0, 0.5]))
+@settings(max_examples=40, deadline=None)
+def test_the_spool_observer_and_the_command_filter_are_the_reference_s(commands, delay,
+                                                                       correction_hz, filter_hz,
+                                                                       rate, feedback):
+    """Commands pushed, periods advanced (0 to 3: a repeated instant, skipped periods), spool
+    positions measured or not; the filter and the inverse on the same inputs: the same numbers."""
+    k_i, T = 1e-4, 1e-3
+    obs, obs_ref = (cls(k_i, 40.0, 0.7, delay, T, correction_hz)
+                    for cls in (SpoolObserver, ReferenceSpoolObserver))
+    cf, cf_ref = (cls(filter_hz, 1.0, T, 1e-3, rate) for cls in (CommandFilter, ReferenceCommandFilter))
+    for u, periods, x_v in commands:
+        obs.advance(periods)
+        obs_ref.advance(periods)
+        obs.correct(x_v)
+        obs_ref.correct(x_v)
+        assert obs.predicted() == obs_ref.predicted() and obs.measured == obs_ref.measured
+        cmd, cmd_ref = cf.update(u * k_i), cf_ref.update(u * k_i)
+        assert tuple(cmd) == tuple(cmd_ref)
+        x_p, v_p = obs.predicted()[-1]
+        assert spool_command(cmd, obs, x_p, v_p, feedback, 0.5 * T) == reference_spool_command(
+            cmd_ref, obs_ref, x_p, v_p, feedback, 0.5 * T)
+        obs.push(u)
+        obs_ref.push(u)
+        assert obs.queue == list(obs_ref._queue) and obs.x_m == obs_ref.x_m

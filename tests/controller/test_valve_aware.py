@@ -134,9 +134,9 @@ def test_a_repeated_sample_holds_the_command_and_changes_nothing(rig):
     m = Measurement(0.0, 0.0, 0.0, 9.1e6, 3.0e6, 21e6)
     first = va.step(0.0, m)
     va.step(0.001, m)
-    queue, xi, x_c = list(va.spool._queue), list(va.xi), va.signals.x_c
+    queue, xi, x_c = list(va.spool.queue), list(va.xi), va.signals.x_c
     for _ in range(3):
         assert va.step(0.001, m) == va.step(0.001, m)
-    assert list(va.spool._queue) == queue and va.xi == xi and va.signals.x_c == x_c
+    assert list(va.spool.queue) == queue and va.xi == xi and va.signals.x_c == x_c
     assert len(queue) == rig.arc.valve.transport_delay_periods + 1
     assert first.u_v != 0.0
