@@ -19,7 +19,7 @@ COMMAND_MODULES = (
     "hil.commands.benchmark",
     "hil.commands.busload",
     "hil.commands.run", "hil.commands.demo", "hil.commands.bench_hil",
-    "hil.commands.review",
+    "hil.commands.review", "hil.commands.compare",
     "hil.commands.rig",
     "hil.commands.commission",
     "hil.commands.faults",

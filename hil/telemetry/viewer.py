@@ -1,4 +1,5 @@
-"""The Rerun viewer as a process of its own, its gRPC server bound to 127.0.0.1."""
+"""The Rerun viewer as a process of its own, its gRPC server bound to 127.0.0.1 (the web
+viewer, for a machine without a screen, is :mod:`.web`)."""
 
 from __future__ import annotations
 
@@ -120,6 +121,21 @@ def start_viewer(paths: Iterable[Path] = (), *, port: int | None = None, wait_po
 
 
 
+def review_paths(rrd: Path, emit=print, prog: str = "hil review") -> list[Path]:
+    """What a viewer opens for ``rrd``: the file (a repaired copy if a kill cut it) and the
+    ``.rbl`` beside it, if there is one."""
+    paths = [Path(rrd)]
+    rbl = paths[0].with_suffix(".rbl")
+    if rbl.exists():
+        paths.append(rbl)
+    fixed = readable_copy(paths[0])
+    if fixed is not None:
+        emit(f"{prog}: {rrd} ends in a partial frame (killed run?); opening a repaired copy "
+             f"{fixed}")
+        paths[0] = fixed
+    return paths
+
+
 def review(rrd: Path, emit=print) -> None:
     """Open ``rrd`` (and its ``.rbl`` beside it) in a viewer and wait for it to close; a file
     cut by a kill is opened as a repaired copy (``hil review``).
@@ -127,15 +143,7 @@ def review(rrd: Path, emit=print) -> None:
     Raises:
         TelemetryError: no display or viewer, or the viewer exited with an error.
     """
-    paths = [Path(rrd)]
-    rbl = paths[0].with_suffix(".rbl")
-    if rbl.exists():
-        paths.append(rbl)
-    fixed = readable_copy(paths[0])
-    if fixed is not None:
-        emit(f"hil review: {rrd} ends in a partial frame (killed run?); opening a repaired copy "
-             f"{fixed}")
-        paths[0] = fixed
+    paths = review_paths(rrd, emit)
     viewer = start_viewer(paths)
     emit(f"hil review: viewer pid {viewer.process.pid} on {', '.join(str(p) for p in paths)}")
     status = viewer.process.wait()

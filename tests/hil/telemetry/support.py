@@ -80,3 +80,34 @@ def cut_mid_frame(data: bytes, fraction: float = 0.7) -> bytes:
             return data[:off + 16 + length // 2]
         off = end
     raise AssertionError("no frame to cut")
+
+
+def offline_run_dir(run_dir: Path, scenario, controller: str, duration_s: float = 2.0, *,
+                    every: int = 1, name: str | None = None) -> Path:
+    """An offline run of ``controller`` on Case 1 as a run directory: ``telemetry.rrd`` (its
+    series every ``every``-th period: another sample rate) and ``metrics.json`` beside it."""
+    import json
+    import os
+
+    from hil.loops.offline import run_offline
+    from hil.telemetry import RRD_NAME, TelemetryConfig, open_telemetry
+
+    os.environ.setdefault("CI", "1")                      # Rerun's analytics off
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tel = open_telemetry(TelemetryConfig(rrd_path=run_dir / RRD_NAME, every=every),
+                         name=name or f"{controller}-case1", scenario=scenario)
+    with tel:
+        result = run_offline(scenario, scenario.case("case1"), controller, duration_s, telemetry=tel)
+    metrics = {k: v for k, v in result.metrics.items() if isinstance(v, (int, float, str))}
+    (run_dir / "metrics.json").write_text(json.dumps({"controller": controller, **metrics}))
+    return run_dir
+
+
+def static_component(path: Path, entity: str, component: str) -> list:
+    """The static value of ``component`` of ``entity`` (e.g. ``SeriesLines:names``)."""
+    for chunk in rrd_reader(path).stream():
+        if chunk.entity_path == entity and chunk.is_static:
+            batch = chunk.to_record_batch()
+            if component in batch.schema.names:
+                return batch.column(component).to_pylist()[-1]
+    raise AssertionError(f"no static {component} of {entity} in {path}")
