@@ -18,6 +18,7 @@ import math
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -84,18 +85,31 @@ def _read_log(path: Path) -> list[can.Message]:
 
 
 def test_lockstep_over_the_hub_reproduces_the_offline_run(paper, tmp_path):
+    """... with the emulator process stopped (SIGSTOP) for 0.7 s mid-run: lockstep waits (the
+    timeouts are a dead peer's, :data:`hil.can.busconfig.DEAD_PEER_S`), nothing faults."""
     offline = run_offline(paper.with_valve(1e-5, "backlash"), paper.case("case1"), "ARCBF", 5.0)
     with remote_hub(tmp_path / "hub.log") as url:
-        emu = _emulator(url, "lockstep", "--command-timeout-s", "2")
+        emu = _emulator(url, "lockstep")
         bus = None
+
+        def stop_the_emulator() -> None:
+            time.sleep(0.5)
+            emu.send_signal(signal.SIGSTOP)
+            time.sleep(0.7)
+            emu.send_signal(signal.SIGCONT)
+
+        def once_the_loop_runs(text: str) -> None:
+            if "controller in the loop" in text:
+                threading.Thread(target=stop_the_emulator, daemon=True).start()
         try:
             bus = open_bus({"interface": "remote", "channel": url}, can_filters=controller_can_filters())
-            result = run_controller_node(bus, NodeOptions(mode="lockstep", duration_s=5.0, out=tmp_path),
-                                         emit=lambda text: None)
+            options = NodeOptions(mode="lockstep", duration_s=5.0, out=tmp_path)
+            result = run_controller_node(bus, options, emit=once_the_loop_runs)
         finally:
             safe_shutdown(bus)
             stop_process(emu)
     m = result.metrics
+    assert m["timing"]["tick_wall_max_s"] > 0.6, "the stop did not land inside the run"
     print(f"lockstep over the hub: {m['timing']['ticks_per_wall_s']:.0f} ticks/s, "
           f"RMS {m['rms_deg']:.6g} deg (offline {offline.metrics['rms_deg']:.6g})")
     assert m["outcome"] == "completed" and m["samples_recorded"] == 10001
