@@ -38,7 +38,7 @@ from controller.params import (
     SupplyParams,
     ValveParams,
 )
-from controller.trajectory import Reference, start_from
+from controller.trajectory import Reference, ReferenceSample, start_from
 from controller.types import Measurement, ValveCommand
 
 #: Spool region of the flow model: -1 (x_v < -eps), 0 (within the band), +1 (x_v > eps).
@@ -99,6 +99,8 @@ class _RegionModel(NamedTuple):
 
 _arc_law = kernels.arc_law
 _make_signals = ArcSignals._make
+#: The sample passed where the kernel evaluates the reference itself.
+_NO_SAMPLE = ReferenceSample(0.0, 0.0, 0.0, 0.0)
 _check_measurement = kernels.check_measurement
 
 
@@ -156,6 +158,8 @@ class AdaptiveRobustController:
         """Back to the initial estimates theta_hat(0), z_hat(0)."""
         self._S = kernels.initial_state(self.gains, self.friction_compensation)
         self._reference: Reference | None = None     # set at the first step (bumpless start)
+        self._R = kernels.reference_parameters(None)
+        self._python_reference = True
         self._stepped = False
         self._signals: ArcSignals | None = None
 
@@ -201,6 +205,13 @@ class AdaptiveRobustController:
         return self._reference
 
     # ------------------------------------------------------------------ law
+
+    def _anchor(self, t: float, q_rad: float) -> None:
+        """The reference from the first step on (:func:`controller.trajectory.start_from`); the
+        paper's sine (blended or not) is evaluated inside the law's kernel, any other by Python."""
+        self._reference = start_from(self.trajectory, t, q_rad, self.start_blend_s)
+        self._R = kernels.reference_parameters(self._reference)
+        self._python_reference = self._R[kernels.R_KIND] == kernels.R_PYTHON
 
     def _raise(self, code: int, t: float, m: Measurement) -> None:
         if code == kernels.TIME_BACKWARDS:
@@ -256,14 +267,13 @@ class AdaptiveRobustController:
                 workspace, a pressure is far outside [Pr, Ps], or time went backwards.
         """
         m = measurement
-        reference = self._reference
-        if reference is None:
+        if self._reference is None:
             self._check(m)
-            reference = self._reference = start_from(self.trajectory, t, m.q_rad, self.start_blend_s)
-        r = reference(t)
+            self._anchor(t, m.q_rad)
+        r = self._reference(t) if self._python_reference else _NO_SAMPLE
         code, u, saturated, _u_unsat = _arc_law(
             t, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa, r.q, r.dq, r.ddq, r.dddq,
-            True, self._P, self._S, self._O)
+            True, self._P, self._S, self._O, self._R)
         if code:
             self._raise(code, t, m)
         self._stepped = True
@@ -273,11 +283,11 @@ class AdaptiveRobustController:
     def _law(self, t: float, m: Measurement) -> tuple[float, bool]:
         """The law of :meth:`step` on a measurement already checked: (u_unsat, saturated)."""
         if self._reference is None:
-            self._reference = start_from(self.trajectory, t, m.q_rad, self.start_blend_s)
-        r = self._reference(t)
+            self._anchor(t, m.q_rad)
+        r = self._reference(t) if self._python_reference else _NO_SAMPLE
         code, _u, saturated, u_unsat = _arc_law(
             t, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa, r.q, r.dq, r.ddq, r.dddq,
-            False, self._P, self._S, self._O)
+            False, self._P, self._S, self._O, self._R)
         if code:
             self._raise(code, t, m)
         self._stepped = True

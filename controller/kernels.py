@@ -246,6 +246,103 @@ def friction_n_and_derivative(x2, P):
     return x2 / g, (g - x2 * dg) / (g * g)
 
 
+# --------------------------------------------------------------------------- the reference x_1d(t)
+
+#: The reference's array (:func:`reference_parameters`): which kind the kernels evaluate
+#: themselves (R_PYTHON: none, the caller passes the sample), 3.0 for the cubes (see ``_sq``),
+#: the paper's sine and the bumpless start's blend.
+R_PYTHON, R_PAPER, R_PAPER_BLENDED = 0, 1, 2
+(R_KIND, R_THREE, R_AMP, R_W, R_LAM, R_OFFSET, R_T0, R_BLEND, R_COUNT) = range(9)
+
+
+@compiled
+def paper_sample(t, amp, w, lam, three):
+    """x_1d = A (1 - cos(omega t)) (1 - exp(-lambda t)) and its first three derivatives at
+    ``t`` (zero for t <= 0; :class:`controller.trajectory.PaperTrajectory`). ``three`` is 3.0
+    (the cubes as Python's pow computes them)."""
+    if t <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0
+    c = math.cos(w * t)
+    s = math.sin(w * t)
+    ex = math.exp(-lam * t)
+    # q_d = a(t) b(t) with a = A (1 - cos wt), b = 1 - exp(-lam t); Leibniz's rule.
+    a0 = amp * (1.0 - c)
+    a1 = amp * w * s
+    a2 = amp * w * w * c
+    a3 = -amp * w ** three * s
+    b0 = 1.0 - ex
+    b1 = lam * ex
+    b2 = -lam * lam * ex
+    b3 = lam ** three * ex
+    return (a0 * b0, a1 * b0 + a0 * b1, a2 * b0 + 2.0 * a1 * b1 + a0 * b2,
+            a3 * b0 + 3.0 * a2 * b1 + 3.0 * a1 * b2 + a0 * b3)
+
+
+@compiled
+def smoothstep7(tau):
+    """s(tau) = 1 - (35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7) on [0, 1] and its first three
+    derivatives (:func:`controller.trajectory.smoothstep7`)."""
+    if tau >= 1.0:
+        return 0.0, 0.0, 0.0, 0.0
+    t2 = tau * tau
+    t3 = t2 * tau
+    t4 = t3 * tau
+    return (1.0 - (35.0 * t4 - 84.0 * t4 * tau + 70.0 * t4 * t2 - 20.0 * t4 * t3),
+            -(140.0 * t3 - 420.0 * t4 + 420.0 * t4 * tau - 140.0 * t4 * t2),
+            -(420.0 * t2 - 1680.0 * t3 + 2100.0 * t4 - 840.0 * t4 * tau),
+            -(840.0 * tau - 5040.0 * t2 + 8400.0 * t3 - 4200.0 * t4))
+
+
+@compiled
+def blend(t, q, dq, ddq, dddq, offset, t0, blend_s):
+    """A reference sample (q..dddq at ``t``) shifted by ``offset`` at ``t0``, the shift blended
+    out over ``blend_s`` (:class:`controller.trajectory.BlendedStart`)."""
+    tau = (t - t0) / blend_s
+    if tau >= 1.0:
+        return q, dq, ddq, dddq
+    s0, s1, s2, s3 = smoothstep7(_pymax(0.0, tau))
+    d = offset
+    T = blend_s
+    return q + d * s0, dq + d * s1 / T, ddq + d * s2 / (T * T), dddq + d * s3 / (T * T * T)
+
+
+@compiled
+def reference_sample(t, R):
+    """The reference the array ``R`` describes at ``t`` (R_PAPER or R_PAPER_BLENDED)."""
+    q, dq, ddq, dddq = paper_sample(t, R[R_AMP], R[R_W], R[R_LAM], R[R_THREE])
+    if R[R_KIND] == R_PAPER_BLENDED:
+        return blend(t, q, dq, ddq, dddq, R[R_OFFSET], R[R_T0], R[R_BLEND])
+    return q, dq, ddq, dddq
+
+
+def warm_references() -> None:
+    """The references' kernels compiled (or loaded) now: :mod:`controller.trajectory` calls this
+    at import, so that a first reference sample never compiles inside a loop."""
+    if COMPILED:
+        paper_sample(0.5, 1.0, 1.0, 1.0, 3.0)
+        smoothstep7(0.5)
+        blend(0.5, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0)
+
+
+def reference_parameters(reference) -> np.ndarray:
+    """The reference's array: the paper's sine, or it with the bumpless start's blend, are
+    evaluated inside the law's kernel; any other reference (R_PYTHON) by the caller."""
+    from controller.trajectory import BlendedStart, PaperTrajectory
+
+    R = np.zeros(R_COUNT)
+    R[R_THREE] = 3.0
+    inner = reference.reference if type(reference) is BlendedStart else reference
+    if type(inner) is not PaperTrajectory:
+        return R
+    R[R_AMP], R[R_W], R[R_LAM] = inner._a, inner._w, inner._lam
+    if inner is reference:
+        R[R_KIND] = R_PAPER
+    else:
+        R[R_KIND] = R_PAPER_BLENDED
+        R[R_OFFSET], R[R_T0], R[R_BLEND] = reference.offset_rad, reference.t0_s, reference.blend_s
+    return R
+
+
 # --------------------------------------------------------------------------- the law, eqs. (24)-(45)
 
 
@@ -363,9 +460,10 @@ def _store_model(S, at, model):
 
 
 @compiled
-def arc_law(t, x1, x2, acc, p1, p2, rq, rdq, rddq, rdddq, check, P, S, O):
+def arc_law(t, x1, x2, acc, p1, p2, rq, rdq, rddq, rdddq, check, P, S, O, R):
     """One step of the law (39) at time ``t`` for the measurement (x1, x2, acc, p1, p2) and the
-    reference sample (rq, rdq, rddq, rdddq): the estimates advanced over the elapsed time
+    reference sample (rq, rdq, rddq, rdddq; or the reference of ``R`` where it describes one,
+    :func:`reference_parameters`): the estimates advanced over the elapsed time
     (explicit Euler, clipped into their boxes: the discrete projections (24), (28)), then the
     law evaluated; the rates for the next step and the terms of the law (``O``) stored.
 
@@ -398,6 +496,8 @@ def arc_law(t, x1, x2, acc, p1, p2, rq, rdq, rddq, rdddq, check, P, S, O):
                     bound = P[A_D1N_MAX + i]
                     v = S[S_D1N + i] + dt * S[S_RD1N + i]
                     S[S_D1N + i] = -bound if v < -bound else bound if v > bound else v
+    if R[R_KIND] != R_PYTHON:
+        rq, rdq, rddq, rdddq = reference_sample(t, R)
     th1 = S[S_TH]
     th2 = S[S_TH + 1]
     th3 = S[S_TH + 2]
@@ -756,13 +856,13 @@ QUEUE_FULL = 11
 
 
 @compiled
-def valve_aware_step(advance, t_law, q, dq, acc, p1, p2, x_v_m, rq, rdq, rddq, rdddq, q_d_now,
-                     invert, feedback, chamber_ki, chamber_kq, chamber_seps,
-                     P, S, O, SP, CF, path_x, path_v, V):
+def valve_aware_step(advance, t, t_law, q, dq, acc, p1, p2, x_v_m, rq, rdq, rddq, rdddq,
+                     q_d_now, invert, feedback, chamber_ki, chamber_kq, chamber_seps,
+                     P, S, O, SP, CF, path_x, path_v, V, R):
     """One period of the valve-aware law on a checked measurement, after the sample's time was
     taken (``advance`` periods of the spool since the last sample, 0 at the first): observe
     (VA6), predict (VA5) to ``t_law`` = t + d T, the law (39) there with the reference sample
-    (rq..rdddq), Step 2' (VA1), the command filter (VA2), the spool loop (VA3), the compensated
+    (rq..rdddq, and x_1d(t) = ``q_d_now``; or the reference of ``R``), Step 2' (VA1), the command filter (VA2), the spool loop (VA3), the compensated
     errors (VA4). Returns (code, u, saturated); the rest lands in ``V`` (indices V_*)."""
     if advance > 0:
         spool_advance(SP, advance)
@@ -781,7 +881,7 @@ def valve_aware_step(advance, t_law, q, dq, acc, p1, p2, x_v_m, rq, rdq, rddq, r
     V[V_P2] = p2
     V[V_XV] = path_x[d]
     code, _u, law_saturated, u39 = arc_law(t_law, q, dq, acc, p1, p2, rq, rdq, rddq, rdddq,
-                                            False, P, S, O)
+                                            False, P, S, O, R)
     if code != OK:
         return code, 0.0, False
     # Step 2' (VA1) and the command filter (VA2).
@@ -801,7 +901,7 @@ def valve_aware_step(advance, t_law, q, dq, acc, p1, p2, x_v_m, rq, rdq, rddq, r
     advance_xi(x_c - x_vd, P, S)
     if not spool_push(SP, u):
         return QUEUE_FULL, 0.0, False
-    V[V_QD] = q_d_now
+    V[V_QD] = q_d_now if R[R_KIND] == R_PYTHON else reference_sample(t, R)[0]
     V[V_UUNSAT] = u_unsat
     V[V_U] = u
     V[V_SAT] = 1.0 if saturated else 0.0
@@ -832,8 +932,10 @@ def warm_up(P: np.ndarray, S: np.ndarray) -> None:
     q = 0.5 * (P[A_QMIN] + P[A_QMAX])
     p = 0.5 * P[A_PS]
     check_measurement(q, 0.0, 0.0, p, p, P)
-    arc_law(0.0, q, 0.0, 0.0, p, p, q, 0.0, 0.0, 0.0, True, P, S, O)
-    arc_law(1e-3, q, 0.0, 0.0, p, p, q, 0.0, 0.0, 0.0, False, P, S, O)
+    R = np.zeros(R_COUNT)
+    arc_law(0.0, q, 0.0, 0.0, p, p, q, 0.0, 0.0, 0.0, True, P, S, O, R)
+    R[R_KIND], R[R_W], R[R_BLEND] = R_PAPER_BLENDED, 1.0, 1.0
+    arc_law(1e-3, q, 0.0, 0.0, p, p, q, 0.0, 0.0, 0.0, False, P, S, O, R)
     solve_input(q, 0.0, p, p, 0.0, 0.0, 1.0, 1.0, 1.0, S[S_TH + 3], S[S_TH + 4], S[S_TH + 5], P)
     alpha2_robust(q, 0.0, 0.0, 0.0, 0.0, P)
     project_rate(0.0, 0.0, -1.0, 1.0)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple, Protocol
 
+from controller import kernels
 from controller.errors import TrajectoryError
 from controller.model import chamber_volumes_m3
 from controller.params import ArmParams, CylinderParams, TrajectoryParams
@@ -44,21 +45,9 @@ class PaperTrajectory:
         self._lam = params.ramp_rate_per_s
 
     def __call__(self, t: float) -> ReferenceSample:
-        """The reference and its derivatives at time ``t`` (s)."""
-        if t <= 0.0:
-            return ReferenceSample(0.0, 0.0, 0.0, 0.0)
-        amp, w, lam = self._a, self._w, self._lam
-        c, s = math.cos(w * t), math.sin(w * t)
-        ex = math.exp(-lam * t)
-        # q_d = a(t) b(t) with a = A (1 - cos wt), b = 1 - exp(-lam t); Leibniz's rule.
-        a0, a1, a2, a3 = amp * (1.0 - c), amp * w * s, amp * w * w * c, -amp * w ** 3 * s
-        b0, b1, b2, b3 = 1.0 - ex, lam * ex, -lam * lam * ex, lam ** 3 * ex
-        return ReferenceSample(
-            q=a0 * b0,
-            dq=a1 * b0 + a0 * b1,
-            ddq=a2 * b0 + 2.0 * a1 * b1 + a0 * b2,
-            dddq=a3 * b0 + 3.0 * a2 * b1 + 3.0 * a1 * b2 + a0 * b3,
-        )
+        """The reference and its derivatives at time ``t`` (s) (compiled:
+        :func:`controller.kernels.paper_sample`, which the laws' kernels also evaluate)."""
+        return ReferenceSample(*_paper_sample(float(t), self._a, self._w, self._lam, 3.0))
 
     def bounds_rad(self, duration_s: float, samples: int = 2001) -> tuple[float, float]:
         """(min, max) of q_d over [0, duration_s], sampled."""
@@ -86,18 +75,13 @@ def check_in_workspace(trajectory: PaperTrajectory, duration_s: float, arm: ArmP
                 f"(V1 = {v1:.3e} m^3, V2 = {v2:.3e} m^3): the cylinder is out of stroke")
 
 
-def smoothstep7(tau: float) -> tuple[float, float, float, float]:
-    """s(tau) = 1 - (35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7) on [0, 1] and its first three
-    derivatives in tau: s(0) = 1, s(1) = 0, and the three derivatives are zero at both ends."""
-    if tau >= 1.0:
-        return 0.0, 0.0, 0.0, 0.0
-    t2 = tau * tau
-    t3 = t2 * tau
-    t4 = t3 * tau
-    return (1.0 - (35.0 * t4 - 84.0 * t4 * tau + 70.0 * t4 * t2 - 20.0 * t4 * t3),
-            -(140.0 * t3 - 420.0 * t4 + 420.0 * t4 * tau - 140.0 * t4 * t2),
-            -(420.0 * t2 - 1680.0 * t3 + 2100.0 * t4 - 840.0 * t4 * tau),
-            -(840.0 * tau - 5040.0 * t2 + 8400.0 * t3 - 4200.0 * t4))
+#: s(tau) = 1 - (35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7) on [0, 1] and its first three
+#: derivatives in tau: s(0) = 1, s(1) = 0, and the three derivatives are zero at both ends
+#: (compiled: :func:`controller.kernels.smoothstep7`).
+smoothstep7 = kernels.smoothstep7
+_paper_sample = kernels.paper_sample
+_blend = kernels.blend
+kernels.warm_references()                 # compiled or loaded at import, never inside a loop
 
 
 class BlendedStart:
@@ -116,13 +100,8 @@ class BlendedStart:
 
     def __call__(self, t: float) -> ReferenceSample:
         ref = self.reference(t)
-        tau = (t - self.t0_s) / self.blend_s
-        if tau >= 1.0:
-            return ref
-        s0, s1, s2, s3 = smoothstep7(max(0.0, tau))
-        d, T = self.offset_rad, self.blend_s
-        return ReferenceSample(q=ref.q + d * s0, dq=ref.dq + d * s1 / T,
-                               ddq=ref.ddq + d * s2 / (T * T), dddq=ref.dddq + d * s3 / (T * T * T))
+        return ReferenceSample(*_blend(float(t), float(ref.q), float(ref.dq), float(ref.ddq),
+                                       float(ref.dddq), self.offset_rad, self.t0_s, self.blend_s))
 
 
 def start_from(reference: Reference, t0_s: float, q_rad: float, blend_s: float) -> Reference:

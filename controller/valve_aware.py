@@ -57,13 +57,12 @@ from __future__ import annotations
 import math
 
 from controller import kernels
-from controller.arc import AdaptiveRobustController, ArcSignals
+from controller.arc import _NO_SAMPLE, AdaptiveRobustController, ArcSignals
 
 _make_signals = ArcSignals._make
 from controller.errors import ArcHilError, MeasurementError
 from controller.params import ValveModelParams
 from controller.pressure_observer import ChamberModel
-from controller.trajectory import start_from
 from controller.types import Measurement, ValveCommand
 from controller.valve import CommandFilter, SpoolObserver
 
@@ -113,12 +112,13 @@ class ValveAwareArc(AdaptiveRobustController):
         P = self._P
         q = 0.5 * (self.arm.q_min_rad + self.arm.q_max_rad)
         p = 0.5 * self.supply.supply_pressure_pa
+        R = kernels.reference_parameters(None)
         for advance in (0, 1):
-            kernels.valve_aware_step(advance, 1e-3 * advance, q, 0.0, 0.0, p, p, math.nan, q, 0.0,
+            kernels.valve_aware_step(advance, 1e-3 * advance, 1e-3 * advance, q, 0.0, 0.0, p, p, math.nan, q, 0.0,
                                      0.0, 0.0, q, self._invert, 0.0, *self._chamber, P,
                                      self._S.copy(), self._O.copy(), self.spool._SP.copy(),
                                      self.command_filter._CF.copy(), self._path_x.copy(),
-                                     self._path_v.copy(), self._V.copy())
+                                     self._path_v.copy(), self._V.copy(), R)
         kernels._warm_valve_aware = True
 
     def reset(self) -> None:
@@ -187,22 +187,20 @@ class ValveAwareArc(AdaptiveRobustController):
             if dt > 0.0:
                 advance = max(1, round(dt / self.period_s))
         self._t_sample = t
-        reference = self._reference
-        if reference is None:                     # anchored at the sample, not the prediction
-            reference = self._reference = start_from(self.trajectory, t, m.q_rad, self.start_blend_s)
-        if self.delay_periods:
-            t_law = t + self.delay_periods * self.period_s
+        if self._reference is None:               # anchored at the sample, not the prediction
+            self._anchor(t, m.q_rad)
+        t_law = t + self.delay_periods * self.period_s if self.delay_periods else t
+        if self._python_reference:
+            reference = self._reference
             r = reference(t_law)
-            q_d = reference(t).q
+            q_d = reference(t).q if self.delay_periods else r.q
         else:
-            t_law = t
-            r = reference(t)
-            q_d = r.q
+            r, q_d = _NO_SAMPLE, 0.0
         code, u, saturated = kernels.valve_aware_step(
-            advance, t_law, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa, m.x_v_m,
+            advance, t, t_law, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa, m.x_v_m,
             r.q, r.dq, r.ddq, r.dddq, q_d, self._invert, self.valve_model.spool_feedback,
             *self._chamber, self._P, self._S, self._O, self.spool._SP, self.command_filter._CF,
-            self._path_x, self._path_v, self._V)
+            self._path_x, self._path_v, self._V, self._R)
         if code:
             if code == kernels.QUEUE_FULL:
                 raise ArcHilError(f"{self.name}: the spool observer's command queue is full")

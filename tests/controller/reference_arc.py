@@ -9,7 +9,9 @@ must give the same numbers, bit for bit (tests/controller/test_kernels.py); this
 specification of the operations and their order, not a second implementation to maintain:
 change the law here and in the kernels together.
 
-:class:`ReferenceSpoolObserver`, :class:`ReferenceCommandFilter` and
+:class:`ReferencePaperTrajectory`, :func:`reference_smoothstep7`, :class:`ReferenceBlendedStart` and
+:func:`reference_start_from` are :mod:`controller.trajectory`'s (the paper's sine and the bumpless
+start), :class:`ReferenceSpoolObserver`, :class:`ReferenceCommandFilter` and
 :func:`reference_spool_command` are :mod:`controller.valve`'s spool model and command filter as
 they were written in plain Python. The model functions are :mod:`controller.model`'s (one
 implementation, plain Python).
@@ -40,12 +42,101 @@ from controller.params import (
     FrictionShape,
     Scenario,
     SupplyParams,
+    TrajectoryParams,
     ValveModelParams,
     ValveParams,
 )
-from controller.trajectory import Reference, start_from
+from controller.trajectory import Reference, ReferenceSample
 from controller.types import Measurement, ValveCommand
 from controller.valve import discrete_second_order
+
+
+# ---------------------------------------------------------------- the references (controller/trajectory.py)
+
+
+class ReferencePaperTrajectory:
+    """q_d(t) = A (1 - cos(omega t)) (1 - exp(-lambda t)), zero for t < 0."""
+
+    def __init__(self, params: TrajectoryParams):
+        self.params = params
+        self._a = params.amplitude_rad
+        self._w = params.omega_rad_s
+        self._lam = params.ramp_rate_per_s
+
+    def __call__(self, t: float) -> ReferenceSample:
+        """The reference and its derivatives at time ``t`` (s)."""
+        if t <= 0.0:
+            return ReferenceSample(0.0, 0.0, 0.0, 0.0)
+        amp, w, lam = self._a, self._w, self._lam
+        c, s = math.cos(w * t), math.sin(w * t)
+        ex = math.exp(-lam * t)
+        # q_d = a(t) b(t) with a = A (1 - cos wt), b = 1 - exp(-lam t); Leibniz's rule.
+        a0, a1, a2, a3 = amp * (1.0 - c), amp * w * s, amp * w * w * c, -amp * w ** 3 * s
+        b0, b1, b2, b3 = 1.0 - ex, lam * ex, -lam * lam * ex, lam ** 3 * ex
+        return ReferenceSample(
+            q=a0 * b0,
+            dq=a1 * b0 + a0 * b1,
+            ddq=a2 * b0 + 2.0 * a1 * b1 + a0 * b2,
+            dddq=a3 * b0 + 3.0 * a2 * b1 + 3.0 * a1 * b2 + a0 * b3,
+        )
+
+
+def reference_smoothstep7(tau: float) -> tuple[float, float, float, float]:
+    """s(tau) = 1 - (35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7) on [0, 1] and its first three
+    derivatives in tau: s(0) = 1, s(1) = 0, and the three derivatives are zero at both ends."""
+    if tau >= 1.0:
+        return 0.0, 0.0, 0.0, 0.0
+    t2 = tau * tau
+    t3 = t2 * tau
+    t4 = t3 * tau
+    return (1.0 - (35.0 * t4 - 84.0 * t4 * tau + 70.0 * t4 * t2 - 20.0 * t4 * t3),
+            -(140.0 * t3 - 420.0 * t4 + 420.0 * t4 * tau - 140.0 * t4 * t2),
+            -(420.0 * t2 - 1680.0 * t3 + 2100.0 * t4 - 840.0 * t4 * tau),
+            -(840.0 * tau - 5040.0 * t2 + 8400.0 * t3 - 4200.0 * t4))
+
+
+class ReferenceBlendedStart:
+    """``reference`` shifted by ``offset_rad`` at ``t0_s``, the shift blended to zero over
+    ``blend_s``: x_r(t) = x_d(t) + offset s((t - t0) / blend_s), s of :func:`smoothstep7`.
+
+    The shift and its derivatives (offset s^(k) / blend_s^k) vanish with s, so x_r is C^3
+    and equals x_d from t0 + blend_s on; it lies between x_d(t) and x_d(t) + offset.
+    """
+
+    def __init__(self, reference: Reference, offset_rad: float, t0_s: float, blend_s: float):
+        if not blend_s > 0.0:
+            raise ValueError("blend_s must be > 0")
+        self.reference, self.offset_rad = reference, offset_rad
+        self.t0_s, self.blend_s = t0_s, blend_s
+
+    def __call__(self, t: float) -> ReferenceSample:
+        ref = self.reference(t)
+        tau = (t - self.t0_s) / self.blend_s
+        if tau >= 1.0:
+            return ref
+        s0, s1, s2, s3 = reference_smoothstep7(max(0.0, tau))
+        d, T = self.offset_rad, self.blend_s
+        return ReferenceSample(q=ref.q + d * s0, dq=ref.dq + d * s1 / T,
+                               ddq=ref.ddq + d * s2 / (T * T), dddq=ref.dddq + d * s3 / (T * T * T))
+
+
+def reference_start_from(reference: Reference, t0_s: float, q_rad: float, blend_s: float) -> Reference:
+    """The reference a controller activated at ``t0_s`` with the arm at ``q_rad`` tracks.
+
+    A reference that starts wherever the arm is (it has ``anchored(t0_s, q_rad)``: hold,
+    move-to, a motion sequence, :mod:`controller.motion`) is anchored there. Otherwise:
+    ``reference`` itself when the arm is on it (or ``blend_s`` is 0), else a
+    :class:`BlendedStart` from the measured angle (bumpless start)."""
+    anchored = getattr(reference, "anchored", None)
+    if anchored is not None:
+        return anchored(t0_s, q_rad)
+    offset = q_rad - reference(t0_s).q
+    if blend_s <= 0.0 or offset == 0.0 or not math.isfinite(offset):
+        return reference
+    return ReferenceBlendedStart(reference, offset, t0_s, blend_s)
+
+
+# ---------------------------------------------------------------- the laws
 
 
 #: Spool region of the flow model: -1 (x_v < -eps), 0 (within the band), +1 (x_v > eps).
@@ -293,7 +384,7 @@ class ReferenceArc:
     def _law(self, t: float, measurement: Measurement) -> ValveCommand:
         """The law of :meth:`step` on a measurement already checked."""
         if self._reference is None:
-            self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
+            self._reference = reference_start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
         self._advance_estimates(t)
         g, arm, cyl = self.gains, self.arm, self.cylinder
         x1, x2, acc = measurement.q_rad, measurement.dq_rad_s, measurement.ddq_rad_s2
@@ -713,7 +804,7 @@ class ReferenceValveAwareArc(ReferenceArc):
         x_v_now = spool.x_m
         path = spool.predicted()
         if self._reference is None:               # anchored at the sample, not the prediction
-            self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
+            self._reference = reference_start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
         self._xi2, self._xi3 = self.xi[1], self.xi[2]
         t_law, m_law = self._predict(t, measurement, path) if self.delay_periods else (t, measurement)
         #: What the law stepped with: the time and the state predicted d periods ahead.

@@ -19,16 +19,20 @@ from controller.errors import MeasurementError
 from controller.params import load_scenario
 from controller.pressure_observer import ChamberModel
 from controller.registry import CONTROLLERS
-from controller.trajectory import PaperTrajectory
+from controller.params import TrajectoryParams
+from controller.trajectory import BlendedStart, PaperTrajectory, smoothstep7
 from controller.types import Measurement
 from controller.valve_aware import ValveAwareArc
 from controller.valve import CommandFilter, SpoolObserver, spool_command
 from tests.controller.reference_arc import (
     ReferenceArc,
     ReferenceChamberModel,
+    ReferenceBlendedStart,
     ReferenceCommandFilter,
+    ReferencePaperTrajectory,
     ReferenceSpoolObserver,
     ReferenceValveAwareArc,
+    reference_smoothstep7,
     reference_spool_command,
 )
 
@@ -46,6 +50,7 @@ def _pair(scenario, name: str, eps_m: float | None = None, mode: str | None = No
     s = scenario if eps_m is None else scenario.with_valve(eps_m, mode)
     tr = PaperTrajectory(s.cases[0].trajectory)
     law = CONTROLLERS[name](s, tr)            # the registry's law, without an estimator
+    tr = ReferencePaperTrajectory(s.cases[0].trajectory)
     valve = s.valve
     eps = valve.eps_m if name != "ARCF" else 0.0
     kwargs = dict(arm=s.arm, cylinder=s.cylinder, supply=s.supply, friction=s.friction,
@@ -359,3 +364,37 @@ def test_the_spool_observer_and_the_command_filter_are_the_reference_s(commands,
         obs.push(u)
         obs_ref.push(u)
         assert obs.queue == list(obs_ref._queue) and obs.x_m == obs_ref.x_m
+
+
+# ---------------------------------------------------------------- the references
+
+
+@given(t=st.one_of(st.floats(-1.0, 40.0), st.sampled_from([0.0, 5e-4, 1.0])),
+       amp=st.floats(-0.5, 0.5), omega=st.floats(0.01, 20.0), lam=st.floats(0.0, 50.0),
+       offset=st.floats(-0.2, 0.2), t0=st.floats(0.0, 2.0), blend_s=st.floats(0.01, 3.0))
+@settings(max_examples=200, deadline=None)
+def test_the_paper_s_sine_and_the_bumpless_start_are_the_reference_s(t, amp, omega, lam, offset,
+                                                                    t0, blend_s):
+    params = TrajectoryParams(amplitude_rad=amp, omega_rad_s=omega, ramp_rate_per_s=lam)
+    sine, sine_ref = PaperTrajectory(params), ReferencePaperTrajectory(params)
+    assert tuple(sine(t)) == tuple(sine_ref(t))
+    blended = BlendedStart(sine, offset, t0, blend_s)
+    assert tuple(blended(t)) == tuple(ReferenceBlendedStart(sine_ref, offset, t0, blend_s)(t))
+    tau = (t - t0) / blend_s
+    assert smoothstep7(tau) == reference_smoothstep7(tau)
+    # the law's kernel evaluates the same reference itself
+    for reference in (sine, blended):
+        R = kernels.reference_parameters(reference)
+        assert R[kernels.R_KIND] != kernels.R_PYTHON
+        assert kernels.reference_sample(t, R) == tuple(reference(t))
+
+
+def test_a_reference_the_kernel_does_not_know_is_sampled_by_python(paper):
+    from controller.motion import Hold
+
+    law, ref = _pair(paper, "ARCBF")
+    law.trajectory = ref.trajectory = Hold()
+    m = Measurement(0.01, 0.0, 0.0, 9e6, 3e6, 21e6)
+    for k in range(20):
+        assert _assert_same_step(law, ref, k * 5e-4, m)
+    assert law._python_reference and law.signals.q_d == 0.01
