@@ -5,23 +5,44 @@ seconds per wall second, and the compute per period with telemetry on against of
 absolute timings on a shared 2-core machine are noisy. Telemetry may add at most
 :data:`TELEMETRY_BUDGET` (10 %, the ratio of the means). :mod:`hil.benchmarks.realtime`
 measures the same in the real-time loop over the bus.
+
+Every controller of the registry is timed, the law alone beside the whole step where an
+estimator is in front (``[estimation]``); the closed loop is also timed as campaigns run it
+(:func:`hil.loops.offline.run_offline`, recording off and on). Since issue 22 the ARC laws'
+arithmetic is compiled (:mod:`controller.kernels`); the plain-Python laws they replaced live in
+tests/ only (which ``hil`` does not import), so the report sets the compiled numbers beside
+the Python law's as measured on the commit before the change (:data:`PYTHON_LAW_US`), with
+that measurement's date: a ratio across days on this host is good to a factor of 2-3.
 """
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-from controller.registry import make_controller
+from controller import kernels
+from controller.registry import CONTROLLERS, make_controller
 from controller.trajectory import PaperTrajectory
 from hil.loops.inprocess import InProcessLink
+from hil.loops.offline import run_offline
 from plant_emulator.plant import HydraulicArmPlant
 from plant_emulator.sensors import SensorModel
 
 #: Telemetry may add at most 10 % to the compute per period (the mean, on/off).
 TELEMETRY_BUDGET = 1.10
+
+#: The plain-Python laws' step medians (us) on the commit before they were compiled (a9d20fb),
+#: per scenario and controller: the whole step and, behind an estimator, the law alone;
+#: measured by the same method as :func:`measure` on this 2-core host, in one run with the
+#: compiled laws (see :data:`PYTHON_LAW_MEASURED`).
+PYTHON_LAW_US: dict[tuple[str, str], tuple[float, float | None]] = {
+    ("paper", "ARCBF"): (27.1, None), ("paper", "PID"): (5.2, None),
+    ("rig", "ARCBF"): (72.3, 52.6), ("rig", "PID"): (25.0, 6.8),
+}
+PYTHON_LAW_MEASURED = "2026-12-21, two rounds interleaved with the compiled law's"
 
 
 def _percentile(sorted_values: list[float], q: float) -> float:
@@ -36,7 +57,10 @@ def _warm_plant(scenario) -> None:
 
 
 def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
-    """Closed loop on Case 1 at the scenario's eps: per-step controller time and the RTF."""
+    """Closed loop on Case 1 at the scenario's eps: per-step controller time and the RTF.
+
+    ``step_*`` is the controller's whole step (the estimator in front where the scenario has
+    one); ``law_median_us`` the law's own step behind it (NaN without an estimator)."""
     _warm_plant(scenario)
     case = scenario.cases[0]
     trajectory = PaperTrajectory(case.trajectory)
@@ -46,7 +70,19 @@ def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
                          scenario.timing.plant_substeps)
     n = int(round(seconds / period))
     step_ns: list[int] = []
+    law_ns: list[int] = []
     clock = time.perf_counter_ns
+    inner = getattr(controller, "controller", None)
+    if inner is not None:                     # the law behind the estimator, timed on its own
+        law_step = inner.step
+
+        def timed(t, m):
+            t0 = clock()
+            command = law_step(t, m)
+            law_ns.append(clock() - t0)
+            return command
+
+        inner.step = timed
     start = time.perf_counter()
     for _ in range(n):
         sample = link.read()
@@ -57,11 +93,24 @@ def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
     wall = time.perf_counter() - start
     step_us = sorted(x / 1000.0 for x in step_ns)
     median = statistics.median(step_us)
+    law = statistics.median(law_ns) / 1000.0 if law_ns else math.nan
     return {"controller": controller_name, "steps": n,
             "step_median_us": median, "step_p99_us": _percentile(step_us, 0.99),
             "step_median_per_period": median * 1e-6 / period,
             "step_p99_per_period": _percentile(step_us, 0.99) * 1e-6 / period,
+            "law_median_us": law, "estimator_median_us": median - law if law_ns else math.nan,
             "closed_loop_real_time_factor": n * period / wall}
+
+
+def measure_offline_loop(scenario, controller_name: str, seconds: float) -> dict[str, float]:
+    """:func:`hil.loops.offline.run_offline` on Case 1 as campaigns run it: simulated seconds
+    per wall second of its loop, recording off (a campaign's runs) and on."""
+    case = scenario.cases[0]
+    run_offline(scenario, case, controller_name, 0.05, record=False)      # imports, kernels
+    off = run_offline(scenario, case, controller_name, seconds, record=False)
+    on = run_offline(scenario, case, controller_name, seconds, record=True)
+    return {"controller": controller_name, "seconds": seconds,
+            "rtf_recording_off": seconds / off.wall_s, "rtf_recording_on": seconds / on.wall_s}
 
 
 def measure_telemetry(scenario, seconds: float, block: int = 250) -> dict[str, float]:
@@ -143,7 +192,7 @@ def run_benchmark(scenario, seconds: float, *, telemetry: bool = True,
     Returns the results (as the ``--json`` file holds them) and whether telemetry stayed
     within :data:`TELEMETRY_BUDGET`."""
     period_ms = scenario.timing.control_period_s * 1e3
-    results: list[dict] = [measure(scenario, name, seconds) for name in ("ARCBF", "PID")]
+    results: list[dict] = [measure(scenario, name, seconds) for name in CONTROLLERS]
     estimator = scenario.estimation.method
     emit(f"control period {period_ms:.3f} ms, {seconds:g} simulated s per controller "
          f"(Case 1, eps = {scenario.valve.eps_m:g} m, RK4 x{scenario.timing.plant_substeps}; "
@@ -151,11 +200,31 @@ def run_benchmark(scenario, seconds: float, *, telemetry: bool = True,
          + ("" if estimator == "none" else f", each step with the {estimator} estimator in front")
          + ")")
     emit(f"{'controller':<10} {'median us':>10} {'p99 us':>9} {'median/period':>14} "
-         f"{'p99/period':>11} {'closed-loop RTF':>16}")
+         f"{'p99/period':>11} {'law us':>7} {'closed-loop RTF':>16}")
     for r in results:
         emit(f"{r['controller']:<10} {r['step_median_us']:10.1f} {r['step_p99_us']:9.1f} "
              f"{r['step_median_per_period']:14.1%} {r['step_p99_per_period']:11.1%} "
-             f"{r['closed_loop_real_time_factor']:15.2f}x")
+             f"{r['law_median_us']:7.1f} {r['closed_loop_real_time_factor']:15.2f}x")
+    emit("compiled (controller.kernels" + ("" if kernels.COMPILED else ", NOT compiled: NUMBA_DISABLE_JIT")
+         + "): the ARC laws, the valve-aware step, the spool model, the command filter and the "
+           "paper's reference; Python: the estimators, the PID, the motion references")
+    before = [(r, PYTHON_LAW_US.get((scenario.name, r["controller"]))) for r in results]
+    before = [(r, b) for r, b in before if b is not None]
+    if before:
+        emit(f"the plain-Python law before (a9d20fb, measured {PYTHON_LAW_MEASURED}; a ratio "
+             f"across days here is good to 2-3x):")
+        for r, (step_us, law_us) in before:
+            text = f"  {r['controller']:<8} step {step_us:6.1f} us -> {r['step_median_us']:5.1f} us " \
+                   f"({step_us / r['step_median_us']:.1f}x)"
+            if law_us is not None and math.isfinite(r["law_median_us"]):
+                text += f", law {law_us:6.1f} us -> {r['law_median_us']:5.1f} us " \
+                        f"({law_us / r['law_median_us']:.1f}x)"
+            emit(text)
+    loop = measure_offline_loop(scenario, "ARCBF", seconds)
+    emit(f"closed loop as campaigns run it (run_offline, ARCBF, Case 1): "
+         f"{loop['rtf_recording_off']:.1f}x real time per core recording off, "
+         f"{loop['rtf_recording_on']:.1f}x recording on")
+    results.append({"offline_loop": loop})
     within = True
     if telemetry:
         t = measure_telemetry(scenario, seconds)

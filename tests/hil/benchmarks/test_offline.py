@@ -13,3 +13,13 @@ def test_benchmark_reports_telemetry_on_off(tmp_path, paper):
     for key in ("off_median_us", "on_median_us", "median_ratio", "mean_ratio", "push_us"):
         assert math.isfinite(r[key]) and r[key] > 0, key
     assert r["push_us"] < 50.0          # an append, not a Rerun call (a loose, load-proof bound)
+
+
+def test_benchmark_times_the_law_behind_its_estimator_and_the_campaign_loop(paper, rig):
+    from hil.benchmarks.offline import measure, measure_offline_loop
+
+    r = measure(rig, "ARCBF", 0.05)
+    assert r["steps"] == 50 and 0.0 < r["law_median_us"] < r["step_median_us"]
+    assert math.isnan(measure(paper, "PID", 0.01)["law_median_us"])      # no estimator there
+    loop = measure_offline_loop(paper, "ARCBF", 0.05)
+    assert loop["rtf_recording_off"] > 0.0 and loop["rtf_recording_on"] > 0.0
