@@ -239,7 +239,7 @@ def compare_blueprint(runs: Sequence[ComparedRun]) -> rrb.Blueprint:
                  name="Adaptation theta_hat, friction z_hat"),
     )
     side = rrb.TextDocumentView(name="Runs and metrics", origin=TABLE_ENTITY)
-    return rrb.Blueprint(rrb.Horizontal(tabs, side, column_shares=[4.0, 1.3]),
+    return rrb.Blueprint(rrb.Horizontal(tabs, side, column_shares=[4.0, 1.6]),
                          rrb.TimePanel(timeline=layout.TIME, state="collapsed"),
                          collapse_panels=True)
 

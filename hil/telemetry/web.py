@@ -81,8 +81,10 @@ def web_ports_from_args(args: argparse.Namespace) -> WebPorts:
 
 
 def port_is_free(port: int) -> bool:
-    """Whether ``port`` can be bound on 127.0.0.1 now."""
+    """Whether ``port`` can be bound on 127.0.0.1 now (no one listens on it)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        # as the server binds (SO_REUSEADDR): a port left in TIME_WAIT by the last server is free
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((HOST, port))
         except OSError:

@@ -4,13 +4,15 @@ line errors, the viewer opened on the .rrd and its blueprint.
 
 from __future__ import annotations
 
-import pytest
-
+import re
 from pathlib import Path
+
+import pytest
 
 from hil.cli import main as hil_main
 from hil.telemetry import blueprint as layout
 from hil.telemetry import read_rrd
+from tests.hil.telemetry.browser import ServedCommand
 from tests.hil.telemetry.support import cut_mid_frame
 
 
@@ -80,3 +82,40 @@ def test_review_of_a_file_cut_by_a_kill_lists_its_whole_frames(arcbf_run, tmp_pa
         assert "opening a repaired copy" in out
         assert opened.name == cut.name and opened.stat().st_size < cut.stat().st_size
     assert layout.E in read_rrd(opened)
+
+
+def test_review_web_refuses_a_taken_port_in_one_line(arcbf_run, capsys):
+    import socket
+
+    path, _, _ = arcbf_run
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert hil_main(["review", str(path.parent), "--web", "--port", str(port)]) == 2
+    err = capsys.readouterr().err
+    assert f"port {port} on 127.0.0.1 is taken" in err and err.count("\n") == 1
+
+
+@pytest.mark.slow
+def test_review_web_shows_the_run_in_a_headless_browser_and_stops_on_ctrl_c(arcbf_run):
+    """``hil review RUN --web`` in a child process, its page opened in headless Chromium: the
+    plot panes draw the run's series in their colours (the tracking error's red, P1's blue),
+    which the viewer's own frame and empty panes never use (the same blueprint served without
+    the recording draws none of them); Ctrl-C then stops the server."""
+    from hil.telemetry.web import port_is_free
+    from tests.hil.telemetry.browser import Browser, chromium_or_skip, wait_for_colors
+    from tests.hil.telemetry.support import listen_address
+
+    chromium_or_skip()
+    path, _, _ = arcbf_run
+    series = [(214, 39, 40), (31, 119, 180)]              # e, P1 (hil.telemetry.entities)
+    with Browser() as browser, ServedCommand(["review", str(path.parent), "--web", "--port", "0"]) as served:
+        web, grpc = (int(p) for p in re.findall(r"127\.0\.0\.1(?::|%3A)(\d+)", served.url))
+        assert listen_address(web) == listen_address(grpc) == "127.0.0.1"
+        _, counts = wait_for_colors(browser, served.url, series)
+        assert min(counts) >= 200, f"the run's series are not drawn: {counts} pixels"
+        assert served.interrupt() == 0
+    assert served.lines[-1].endswith("stopped")
+    assert f"    ssh -N -L {web}:127.0.0.1:{web} -L {grpc}:127.0.0.1:{grpc} user@rig-pc" in served.lines
+    assert port_is_free(web) and port_is_free(grpc)      # the server went with it
