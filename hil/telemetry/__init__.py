@@ -3,7 +3,8 @@
 The public API is re-exported here: :class:`Telemetry` (the loop's side, :mod:`.client`),
 :class:`TelemetryConfig` and the command-line options for it (:mod:`.config`),
 :func:`open_telemetry`, reading ``.rrd`` files back (:mod:`.rrd`), the viewer
-(:mod:`.viewer`) and the study's recording (:mod:`.study_rrd`).
+(:mod:`.viewer`; the web viewer for a machine without a screen, :mod:`.web`), the study's
+recording (:mod:`.study_rrd`) and runs compared side by side (:mod:`.compare`).
 
 Inside: the loop packs each period into a ring in shared memory (:mod:`.ring`, rows laid
 out by :mod:`.table`) and pipes what is rare (:mod:`.pipe`); a worker process

@@ -103,7 +103,7 @@ class ComparedRun:
     metrics: dict[str, Any]
     signals: dict[str, EntityData] = field(repr=False)
     t0_s: float
-    period_s: float
+    period_s: float               # the recording's sample interval (its median), s
 
     @property
     def duration_s(self) -> float:
@@ -337,7 +337,7 @@ def table_rows(runs: Sequence[ComparedRun]) -> tuple[list[str], list[list[str]]]
         values = [r.metrics.get(key) for r in runs]
         if any(v is not None for v in values):
             add(key, values, ratios=False)
-    add("period_ms", [r.period_s * 1e3 for r in runs], ratios=True)
+    add("sample_ms", [r.period_s * 1e3 for r in runs], ratios=True)      # the recording's interval
     add("duration_s", [r.duration_s for r in runs], ratios=True)
     for key in TABLE_METRICS:
         values = [r.metrics.get(key) for r in runs]

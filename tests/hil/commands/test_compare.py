@@ -70,6 +70,6 @@ def test_compare_web_shows_both_runs_in_a_headless_browser(arcbf_run, pid_run, t
             "--web", "--port", "0"]
     with Browser() as browser, ServedCommand(argv) as served:
         _, counts = wait_for_colors(browser, served.url, list(RUN_COLORS[:2]))
-        assert min(counts) >= 200, f"not both runs drawn: {counts} pixels of their colours"
+        assert min(counts) >= 150, f"not both runs drawn: {counts} pixels of their colours"
         assert served.interrupt() == 0
     assert any("B/A" in line for line in served.lines)

@@ -114,7 +114,7 @@ def test_review_web_shows_the_run_in_a_headless_browser_and_stops_on_ctrl_c(arcb
         web, grpc = (int(p) for p in re.findall(r"127\.0\.0\.1(?::|%3A)(\d+)", served.url))
         assert listen_address(web) == listen_address(grpc) == "127.0.0.1"
         _, counts = wait_for_colors(browser, served.url, series)
-        assert min(counts) >= 200, f"the run's series are not drawn: {counts} pixels"
+        assert min(counts) >= 150, f"the run's series are not drawn: {counts} pixels"
         assert served.interrupt() == 0
     assert served.lines[-1].endswith("stopped")
     assert f"    ssh -N -L {web}:127.0.0.1:{web} -L {grpc}:127.0.0.1:{grpc} user@rig-pc" in served.lines

@@ -58,7 +58,7 @@ def chromium_or_skip() -> str:
 class Browser:
     """Headless Chromium with one page, driven over DevTools (``with Browser() as b``)."""
 
-    def __init__(self, width: int = 1024, height: int = 700, startup_s: float = 20.0) -> None:
+    def __init__(self, width: int = 800, height: int = 600, startup_s: float = 20.0) -> None:
         import websocket
 
         exe = chromium_or_skip()
@@ -172,7 +172,7 @@ def color_pixels(img: np.ndarray, rgb: tuple[int, int, int], tol: int = 30) -> i
 
 
 def wait_for_colors(browser: Browser, url: str, colors: list[tuple[int, int, int]], *,
-                    min_pixels: int = 200, timeout_s: float = 60.0) -> tuple[np.ndarray, list[int]]:
+                    min_pixels: int = 150, timeout_s: float = 60.0) -> tuple[np.ndarray, list[int]]:
     """Open ``url`` and screenshot it until the plot panes show ``min_pixels`` of each colour;
     returns the last screenshot and the counts (the caller asserts them). A screenshot of
     the software-rendered viewer takes about a second on an idle machine, several on a busy

@@ -100,7 +100,7 @@ def test_the_table_gives_ratios_against_the_first_run(runs):
     a, b = runs[0].metrics["rms_deg"], runs[1].metrics["rms_deg"]
     assert float(by["rms_deg"][3]) == pytest.approx(b / a, rel=1e-2)
     assert by["controller"][2] == "PID"
-    assert by["period_ms"][1:] == ["0.5", "1", "2"]
+    assert by["sample_ms"][1:] == ["0.5", "1", "2"]
     text = metrics_table(runs)
     assert "different rates" in text and "aligned on controller time" in text
     assert runs[0].label in text and runs[1].label in text
