@@ -36,6 +36,9 @@ class NodeOptions:
     """Lockstep: plant period (default the scenario's)."""
     sensor_timeout_s: float = 0.05
     """Real time: maximum age of a sensor frame."""
+    sample_wait: float = 0.5
+    """Real time: the synchronous cycle's window, a fraction of the period: a read with no
+    sample newer than the last waits this long for one (0: the freshest at once)."""
     lockstep_timeout_s: float = DEAD_PEER_S
     """Lockstep: wall time to wait for a tick before the emulator counts as gone (the
     dead-peer timeout; the emulator re-sends every ~50 ms). A slow or stopped host is not
@@ -102,6 +105,8 @@ class NodeOptions:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {value!r}")
+        if not (math.isfinite(self.sample_wait) and 0.0 <= self.sample_wait < 1.0):
+            raise ConfigError(f"--sample-wait must be a fraction of the period in [0, 1), got {self.sample_wait!r}")
         if self.period_s is not None and not (math.isfinite(self.period_s) and self.period_s > 0.0):
             raise ConfigError(f"--period-s must be > 0, got {self.period_s!r}")
         for name in ("can_log_part_mb", "disk_budget_mb", "telemetry_full_s"):
@@ -150,6 +155,10 @@ def add_node_arguments(parser: argparse.ArgumentParser, defaults: NodeOptions = 
                         help="lockstep: plant period (default: the scenario's control period)")
     parser.add_argument("--sensor-timeout-s", type=float, default=d.sensor_timeout_s,
                         help=f"real time: safe state when a sensor frame is older (default {d.sensor_timeout_s:g})")
+    parser.add_argument("--sample-wait", type=float, default=d.sample_wait, metavar="FRACTION",
+                        help="real time: a read with no sample newer than the last waits this "
+                             "fraction of the period for one, the synchronous cycle (default "
+                             f"{d.sample_wait:g}; 0: take the freshest at once)")
     parser.add_argument("--lockstep-timeout-s", type=float, default=d.lockstep_timeout_s,
                         help=f"lockstep: safe state when a tick does not come within this wall time, "
                              f"a dead peer (default {d.lockstep_timeout_s:g})")
@@ -217,7 +226,7 @@ def options_from_args(args: argparse.Namespace) -> NodeOptions:
     return NodeOptions(mode=args.mode, controller=controller, case=args.case, eps_m=args.eps,
                        valve_mode=args.valve_mode, duration_s=args.duration_s, rate_hz=args.rate_hz,
                        period_s=args.period_s, sensor_timeout_s=args.sensor_timeout_s,
-                       lockstep_timeout_s=args.lockstep_timeout_s,
+                       sample_wait=args.sample_wait, lockstep_timeout_s=args.lockstep_timeout_s,
                        startup_timeout_s=args.startup_timeout_s, scenario=args.scenario, out=args.out,
                        rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
                        no_rrd=args.no_rrd, viewer=args.viewer, connect=args.connect,

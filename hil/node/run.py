@@ -332,7 +332,7 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
         else:
             if master is None:
                 link = RealtimeCanLink(bus, options.sensor_timeout_s, log=log, drain=options.drain,
-                                       sensor_set=frames)
+                                       sensor_set=frames, fresh_wait_s=options.sample_wait * period)
             with link:
                 loop = RealtimeLoop(controller, link, supervisor, period,
                                     clock=LoopClock(spin_s=options.spin_s), recorder=recorder,
@@ -444,7 +444,8 @@ def _bring_up_rig(bus: can.BusABC, prepared: PreparedNode, log: CanLog, period_s
     else:
         from_loop = rig.master.sync_source == "loop"
         link = CanopenRealtimeLink(bus, rig, master.network, channels, options.sensor_timeout_s,
-                                   sync_from_loop=from_loop, **common)
+                                   sync_from_loop=from_loop, fresh_wait_s=options.sample_wait * period_s,
+                                   **common)
         if not from_loop:
             master.start_sync(period_s)
     return master, link

@@ -451,17 +451,33 @@ class CanopenLockstepLink(CanopenLinkBase):
 class CanopenRealtimeLink(CanopenLinkBase):
     """Real time over CANopen: the freshest value of each channel (see the module docstring).
 
+    The synchronous cycle (``fresh_wait_s > 0``, what the controller node runs): the read
+    (after its SYNC, with ``sync_source = "loop"``) waits, at most ``fresh_wait_s``, until
+    every synchronous TPDO has answered a SYNC since the last read, so every period computes
+    on the sample of its own SYNC and the RPDO goes out before the next one. Without the wait
+    a read took whatever had come by the deadline: 38-49 % of the periods had no new encoder
+    sample. A window that passes hands back the freshest there is (:attr:`repeated_samples`,
+    :attr:`fresh_wait_timeouts`).
+
     Args:
         sensor_timeout_s: the oldest a channel's PDO may be when read.
         sync_from_loop: True: every read first sends a SYNC (``sync_source = "loop"``);
             False: a SYNC producer runs (the master's).
+        fresh_wait_s: the synchronous cycle's window [s] (0: the freshest at once).
     """
 
     def __init__(self, bus: can.BusABC, rig: RigFile, network: LoggedNetwork, channels: Iterable[str],
-                 sensor_timeout_s: float = 0.05, *, sync_from_loop: bool = False, **kwargs) -> None:
+                 sensor_timeout_s: float = 0.05, *, sync_from_loop: bool = False,
+                 fresh_wait_s: float = 0.0, **kwargs) -> None:
         super().__init__(bus, rig, network, channels, **kwargs)
+        if not fresh_wait_s >= 0.0:
+            raise ValueError("fresh_wait_s must be >= 0")
         self.sensor_timeout_s = float(sensor_timeout_s)
         self.sync_from_loop = sync_from_loop
+        self.fresh_wait_s = float(fresh_wait_s)
+        self.fresh_wait_timeouts = 0
+        self._synchronous = tuple(t for t in self.tpdos.values() if t.pdo.synchronous)
+        self._read_seq = {id(t): t.seq for t in self._synchronous}
         self.samples = 0
         self.repeated_samples = 0
         self._last_seq = -1
@@ -481,6 +497,9 @@ class CanopenRealtimeLink(CanopenLinkBase):
         if self.sync_from_loop:
             self._sync()
         self._drain_queued(self._handle)            # a malformed PDO raises here, unlike in poll()
+        if self.fresh_wait_s > 0.0 and not self._has_new_set():
+            self._wait_for_new_set()
+        self._read_seq = {id(t): t.seq for t in self._synchronous}
         self.supervise()
         now = self._monotonic()
         for tpdo in self.tpdos.values():
@@ -498,10 +517,35 @@ class CanopenRealtimeLink(CanopenLinkBase):
         return SensorSample(t_s=t_s, measurement=self._measurement(),
                             spool_position_m=self.spool_position_m)
 
+    def _has_new_set(self) -> bool:
+        read = self._read_seq
+        return all(t.seq != read[id(t)] for t in self._synchronous)
+
+    def _wait_for_new_set(self) -> None:
+        """The synchronous cycle's wait: PDOs taken until every synchronous TPDO has a new one,
+        at most :attr:`fresh_wait_s`.
+
+        Raises:
+            PdoLengthError: a TPDO of the wrong length. DeviceFault: an EMCY or NMT change.
+        """
+        monotonic = self._monotonic
+        deadline = monotonic() + self.fresh_wait_s
+        while not self._has_new_set():
+            remaining = deadline - monotonic()
+            if remaining <= 0.0:
+                self.fresh_wait_timeouts += 1
+                return
+            msg = self._recv(remaining)
+            if msg is not None:
+                self._handle(msg)
+                if self._fault is not None:
+                    raise DeviceFault(self._fault)
+
     def write(self, command: ValveCommand) -> None:
         self._command(command.u_v)
 
     def stats(self) -> dict[str, object]:
         d = super().stats()
-        d.update(samples=self.samples, repeated_samples=self.repeated_samples)
+        d.update(samples=self.samples, repeated_samples=self.repeated_samples,
+                 fresh_wait_timeouts=self.fresh_wait_timeouts)
         return d

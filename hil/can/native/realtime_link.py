@@ -42,6 +42,15 @@ class RealtimeCanLink(CanLinkBase):
     its receive timestamp (the bus's ``msg.timestamp``, time.time() domain, which is when
     the frame reached this machine's bus; the local clock if the bus gives none).
 
+    Synchronous read (``fresh_wait_s > 0``, what the controller node runs): when :meth:`read`
+    finds no sample newer than the last one it returned (a frame of every message of the
+    sensor set received since), it waits for one, at most ``fresh_wait_s``, so the loop is
+    slaved to the sensor's cycle: the emulator's sample set goes out on its own clock, at a
+    phase to the loop's deadlines that the two starts set, and a read taken at the deadline
+    raced the frames due around it (14-49 % of the periods repeated their sample before).
+    A window that passes without a new set hands back the freshest there is (counted in
+    :attr:`repeated_samples`, and the wait in :attr:`fresh_wait_timeouts`).
+
     Stale policy: :meth:`read` raises :class:`~hil.errors.SensorTimeoutError` if any of
     the sensor set's messages has never been received or its freshest frame is older than
     ``sensor_timeout_s``; it never returns a stale measurement. Otherwise it returns the
@@ -56,18 +65,27 @@ class RealtimeCanLink(CanLinkBase):
         log: python-can writer; frames are queued and written by :meth:`flush_log`.
         clock: wall clock of the timestamps (``time.time``).
         sensor_set: the frames of a sample (the scenario's; the paper's by default).
+        fresh_wait_s: the synchronous read's window [s] (0: the freshest at once).
     """
 
     def __init__(self, bus: can.BusABC, sensor_timeout_s: float, *, log: LogWriter | None = None,
                  clock: Callable[[], float] = time.time, max_frames_per_poll: int = 512,
                  max_log_queue: int = 8192, drain: str = "poll",
-                 sensor_set: SensorSet | None = None) -> None:
+                 sensor_set: SensorSet | None = None, fresh_wait_s: float = 0.0,
+                 monotonic: Callable[[], float] = time.perf_counter) -> None:
         super().__init__(bus, log=log, clock=clock, sensor_set=sensor_set)
         if not sensor_timeout_s > 0.0:
             raise ValueError("sensor_timeout_s must be > 0")
         if drain not in DRAIN_MODES:
             raise ValueError(f"drain must be one of {DRAIN_MODES}, got {drain!r}")
+        if not fresh_wait_s >= 0.0:
+            raise ValueError("fresh_wait_s must be >= 0")
         self.drain = drain
+        self.fresh_wait_s = float(fresh_wait_s)
+        self._monotonic = monotonic
+        self.fresh_wait_timeouts = 0
+        self._seq: dict[str, int] = {}
+        self._read_seq: dict[str, int] = {}
         self._inbox: collections.deque[can.Message] | None = None
         self._notifier: can.Notifier | None = None
         if drain == "notifier":
@@ -126,9 +144,31 @@ class RealtimeCanLink(CanLinkBase):
         return n
 
     def _on_accepted(self, decoded: Decoded) -> None:
-        if decoded.name in self._sensor_messages:
-            self._latest[decoded.name] = decoded
-            self._rx[decoded.name] = self._rx_time(decoded.timestamp_s)
+        name = decoded.name
+        if name in self._sensor_messages:
+            self._latest[name] = decoded
+            self._rx[name] = self._rx_time(decoded.timestamp_s)
+            self._seq[name] = self._seq.get(name, 0) + 1
+
+    def _has_new_set(self) -> bool:
+        seq, read = self._seq, self._read_seq
+        return all(seq.get(name, 0) != read.get(name, 0) for name in self._sensor_messages)
+
+    def _wait_for_new_set(self) -> None:
+        """The synchronous read's wait: frames taken until every sensor message has a new one,
+        at most :attr:`fresh_wait_s`."""
+        monotonic = self._monotonic
+        deadline = monotonic() + self.fresh_wait_s
+        while not self._has_new_set():
+            remaining = deadline - monotonic()
+            if remaining <= 0.0:
+                self.fresh_wait_timeouts += 1
+                return
+            msg = self._recv(remaining)
+            if msg is not None:
+                decoded = self._accept(msg)
+                if decoded is not None:
+                    self._on_accepted(decoded)
 
     def stale_sensors(self, now: float | None = None) -> dict[str, float]:
         """Sensor messages older than the timeout (or never received: age inf), with ages."""
@@ -150,6 +190,9 @@ class RealtimeCanLink(CanLinkBase):
             TransportError: the bus failed.
         """
         self.poll()
+        if self.fresh_wait_s > 0.0 and not self._has_new_set():
+            self._wait_for_new_set()
+        self._read_seq = dict(self._seq)
         now = self.clock()
         rx = self._rx
         ages = {}
@@ -212,5 +255,5 @@ class RealtimeCanLink(CanLinkBase):
     def stats(self) -> dict[str, object]:
         d = super().stats()
         d.update(samples=self.samples, repeated_samples=self.repeated_samples,
-                 discarded_at_start=self.discarded_at_start)
+                 discarded_at_start=self.discarded_at_start, fresh_wait_timeouts=self.fresh_wait_timeouts)
         return d

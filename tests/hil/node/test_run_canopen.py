@@ -417,11 +417,12 @@ def test_realtime_supervision_latches_fault_on_heartbeat_loss(paper, tmp_path):
     lost heartbeat to FAULT device_fault, and the safe command goes out."""
     pair = Pair(paper, mode="realtime", period_s=0.001)
     try:
-        def mute() -> None:
-            pair.node.devices["encoder"].heartbeat_muted = True
-        pair.at_plant_time(0.5, mute)
-        result = _run(pair, _options(tmp_path, 3.0, mode="realtime", rate_hz=1000.0,
-                                     sensor_timeout_s=0.2))
+        def mute_once_in_the_loop(text: str) -> None:      # not during a slow bring-up
+            if "controller in the loop" in text:
+                threading.Timer(0.3, lambda: setattr(pair.node.devices["encoder"], "heartbeat_muted", True)).start()
+        result = run_controller_node(pair.controller_bus, _options(tmp_path, 3.0, mode="realtime", rate_hz=1000.0,
+                                                                   sensor_timeout_s=0.2),
+                                     emit=mute_once_in_the_loop)
         time.sleep(0.05)
     finally:
         pair.close()

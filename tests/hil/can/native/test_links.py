@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 import uuid
 
 import can
@@ -484,3 +485,37 @@ def test_lockstep_safe_command_carries_the_tick_the_emulator_waits_for(buses):
     link.write_safe()                        # e.g. at the end of the run: the emulator waits for 1
     (safe,) = emu.commands()
     assert safe["tick"] == 1 and safe["enable"] == 0 and safe.label("mode") == "safe_stop"
+
+
+def test_realtime_synchronous_read_waits_for_the_next_sample_set(buses):
+    """With a window, a read that finds no set newer than the last waits for one (here sent
+    3 ms later) instead of repeating the old sample; without a new set it waits the window
+    out and hands back the freshest, counted."""
+    emu, ctl = buses
+    link = RealtimeCanLink(ctl, sensor_timeout_s=1.0, fresh_wait_s=0.05)
+    emu.sensors(q=0.1)
+    assert link.read().measurement.q_rad == pytest.approx(0.1, abs=1e-6)
+    sender = threading.Timer(0.003, lambda: emu.sensors(q=0.2))
+    sender.start()
+    start = time.perf_counter()
+    sample = link.read()
+    waited = time.perf_counter() - start
+    sender.join()
+    assert sample.measurement.q_rad == pytest.approx(0.2, abs=1e-6)
+    assert 0.002 < waited < 0.05 and link.repeated_samples == 0
+    # an angle alone is not a set: the read waits for the pressures of the same set
+    emu.sensors(q=0.3, skip="Pressures")
+    later = threading.Timer(0.003, lambda: emu.sensors(q=0.4, skip="ArmEncoder"))
+    later.start()
+    sample = link.read()
+    later.join()
+    assert sample.measurement.p1_pa == pytest.approx(5e6, rel=1e-3) and link.fresh_wait_timeouts == 0
+    start = time.perf_counter()
+    link.read()                                           # nothing comes: the window passes
+    assert time.perf_counter() - start >= 0.05
+    assert link.repeated_samples == 1 and link.fresh_wait_timeouts == 1
+    assert link.stats()["fresh_wait_timeouts"] == 1
+    without = RealtimeCanLink(ctl, sensor_timeout_s=1.0)
+    with pytest.raises(ValueError):
+        RealtimeCanLink(ctl, sensor_timeout_s=1.0, fresh_wait_s=-1.0)
+    assert without.fresh_wait_s == 0.0

@@ -1,0 +1,90 @@
+"""The CANopen links' clocks: the real-time link's synchronous cycle (a read waits for the
+TPDOs answering a SYNC since the last read) and lockstep's heartbeat ages in plant time."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import can
+import pytest
+
+from hil.can.canopen.links import CanopenLockstepLink, CanopenRealtimeLink, enabled_tpdos
+from hil.can.canopen.network import LoggedNetwork
+from hil.can.canopen.rig import load_rig, shipped_rig_path
+from hil.errors import DeviceFault
+
+RIG = load_rig(shipped_rig_path())
+CHANNELS = ("q", "dq", "ddq", "p1", "p2", "ps")
+
+
+def _answer_sync(bus: can.BusABC, *, but: int | None = None) -> None:
+    """Every synchronous TPDO of the run once (zeros; status word 0), ``but`` that COB-ID."""
+    for _node, pdo in enabled_tpdos(RIG, CHANNELS):
+        if pdo.synchronous and pdo.cob_id != but:
+            bus.send(can.Message(arbitration_id=pdo.cob_id, data=pdo.codec.encode([0] * len(pdo.mapping)),
+                                 is_extended_id=False))
+
+
+@pytest.fixture
+def pair():
+    channel = f"test-canopen-link-{time.monotonic_ns()}"
+    ctl, devices = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
+    yield ctl, devices
+    ctl.shutdown()
+    devices.shutdown()
+
+
+def test_the_synchronous_cycle_waits_for_every_tpdo_of_the_next_sync(pair):
+    ctl, devices = pair
+    link = CanopenRealtimeLink(ctl, RIG, LoggedNetwork(ctl), CHANNELS, 1.0, fresh_wait_s=0.05)
+    _answer_sync(devices)
+    link.read()
+    encoder = next(p.cob_id for n, p in enabled_tpdos(RIG, CHANNELS) if n.role == "encoder")
+    _answer_sync(devices, but=encoder)              # the encoder's answer comes 3 ms later
+    timer = threading.Timer(0.003, lambda: devices.send(can.Message(
+        arbitration_id=encoder, data=link.tpdos[encoder].codec.encode([0] * len(link.tpdos[encoder].pdo.mapping)),
+        is_extended_id=False)))
+    timer.start()
+    start = time.perf_counter()
+    link.read()
+    waited = time.perf_counter() - start
+    timer.join()
+    assert 0.002 < waited < 0.05
+    assert link.repeated_samples == 0 and link.fresh_wait_timeouts == 0
+    start = time.perf_counter()
+    link.read()                                     # no SYNC answered: the window passes
+    assert time.perf_counter() - start >= 0.05
+    assert link.repeated_samples == 1 and link.stats()["fresh_wait_timeouts"] == 1
+    immediate = CanopenRealtimeLink(ctl, RIG, LoggedNetwork(ctl), CHANNELS, 1.0)
+    _answer_sync(devices)
+    immediate.read()
+    start = time.perf_counter()
+    immediate.read()                                # no window: the freshest at once
+    assert time.perf_counter() - start < 0.02 and immediate.repeated_samples == 1
+
+
+def test_lockstep_heartbeat_ages_are_in_plant_time_once_sync_0_is_out(pair):
+    """A host stopped for 0.7 s between two ticks ages no heartbeat; 0.35 s of plant time
+    without one (the consumer time) is a device fault whatever the wall clock did."""
+    ctl, devices = pair
+    wall = [1000.0]
+    link = CanopenLockstepLink(ctl, RIG, LoggedNetwork(ctl), CHANNELS, 1e-3, monotonic=lambda: wall[0])
+    beats = [0x700 + n.node_id for n in RIG.nodes]
+
+    def one_period() -> None:
+        threading.Timer(0.002, _answer_sync, args=(devices,)).start()
+        link.read()
+        link._pending = False
+        link.ticks += 1
+
+    for can_id in beats:
+        devices.send(can.Message(arbitration_id=can_id, data=[5], is_extended_id=False))
+    one_period()                                     # SYNC 0: the clock is plant time from here
+    wall[0] += 0.7                                   # the host stops
+    one_period()
+    consumer = min(n.heartbeat_timeout_s for n in RIG.nodes)
+    with pytest.raises(DeviceFault, match="no heartbeat for"):
+        for _ in range(int(consumer / 1e-3) + 2):    # 0.35 s of plant time, no beat
+            one_period()
+    assert link.ticks == int(consumer / 1e-3) + 1
