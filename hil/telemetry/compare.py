@@ -14,6 +14,7 @@ runs' metrics with each run's ratio to the first.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -158,13 +159,11 @@ def load_run(path: Path, label: str | None = None) -> ComparedRun:
     path = Path(path)
     if not path.exists():
         raise CompareError(f"{path}: no such run directory or .rrd file")
-    if path.is_dir():
-        has_metrics = (path / METRICS_NAME).is_file()
-        if not has_metrics and not any(path.glob("*.rrd")):
+    if path.is_dir() and not any(path.glob("*.rrd")):
+        if not (path / METRICS_NAME).is_file():
             raise CompareError(f"{path} is not a run directory (no {METRICS_NAME}, no .rrd)")
-        if not any(path.glob("*.rrd")):
-            raise CompareError(f"{path}: the run has no recording (no .rrd; was it made with "
-                               f"--no-rrd?)")
+        raise CompareError(f"{path}: the run has no recording (no .rrd; was it made with "
+                           f"--no-rrd?)")
     try:
         rrd = find_rrd(path)
     except TelemetryError as exc:
@@ -205,8 +204,7 @@ def load_runs(paths: Sequence[Path], labels: Sequence[str] | None = None) -> lis
         raise CompareError(f"a comparison needs two runs or more (got {len(paths)})")
     runs = [load_run(p, labels[i] if labels else None) for i, p in enumerate(paths)]
     names = unique_labels([r.label for r in runs])
-    return [ComparedRun(n, r.path, r.rrd, r.metrics, r.signals, r.t0_s, r.period_s)
-            for n, r in zip(names, runs)]
+    return [dataclasses.replace(r, label=n) for n, r in zip(names, runs)]
 
 
 def rates_differ(runs: Sequence[ComparedRun]) -> bool:
@@ -253,6 +251,8 @@ def write_compare_rrd(runs: Sequence[ComparedRun], out: Path, *, name: str = "co
     if len(runs) < 2:
         raise CompareError(f"a comparison needs two runs or more (got {len(runs)})")
     out = Path(out)
+    if any(out.resolve() == r.rrd.resolve() for r in runs):
+        raise CompareError(f"--out {out} is the recording of a run compared: choose another file")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".rbl").touch()

@@ -141,6 +141,9 @@ def test_what_is_not_a_comparison_is_refused_clearly(arcbf_run, tmp_path):
     rec.disconnect()
     with pytest.raises(CompareError, match="not the recording of a run"):
         load_run(other)
+    runs = load_runs([run_dir, run_dir])
+    with pytest.raises(CompareError, match="is the recording of a run compared"):
+        write_compare_rrd(runs, run_dir / "telemetry.rrd")
 
 
 def test_labels_are_made_distinct():
