@@ -8,8 +8,10 @@ Everything else of the project builds on it, and it on nothing of theirs.
 
 numpy and scipy are allowed for one thing: computing fixed gains once, at construction
 (:mod:`.estimation`'s Riccati solution and fits, imported inside those functions). The
-per-step code stays plain floats and ``math``; tests/controller/test_estimation.py checks
-that no other module imports them and that no step returns numpy values.
+per-step code is plain floats and ``math``: the laws' arithmetic is compiled by numba
+(:mod:`.kernels`, whose parameters and state are numpy arrays allocated at construction),
+the rest is plain Python; tests/controller/test_estimation.py checks that no other module
+imports numpy or scipy and that no step returns numpy values.
 
 Imports allowed: (none)
 Imports forbidden: hil, plant_emulator, tools, can, cantools, canopen, rerun,

@@ -911,6 +911,62 @@ def valve_aware_step(advance, t, t_law, q, dq, acc, p1, p2, x_v_m, rq, rdq, rddq
     return OK, u, saturated
 
 
+# --------------------------------------------------------------------------- the PID baseline
+
+#: The PID's gains (G_*), its state (I_*) and its signals (the fields of
+#: :class:`controller.pid.PidSignals`, in their order: Q_*).
+(G_KP, G_KI, G_KD, G_KFF, G_ILIM, G_UMAX, G_COUNT) = range(7)
+(I_INTEGRAL, I_TPREV, I_HAS_T, I_EPREV, I_SATSIGN, I_COUNT) = range(6)
+(Q_T, Q_QD, Q_E, Q_P, Q_I, Q_D, Q_FF, Q_UUNSAT, Q_U, Q_SAT, Q_COUNT) = range(11)
+
+
+@compiled
+def pid_step(t, q, dq, rq, rdq, G, I, Q, R):
+    """One period of the PID (:meth:`controller.pid.PidController.step`) at ``t`` with the
+    reference sample (rq, rdq; or the reference of ``R``): trapezoidal integration frozen while
+    saturated in the error's direction, the integrator clamped. Returns (code, u, saturated)."""
+    if not (math.isfinite(q) and math.isfinite(dq)):
+        return NOT_FINITE, 0.0, False
+    if R[R_KIND] != R_PYTHON:
+        rq, rdq, _ddq, _dddq = reference_sample(t, R)
+    e = rq - q
+    if I[I_HAS_T] != 0.0:
+        dt = t - I[I_TPREV]
+        if dt < 0.0:
+            return TIME_BACKWARDS, 0.0, False
+        # Trapezoidal integration, frozen while saturated in the error's direction.
+        increment = 0.5 * (e + I[I_EPREV]) * dt
+        if not (I[I_SATSIGN] != 0.0 and increment * I[I_SATSIGN] > 0.0):
+            I[I_INTEGRAL] += increment
+    I[I_TPREV] = t
+    I[I_HAS_T] = 1.0
+    I[I_EPREV] = e
+    ki = G[G_KI]
+    i_term = ki * I[I_INTEGRAL]
+    if abs(i_term) > G[G_ILIM] and ki > 0.0:
+        i_term = math.copysign(G[G_ILIM], i_term)
+        I[I_INTEGRAL] = i_term / ki
+    p_term = G[G_KP] * e
+    d_term = G[G_KD] * (rdq - dq)
+    ff_term = G[G_KFF] * rdq
+    u_unsat = p_term + i_term + d_term + ff_term
+    u_max = G[G_UMAX]
+    u = _pymax(-u_max, _pymin(u_max, u_unsat))
+    saturated = u != u_unsat
+    I[I_SATSIGN] = math.copysign(1.0, u_unsat) if saturated else 0.0
+    Q[Q_T] = t
+    Q[Q_QD] = rq
+    Q[Q_E] = e
+    Q[Q_P] = p_term
+    Q[Q_I] = i_term
+    Q[Q_D] = d_term
+    Q[Q_FF] = ff_term
+    Q[Q_UUNSAT] = u_unsat
+    Q[Q_U] = u
+    Q[Q_SAT] = 1.0 if saturated else 0.0
+    return OK, u, saturated
+
+
 # --------------------------------------------------------------------------- compiled before a loop
 
 _warm = False
@@ -919,11 +975,27 @@ _warm_filter = False
 _warm_valve_aware = False
 
 
+_warm_pid = False
+
+
+def warm_pid() -> None:
+    """The PID's kernel compiled (or loaded) now (every law's constructor calls this)."""
+    global _warm_pid
+    if _warm_pid or not COMPILED:
+        return
+    G = new_array(G_COUNT, 1.0)
+    I = new_array(I_COUNT, 0.0)
+    R = np.zeros(R_COUNT)
+    pid_step(0.0, 0.0, 0.0, 0.0, 0.0, G, I, new_array(Q_COUNT), R)
+    _warm_pid = True
+
+
 def warm_up(P: np.ndarray, S: np.ndarray) -> None:
-    """Compile every kernel for the argument types the laws pass, or load it from numba's cache
-    (a few seconds the first time after an install, milliseconds after), so that it never
-    happens inside a running loop. Called by every law's constructor with its own parameter
-    and state arrays (copies are stepped, not these); idempotent."""
+    """Compile every kernel for the argument types the laws pass (the valve-aware step's and
+    the spool model's too), or load it from numba's cache (about 9 s the first time after an
+    install, milliseconds after), so that it never happens inside a running loop. Called by
+    every law's constructor with its own parameter and state arrays (copies are stepped, not
+    these); idempotent."""
     global _warm
     if _warm or not COMPILED:
         return
@@ -944,4 +1016,24 @@ def warm_up(P: np.ndarray, S: np.ndarray) -> None:
     Pv[A_DELAY], Pv[A_SUBSTEPS], Pv[A_PERIOD] = 1.0, 1.0, 1e-3
     predict(q, 0.0, 0.0, p, p, new_array(2, 0.0), 1.0, 1e-4, 1e-3, 0.0, Pv, S)
     advance_xi(0.0, Pv, S)
-    _warm = True
+    # the valve-aware step and the spool model's kernels, on a made-up spool (so that any law,
+    # the paper's too, warms them: a campaign's warm-up before its workers fork)
+    SP = new_array(SP_QUEUE + 4, 0.0)
+    SP[SP_P11] = SP[SP_P22] = SP[SP_KI] = SP[SP_OMEGA] = SP[SP_ZETA] = SP[SP_DELAY] = 1.0
+    SP[SP_CAPACITY] = 4.0
+    CF = new_array(CF_COUNT, 0.0)
+    CF[CF_P11] = CF[CF_P22] = CF[CF_PERIOD] = CF[CF_STROKE] = CF[CF_RATE] = 1.0
+    path_x, path_v, V = new_array(2, 0.0), new_array(2, 0.0), new_array(V_COUNT)
+    for advance in (0, 1):
+        valve_aware_step(advance, 1e-3 * advance, 1e-3 * advance, q, 0.0, 0.0, p, p, math.nan,
+                         q, 0.0, 0.0, 0.0, q, advance == 1, 0.0, 1e-4, 1e-3, 0.0, Pv, S, O, SP, CF,
+                         path_x, path_v, V, R)
+    spool_advance(SP, 1)
+    spool_correct(SP, 0.0)
+    spool_predicted(SP, path_x, path_v)
+    spool_push(SP, 0.0)
+    command_filter_update(CF, 0.0)
+    spool_command(0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0)
+    warm_pid()
+    global _warm_spool, _warm_filter, _warm_valve_aware
+    _warm = _warm_spool = _warm_filter = _warm_valve_aware = True

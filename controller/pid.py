@@ -4,6 +4,10 @@ u = K_ff dq_d + K_p e + K_i int(e) + K_d de/dt, with e = q_d - q. The derivative
 the measured rate error (dq_d - dq), so no noisy differentiation is needed; the integral
 is clamped and frozen while the output is saturated in the direction of the error
 (conditional integration, the usual anti-windup). The tuning is documented in the README.
+
+The step's arithmetic is compiled (:func:`controller.kernels.pid_step`, the paper's reference
+evaluated inside it as for the ARC laws); the readable PID it is held to, bit for bit, is
+tests/controller/reference_arc.py's :class:`ReferencePid`.
 """
 
 from __future__ import annotations
@@ -11,9 +15,10 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+from controller import kernels
 from controller.errors import MeasurementError
 from controller.params import PidParams, ValveParams
-from controller.trajectory import Reference, start_from
+from controller.trajectory import Reference, ReferenceSample, start_from
 from controller.types import Measurement, ValveCommand
 
 
@@ -32,6 +37,11 @@ class PidSignals(NamedTuple):
     saturated: bool
 
 
+_make_signals = PidSignals._make
+_pid_step = kernels.pid_step
+_NO_SAMPLE = ReferenceSample(0.0, 0.0, 0.0, 0.0)
+
+
 class PidController:
     """PID with velocity feed-forward and anti-windup; same ``step`` contract as the ARC."""
 
@@ -42,15 +52,21 @@ class PidController:
         self.gains, self.valve, self.trajectory = gains, valve, trajectory
         #: Bumpless start, as the ARC's (:func:`controller.trajectory.start_from`).
         self.start_blend_s = start_blend_s
+        G = self._G = kernels.new_array(kernels.G_COUNT)
+        G[kernels.G_KP], G[kernels.G_KI] = gains.kp_v_per_rad, gains.ki_v_per_rad_s
+        G[kernels.G_KD], G[kernels.G_KFF] = gains.kd_v_s_per_rad, gains.kff_v_s_per_rad
+        G[kernels.G_ILIM], G[kernels.G_UMAX] = gains.integrator_limit_v, valve.u_max_v
+        self._Q = kernels.new_array(kernels.Q_COUNT)
         self.reset()
+        kernels.warm_pid()                       # compiled or loaded now, never inside a loop
 
     def reset(self) -> None:
         """Clear the integrator and the time base."""
-        self._integral = 0.0
-        self._t_prev: float | None = None
+        self._I = kernels.new_array(kernels.I_COUNT, 0.0)
         self._reference: Reference | None = None     # set at the first step (bumpless start)
-        self._e_prev = 0.0
-        self._saturated_sign = 0.0
+        self._R = kernels.reference_parameters(None)
+        self._python_reference = True
+        self._stepped = False
         self._signals: PidSignals | None = None
 
     @property
@@ -61,7 +77,16 @@ class PidController:
     @property
     def signals(self) -> PidSignals | None:
         """The terms of the law at the last step (None before the first step)."""
+        if self._signals is None and self._stepped:
+            o = self._Q.tolist()
+            self._signals = _make_signals((o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8],
+                                           o[9] != 0.0))
         return self._signals
+
+    @property
+    def integral(self) -> float:
+        """The integrator's state, int(e) dt (rad s)."""
+        return float(self._I[kernels.I_INTEGRAL])
 
     def initialise_bumpless(self, t: float, measurement: Measurement, u_in_force_v: float) -> None:
         """Take over at ``t`` from another controller whose command in force is ``u_in_force_v``:
@@ -78,8 +103,14 @@ class PidController:
                   + g.kff_v_s_per_rad * ref.dq)
         i_term = u_in_force_v - others
         i_term = max(-g.integrator_limit_v, min(g.integrator_limit_v, i_term))
-        self._integral = i_term / g.ki_v_per_rad_s if g.ki_v_per_rad_s > 0.0 else 0.0
-        self._t_prev, self._e_prev = t, e
+        I = self._I
+        I[kernels.I_INTEGRAL] = i_term / g.ki_v_per_rad_s if g.ki_v_per_rad_s > 0.0 else 0.0
+        I[kernels.I_TPREV], I[kernels.I_HAS_T], I[kernels.I_EPREV] = t, 1.0, e
+
+    def _anchor(self, t: float, q_rad: float) -> None:
+        self._reference = start_from(self.trajectory, t, q_rad, self.start_blend_s)
+        self._R = kernels.reference_parameters(self._reference)
+        self._python_reference = self._R[kernels.R_KIND] == kernels.R_PYTHON
 
     def _error(self, t: float, measurement: Measurement):
         """(the reference at ``t``, q_d - q), the reference anchored where the arm is at the
@@ -87,40 +118,28 @@ class PidController:
         if not (math.isfinite(measurement.q_rad) and math.isfinite(measurement.dq_rad_s)):
             raise MeasurementError(f"PID: measurement is not finite: {measurement}")
         if self._reference is None:
-            self._reference = start_from(self.trajectory, t, measurement.q_rad, self.start_blend_s)
+            self._anchor(t, measurement.q_rad)
         ref = self._reference(t)
         return ref, ref.q - measurement.q_rad
 
     def step(self, t: float, measurement: Measurement) -> ValveCommand:
-        """One control period at time ``t`` (s).
+        """One control period at time ``t`` (s) (:func:`controller.kernels.pid_step`).
 
         Raises:
             MeasurementError: the angle or rate is not finite, or time went backwards.
         """
-        g = self.gains
-        ref, e = self._error(t, measurement)
-        if self._t_prev is not None:
-            dt = t - self._t_prev
-            if dt < 0.0:
-                raise MeasurementError(f"PID: time went backwards ({self._t_prev} -> {t})")
-            # Trapezoidal integration, frozen while saturated in the error's direction.
-            increment = 0.5 * (e + self._e_prev) * dt
-            if not (self._saturated_sign != 0.0 and increment * self._saturated_sign > 0.0):
-                self._integral += increment
-        self._t_prev, self._e_prev = t, e
-        i_term = g.ki_v_per_rad_s * self._integral
-        if abs(i_term) > g.integrator_limit_v and g.ki_v_per_rad_s > 0.0:
-            i_term = math.copysign(g.integrator_limit_v, i_term)
-            self._integral = i_term / g.ki_v_per_rad_s
-        p_term = g.kp_v_per_rad * e
-        d_term = g.kd_v_s_per_rad * (ref.dq - measurement.dq_rad_s)
-        ff_term = g.kff_v_s_per_rad * ref.dq
-        u_unsat = p_term + i_term + d_term + ff_term
-        u_max = self.valve.u_max_v
-        u = max(-u_max, min(u_max, u_unsat))
-        saturated = u != u_unsat
-        self._saturated_sign = math.copysign(1.0, u_unsat) if saturated else 0.0
-        self._signals = PidSignals(t=t, q_d=ref.q, e=e, p_term=p_term, i_term=i_term,
-                                   d_term=d_term, ff_term=ff_term, u_unsat=u_unsat, u=u,
-                                   saturated=saturated)
+        m = measurement
+        if self._reference is None:
+            if not (math.isfinite(m.q_rad) and math.isfinite(m.dq_rad_s)):
+                raise MeasurementError(f"PID: measurement is not finite: {m}")
+            self._anchor(t, m.q_rad)
+        r = self._reference(t) if self._python_reference else _NO_SAMPLE
+        code, u, saturated = _pid_step(t, m.q_rad, m.dq_rad_s, r.q, r.dq, self._G, self._I,
+                                       self._Q, self._R)
+        if code == kernels.NOT_FINITE:
+            raise MeasurementError(f"PID: measurement is not finite: {m}")
+        if code == kernels.TIME_BACKWARDS:
+            raise MeasurementError(f"PID: time went backwards ({float(self._I[kernels.I_TPREV])} -> {t})")
+        self._stepped = True
+        self._signals = None
         return ValveCommand(u_v=u, saturated=saturated)

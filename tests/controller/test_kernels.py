@@ -30,6 +30,7 @@ from tests.controller.reference_arc import (
     ReferenceBlendedStart,
     ReferenceCommandFilter,
     ReferencePaperTrajectory,
+    ReferencePid,
     ReferenceSpoolObserver,
     ReferenceValveAwareArc,
     reference_smoothstep7,
@@ -398,3 +399,81 @@ def test_a_reference_the_kernel_does_not_know_is_sampled_by_python(paper):
     for k in range(20):
         assert _assert_same_step(law, ref, k * 5e-4, m)
     assert law._python_reference and law.signals.q_d == 0.01
+
+
+# ---------------------------------------------------------------- the PID
+
+
+def _pid_pair(scenario):
+    from controller.pid import PidController
+
+    law = CONTROLLERS["PID"](scenario, PaperTrajectory(scenario.cases[0].trajectory))
+    assert type(law) is PidController
+    ref = ReferencePid(scenario.pid, scenario.valve, ReferencePaperTrajectory(scenario.cases[0].trajectory),
+                       start_blend_s=scenario.start.blend_s)
+    return law, ref
+
+
+def _assert_same_pid_step(law, ref, t, m):
+    try:
+        want = ref.step(t, m)
+    except MeasurementError as exc:
+        with pytest.raises(MeasurementError) as got:
+            law.step(t, m)
+        assert str(got.value) == str(exc)
+        return False
+    got = law.step(t, m)
+    assert _same(tuple(got), tuple(want)) and type(got.u_v) is float
+    assert _same(tuple(law.signals), tuple(ref.signals)) and type(law.signals.saturated) is bool
+    assert law.integral == ref._integral
+    return True
+
+
+@pytest.mark.parametrize("scenario_name", ["paper", "rig"])
+def test_the_compiled_pid_is_the_reference_bit_for_bit_in_the_closed_loop(scenario_name):
+    from controller.estimation import make_estimator
+    from hil.loops.inprocess import InProcessLink
+    from plant_emulator.plant import HydraulicArmPlant
+    from plant_emulator.sensors import SensorModel
+
+    s = _scenario(scenario_name)
+    law, ref = _pid_pair(s)
+    link = InProcessLink(HydraulicArmPlant(s), SensorModel(s.sensors), s.timing.control_period_s,
+                         s.timing.plant_substeps)
+    est = make_estimator(s)
+    u = 0.0
+    for _ in range(600):
+        sample = link.read()
+        m = sample.measurement if est is None else est.update(sample.t_s, sample.measurement, u)
+        assert _assert_same_pid_step(law, ref, sample.t_s, m)
+        u = law.signals.u
+        link.write(law.step(sample.t_s, m))
+
+
+@given(steps=st.lists(st.tuples(st.sampled_from([0.0, 5e-4, 1e-3]),
+                                st.one_of(st.floats(-0.3, 0.3), st.just(math.nan)),
+                                st.one_of(st.floats(-2.0, 2.0), st.just(math.inf))),
+                      min_size=1, max_size=40),
+       bumpless=st.one_of(st.none(), st.floats(-12.0, 12.0)), back=st.booleans())
+@settings(max_examples=60, deadline=None)
+def test_any_input_gives_the_reference_pid_s_step(steps, bumpless, back):
+    """Saturation both ways (the anti-windup freeze and the integrator clamp), NaN channels,
+    repeated instants, time going backwards, a bumpless take-over: the same numbers."""
+    law, ref = _cached_pid_pair()
+    law.reset()
+    ref.reset()
+    t = 0.0
+    if bumpless is not None:
+        m = Measurement(0.01, 0.0, 0.0, 9e6, 3e6, 21e6)
+        law.initialise_bumpless(0.0, m, bumpless)
+        ref.initialise_bumpless(0.0, m, bumpless)
+    for dt, q, dq in steps:
+        t += dt
+        _assert_same_pid_step(law, ref, t, Measurement(q, dq, 0.0, 9e6, 3e6, 21e6))
+    if back:
+        _assert_same_pid_step(law, ref, t - 1e-3, Measurement(0.0, 0.0, 0.0, 9e6, 3e6, 21e6))
+
+
+@functools.cache
+def _cached_pid_pair():
+    return _pid_pair(_scenario("paper"))
