@@ -75,10 +75,14 @@ def check_in_workspace(trajectory: PaperTrajectory, duration_s: float, arm: ArmP
                 f"(V1 = {v1:.3e} m^3, V2 = {v2:.3e} m^3): the cylinder is out of stroke")
 
 
-#: s(tau) = 1 - (35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7) on [0, 1] and its first three
-#: derivatives in tau: s(0) = 1, s(1) = 0, and the three derivatives are zero at both ends
-#: (compiled: :func:`controller.kernels.smoothstep7`).
-smoothstep7 = kernels.smoothstep7
+def smoothstep7(tau: float) -> tuple[float, float, float, float]:
+    """s(tau) = 1 - (35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7) on [0, 1] and its first three
+    derivatives in tau: s(0) = 1, s(1) = 0, and the three derivatives are zero at both ends
+    (compiled: :func:`controller.kernels.smoothstep7`)."""
+    return _smoothstep7(float(tau))
+
+
+_smoothstep7 = kernels.smoothstep7
 _paper_sample = kernels.paper_sample
 _blend = kernels.blend
 kernels.warm_references()                 # compiled or loaded at import, never inside a loop
