@@ -35,9 +35,9 @@ from plant_emulator.sensors import SensorModel
 TELEMETRY_BUDGET = 1.10
 
 #: The plain-Python laws' step medians (us) on the commit before they were compiled (a9d20fb),
-#: per scenario and controller: the whole step and, behind an estimator, the law alone;
-#: measured by the same method as :func:`measure` on this 2-core host, in one run with the
-#: compiled laws (see :data:`PYTHON_LAW_MEASURED`).
+#: per scenario and controller: the whole step with its signals read and, behind an estimator,
+#: the law alone; measured by the same method as :func:`measure` on this 2-core host,
+#: alternating with the compiled laws (see :data:`PYTHON_LAW_MEASURED`).
 PYTHON_LAW_US: dict[tuple[str, str], tuple[float, float | None]] = {
     ("paper", "ARCBF"): (27.1, None), ("paper", "PID"): (5.2, None),
     ("rig", "ARCBF"): (72.3, 52.6), ("rig", "PID"): (25.0, 6.8),
@@ -60,7 +60,9 @@ def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
     """Closed loop on Case 1 at the scenario's eps: per-step controller time and the RTF.
 
     ``step_*`` is the controller's whole step (the estimator in front where the scenario has
-    one); ``law_median_us`` the law's own step behind it (NaN without an estimator)."""
+    one) with its signals read, as every loop reads them each period (the recorder, telemetry;
+    the compiled laws build them on that read); ``law_median_us`` the law's own step and
+    signals behind the estimator (NaN without one)."""
     _warm_plant(scenario)
     case = scenario.cases[0]
     trajectory = PaperTrajectory(case.trajectory)
@@ -79,6 +81,7 @@ def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
         def timed(t, m):
             t0 = clock()
             command = law_step(t, m)
+            inner.signals
             law_ns.append(clock() - t0)
             return command
 
@@ -88,6 +91,7 @@ def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
         sample = link.read()
         t0 = clock()
         command = controller.step(sample.t_s, sample.measurement)
+        controller.signals
         step_ns.append(clock() - t0)
         link.write(command)
     wall = time.perf_counter() - start
