@@ -12,7 +12,16 @@ each minute. Printed: one row per minute, and the aims:
 * RSS growth after the first minute under 5 %, for both processes (the largest RSS of any
   later minute against the first minute's);
 * deadline misses under 0.5 % in every minute;
-* the run directory within its disk budget (``--disk-budget-mb``).
+* the run directory within its disk budget (``--disk-budget-mb``);
+* no minute's miss rate over twice the run's median minute (misses that come in bursts
+  are a stall somewhere, not the host's steady cost).
+
+``--compare-telemetry``: telemetry on in every other minute only (the even minutes; the
+odd ones build no timing dict and push nothing, as ``hil bench-hil`` alternates its
+blocks), and the deadline misses of the on minutes against the off minutes: at most
+:data:`TELEMETRY_MISS_BUDGET` (1.5x) what the same pair misses without telemetry, measured
+side by side in one run, since these hosts drift by 2-3x from day to day. The off minutes'
+rate is floored at :data:`MISS_RATE_FLOOR` (1 in 10,000) for the ratio.
 
 The command exits 1 when an aim is missed. ``soak.json`` in the run directory has the rows.
 """
@@ -35,6 +44,13 @@ from hil.node.options import NodeOptions
 
 #: The most RSS may grow after the first minute (the issue's aim).
 RSS_GROWTH_BUDGET = 0.05
+#: The most a minute's miss rate may be of the run's median minute.
+MINUTE_OVER_MEDIAN_BUDGET = 2.0
+#: ``--compare-telemetry``: the most the on minutes may miss of the off minutes' rate.
+TELEMETRY_MISS_BUDGET = 1.5
+#: The off minutes' miss rate is taken as at least this for the ratio (none missed is not
+#: an infinitely better run than one period in ten thousand).
+MISS_RATE_FLOOR = 1e-4
 
 
 def rss_bytes(pid: int) -> int | None:
@@ -146,7 +162,7 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
          peer_rt_priority: int | None = 40, disk_budget_mb: float = NodeOptions.disk_budget_mb,
          telemetry_full_s: float = NodeOptions.telemetry_full_s, sensor_timeout_s: float = 0.2,
          scenario: Path | None = None, no_rrd: bool = False, command_timeout_s: float = 0.1,
-         emit=print, progress=lambda line: None) -> dict[str, Any]:
+         compare_telemetry: bool = False, emit=print, progress=lambda line: None) -> dict[str, Any]:
     """The soak run (see the module docstring); returns its rows and verdicts.
 
     ``sensor_timeout_s`` is 0.2 s rather than ``hil run``'s 0.05 s: on a shared machine a
@@ -154,7 +170,8 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
     soak in FAULT (a correct reaction, counted in the misses) before it measured anything.
     ``scenario`` is the scenario file of both processes (default the paper's); ``no_rrd``
     leaves the telemetry's recording out; ``command_timeout_s`` is the emulator's valve
-    watchdog (wall time; a host that stalls longer ends the run in FAULT). The result counts the residual monitor's alarms
+    watchdog (wall time; a host that stalls longer ends the run in FAULT); ``compare_telemetry``
+    turns the telemetry on in every other minute only (see the module docstring). The result counts the residual monitor's alarms
     (events and a FAULT of its reasons, :mod:`hil.loops.residuals`): a healthy run has none.
     """
     options = NodeOptions(mode="realtime", duration_s=duration_s, rate_hz=1000.0, out=out,
@@ -165,7 +182,8 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
     watcher = Watcher(minute_s, progress)
     try:
         figures = bench(options, peer_rt_priority=peer_rt_priority, command_timeout_s=command_timeout_s,
-                        emit=emit, on_started=watcher.attach)
+                        emit=emit, on_started=watcher.attach,
+                        alternate_block_s=minute_s if compare_telemetry else None)
     finally:
         watcher.stop()
     rundir = Path(figures["run_directory"])
@@ -181,6 +199,9 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
         rows.append({"minute": i, "t_s": b["t_s"], "controller_rss_mb": b["controller_rss_mb"],
                      "emulator_rss_mb": b["emulator_rss_mb"], "disk_mb": b["disk_mb"],
                      "deadline_miss_rate": misses / scheduled if scheduled else math.nan,
+                     "misses": misses, "scheduled": scheduled,
+                     "telemetry": ("on" if (i - 1) % 2 == 1 else "off") if compare_telemetry
+                     else ("off" if no_rrd else "on"),
                      "rms_deg": rms[i - 1] if i - 1 < len(rms) else math.nan})
     full = [r for r in rows if r["t_s"] >= minute_s * 0.99]
     verdict: dict[str, Any] = {}
@@ -192,19 +213,42 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
         else:
             verdict[f"{proc}_rss_growth"] = math.nan
     verdict["worst_minute_miss_rate"] = max((r["deadline_miss_rate"] for r in full), default=math.nan)
+    rates = [r["deadline_miss_rate"] for r in full if math.isfinite(r["deadline_miss_rate"])]
+    median = float(np.median(rates)) if rates else math.nan
+    verdict["median_minute_miss_rate"] = median
+    verdict["worst_minute_over_median"] = (
+        verdict["worst_minute_miss_rate"] / max(median, MISS_RATE_FLOOR) if rates else math.nan)
+    comparison = telemetry_comparison(full) if compare_telemetry else None
     verdict["disk_mb"] = rows[-1]["disk_mb"] if rows else math.nan
     verdict["disk_budget_mb"] = disk_budget_mb
     verdict["within_aims"] = bool(
         full and all(verdict[f"{p}_rss_growth"] < RSS_GROWTH_BUDGET for p in ("controller", "emulator"))
         and verdict["worst_minute_miss_rate"] < DEADLINE_MISS_BUDGET
+        and verdict["worst_minute_over_median"] <= MINUTE_OVER_MEDIAN_BUDGET
+        and (comparison is None or comparison["ratio"] <= TELEMETRY_MISS_BUDGET)
         and verdict["disk_mb"] <= disk_budget_mb and figures["outcome"] == "completed")
     alarms = residual_alarms(rundir / "metrics.json")
     result = {"duration_s": duration_s, "minute_s": minute_s, "rows": rows, "verdict": verdict,
+              "telemetry_comparison": comparison,
               "scenario": str(scenario) if scenario else "paper", "residual_alarms": alarms,
               "outcome": figures["outcome"], "run_directory": str(rundir),
               "overall_miss_rate": figures["deadline_miss_rate"], "rms_deg": figures["rms_deg"]}
     (rundir / "soak.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def telemetry_comparison(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """The on minutes' deadline-miss rate against the off minutes' (the off rate floored at
+    :data:`MISS_RATE_FLOOR`); NaN where a kind of minute is missing."""
+    out: dict[str, float] = {}
+    for kind in ("on", "off"):
+        misses = sum(r["misses"] for r in rows if r["telemetry"] == kind)
+        scheduled = sum(r["scheduled"] for r in rows if r["telemetry"] == kind)
+        out[f"{kind}_minutes"] = sum(1 for r in rows if r["telemetry"] == kind)
+        out[f"{kind}_miss_rate"] = misses / scheduled if scheduled else math.nan
+    out["ratio"] = (out["on_miss_rate"] / max(out["off_miss_rate"], MISS_RATE_FLOOR)
+                    if out["on_minutes"] and out["off_minutes"] else math.nan)
+    return out
 
 
 def residual_alarms(metrics_path: Path) -> list[dict[str, Any]]:
@@ -220,16 +264,23 @@ def residual_alarms(metrics_path: Path) -> list[dict[str, Any]]:
 def format_soak(r: dict[str, Any]) -> str:
     lines = [f"hil soak: {r['duration_s']:g} s at 1 kHz over the two-process hub, outcome {r['outcome']}, "
              f"run directory {r['run_directory']}",
-             f"{'minute':>6} {'ctl RSS MB':>10} {'emu RSS MB':>10} {'disk MB':>8} {'misses':>8} {'RMS deg':>10}"]
+             f"{'minute':>6} {'ctl RSS MB':>10} {'emu RSS MB':>10} {'disk MB':>8} {'misses':>8} {'RMS deg':>10}"
+             f" {'telemetry':>9}"]
     for row in r["rows"]:
         lines.append(f"{row['minute']:>6} {row['controller_rss_mb']:>10.1f} {row['emulator_rss_mb']:>10.1f} "
-                     f"{row['disk_mb']:>8.1f} {row['deadline_miss_rate']:>8.3%} {row['rms_deg']:>10.3g}")
+                     f"{row['disk_mb']:>8.1f} {row['deadline_miss_rate']:>8.3%} {row['rms_deg']:>10.3g}"
+                     f" {row.get('telemetry', ''):>9}")
     v = r["verdict"]
     lines += [
         f"RSS growth after the first minute: controller {v['controller_rss_growth']:.1%}, emulator "
         f"{v['emulator_rss_growth']:.1%}   aim < {RSS_GROWTH_BUDGET:.0%}",
         f"deadline misses, worst minute {v['worst_minute_miss_rate']:.3%} (whole run "
         f"{r['overall_miss_rate']:.3%})   aim < {DEADLINE_MISS_BUDGET:.1%} in every minute",
+        f"worst minute {v['worst_minute_over_median']:.2f}x the median minute "
+        f"({v['median_minute_miss_rate']:.3%})   aim <= {MINUTE_OVER_MEDIAN_BUDGET:g}x",
+        *([f"telemetry on {c['on_miss_rate']:.3%} ({c['on_minutes']} minutes) against off "
+           f"{c['off_miss_rate']:.3%} ({c['off_minutes']}): {c['ratio']:.2f}x   aim <= {TELEMETRY_MISS_BUDGET:g}x"]
+          if (c := r.get("telemetry_comparison")) else []),
         f"disk {v['disk_mb']:.1f} MB of the budget {v['disk_budget_mb']:g} MB",
         f"residual monitor ({r.get('scenario', 'paper')}): {len(r.get('residual_alarms', []))} alarms   aim 0"
         + "".join(f"\n  {e['t_s']:.3f} s {e['reason']}: {e['message']}" for e in r.get("residual_alarms", [])[:5]),

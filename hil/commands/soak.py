@@ -32,6 +32,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", type=Path, default=None,
                    help="scenario file of both processes (default the paper's; e.g. controller/scenarios/rig.toml)")
     p.add_argument("--no-rrd", action="store_true", help="no telemetry recording (telemetry.rrd)")
+    p.add_argument("--compare-telemetry", action="store_true",
+                   help="telemetry on in every other minute only, and the misses of the on minutes "
+                        "against the off minutes of the same run (aim <= 1.5x)")
     p.add_argument("--command-timeout-s", type=float, default=0.1,
                    help="the emulator's valve watchdog, wall time (default 0.1)")
     p.set_defaults(func=run)
@@ -45,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
                            disk_budget_mb=args.disk_budget_mb, telemetry_full_s=args.telemetry_full_s,
                            sensor_timeout_s=args.sensor_timeout_s, scenario=args.scenario,
                            no_rrd=args.no_rrd, command_timeout_s=args.command_timeout_s,
+                           compare_telemetry=args.compare_telemetry,
                            emit=lambda text: None, progress=lambda line: print(line, flush=True))
     print(soak.format_soak(result), flush=True)
     return 0 if result["verdict"]["within_aims"] else 1

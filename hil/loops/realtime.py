@@ -16,6 +16,20 @@ Real time (:class:`RealtimeLoop`), after taking the frames queued before it star
 3. after the command went out: the CAN log is written, the heartbeat sent every
    ``heartbeat_period_s``.
 
+Phase lock (a link whose samples come on their own clock, ``link.free_running``: the
+native emulator's sensor frames, or SYNC from a producer): the frames arrive at a phase to
+the loop's deadlines that the two starts set, and a read taken where they fall raced them
+(a repeated sample in 14-49 % of the periods). The link's synchronous read waits for a
+new set (``link.last_wait_s``), and the loop moves its deadline grid on it: after a wait
+of w, w + :data:`PHASE_MARGIN` of a period later (at most :data:`PHASE_STEP_MAX` of a
+period a cycle); after a read that found its set at once, :data:`PHASE_CREEP` of a period
+earlier. The reads so settle just after the frames come (between them and the margin):
+a fresh sample every period, the wait a few microseconds, most of the period left to
+compute; no timestamp of another clock is needed (a hub's transit is not the sender's
+phase). A window that passed moves nothing (a stall, not a phase). The moves are summed in
+``stats.phase_shift_s``. With SYNC from the loop the TPDOs answer its own SYNC and there
+is nothing to lock.
+
 The garbage collector is kept out of the loop (``gc.collect(); gc.freeze(); gc.disable()``,
 undone afterwards). Supervision (:mod:`hil.loops.supervisor`): the loop activates once all three
 sensors are fresh (and the valve reports no fault), steps the controller only while ACTIVE,
@@ -52,6 +66,13 @@ from hil.loops.recording import Recorder, law_input
 from hil.loops.supervisor import FaultReason, State, Supervisor
 from hil.loops.telemetry_sink import TelemetrySink
 from hil.loops.timing import TimingStats
+
+#: Phase lock: after a wait, the grid moves this much later than the wait (a fraction of the period).
+PHASE_MARGIN = 0.05
+#: Phase lock: after a read that found its set at once, the grid moves this much earlier.
+PHASE_CREEP = 0.005
+#: Phase lock: the largest move of the deadline grid in one cycle (a fraction of the period).
+PHASE_STEP_MAX = 0.2
 
 #: Seconds between two frame-count samples a real-time loop sends to telemetry.
 TELEMETRY_CAN_PERIOD_S = 0.1
@@ -206,6 +227,8 @@ class RealtimeLoop:
                     end_k = min(end_k, k + hold_periods)
             send_safe()                      # the safe command first, in this very period
 
+        lock_phase = bool(getattr(link, "free_running", False))
+        margin, creep, step_max = PHASE_MARGIN * period, PHASE_CREEP * period, PHASE_STEP_MAX * period
         discard = getattr(link, "discard_backlog", None)
         if discard is not None:
             try:
@@ -267,6 +290,16 @@ class RealtimeLoop:
                     if sample is not None:
                         t1 = now()
                         read_s.append(t1 - t0)
+                        if lock_phase:
+                            waited = link.last_wait_s
+                            if waited > 0.0:
+                                shift = min(step_max, waited + margin)
+                            elif waited == 0.0:
+                                shift = -creep
+                            else:                   # NaN: the window passed, a stall
+                                shift = 0.0
+                            start += shift
+                            stats.phase_shift_s += shift
                         status = link.valve_status
                         valve_fault = status is not None and status.is_fault
                         if valve_fault and state is State.INACTIVE:

@@ -100,6 +100,8 @@ class TimingStats:
     cycles: int = 0
     overruns: int = 0
     skipped_periods: int = 0
+    phase_shift_s: float = 0.0
+    """The phase lock's moves of the deadline grid, summed [s]."""
 
     @property
     def deadline_misses(self) -> int:
@@ -116,7 +118,7 @@ class TimingStats:
         out: dict[str, object] = {
             "period_s": p, "cycles": self.cycles, "overruns": self.overruns,
             "skipped_periods": self.skipped_periods, "deadline_misses": self.deadline_misses,
-            "deadline_miss_rate": self.miss_rate,
+            "deadline_miss_rate": self.miss_rate, "phase_shift_s": self.phase_shift_s,
         }
         for name, values in (("jitter", self.jitter_s), ("compute", self.compute_s),
                              ("read", self.read_s), ("step", self.step_s), ("write", self.write_s),

@@ -476,6 +476,11 @@ class CanopenRealtimeLink(CanopenLinkBase):
         self.sync_from_loop = sync_from_loop
         self.fresh_wait_s = float(fresh_wait_s)
         self.fresh_wait_timeouts = 0
+        self.last_wait_s = math.nan
+        """How long the last read waited for its set [s]: 0 found at once, NaN the window
+        passed (the loop locks its phase on it)."""
+        self.free_running = not sync_from_loop
+        """SYNC comes from a producer on its own clock, not from the loop's reads."""
         self._synchronous = tuple(t for t in self.tpdos.values() if t.pdo.synchronous)
         self._read_seq = {id(t): t.seq for t in self._synchronous}
         self.samples = 0
@@ -498,7 +503,9 @@ class CanopenRealtimeLink(CanopenLinkBase):
             self._sync()
         self._drain_queued(self._handle)            # a malformed PDO raises here, unlike in poll()
         if self.fresh_wait_s > 0.0 and not self._has_new_set():
-            self._wait_for_new_set()
+            self.last_wait_s = self._wait_for_new_set()
+        else:
+            self.last_wait_s = 0.0
         self._read_seq = {id(t): t.seq for t in self._synchronous}
         self.supervise()
         now = self._monotonic()
@@ -521,25 +528,27 @@ class CanopenRealtimeLink(CanopenLinkBase):
         read = self._read_seq
         return all(t.seq != read[id(t)] for t in self._synchronous)
 
-    def _wait_for_new_set(self) -> None:
+    def _wait_for_new_set(self) -> float:
         """The synchronous cycle's wait: PDOs taken until every synchronous TPDO has a new one,
-        at most :attr:`fresh_wait_s`.
+        at most :attr:`fresh_wait_s`; returns the time waited (NaN: the window passed).
 
         Raises:
             PdoLengthError: a TPDO of the wrong length. DeviceFault: an EMCY or NMT change.
         """
         monotonic = self._monotonic
-        deadline = monotonic() + self.fresh_wait_s
+        start = monotonic()
+        deadline = start + self.fresh_wait_s
         while not self._has_new_set():
             remaining = deadline - monotonic()
             if remaining <= 0.0:
                 self.fresh_wait_timeouts += 1
-                return
+                return math.nan
             msg = self._recv(remaining)
             if msg is not None:
                 self._handle(msg)
                 if self._fault is not None:
                     raise DeviceFault(self._fault)
+        return monotonic() - start
 
     def write(self, command: ValveCommand) -> None:
         self._command(command.u_v)

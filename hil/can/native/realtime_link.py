@@ -84,6 +84,11 @@ class RealtimeCanLink(CanLinkBase):
         self.fresh_wait_s = float(fresh_wait_s)
         self._monotonic = monotonic
         self.fresh_wait_timeouts = 0
+        self.last_wait_s = math.nan
+        """How long the last read waited for its set [s]: 0 found at once, NaN the window
+        passed (the loop locks its phase on it)."""
+        self.free_running = True
+        """The sensor frames come on the emulator's clock, not in answer to the loop."""
         self._seq: dict[str, int] = {}
         self._read_seq: dict[str, int] = {}
         self._inbox: collections.deque[can.Message] | None = None
@@ -154,21 +159,23 @@ class RealtimeCanLink(CanLinkBase):
         seq, read = self._seq, self._read_seq
         return all(seq.get(name, 0) != read.get(name, 0) for name in self._sensor_messages)
 
-    def _wait_for_new_set(self) -> None:
+    def _wait_for_new_set(self) -> float:
         """The synchronous read's wait: frames taken until every sensor message has a new one,
-        at most :attr:`fresh_wait_s`."""
+        at most :attr:`fresh_wait_s`; returns the time waited (NaN: the window passed)."""
         monotonic = self._monotonic
-        deadline = monotonic() + self.fresh_wait_s
+        start = monotonic()
+        deadline = start + self.fresh_wait_s
         while not self._has_new_set():
             remaining = deadline - monotonic()
             if remaining <= 0.0:
                 self.fresh_wait_timeouts += 1
-                return
+                return math.nan
             msg = self._recv(remaining)
             if msg is not None:
                 decoded = self._accept(msg)
                 if decoded is not None:
                     self._on_accepted(decoded)
+        return monotonic() - start
 
     def stale_sensors(self, now: float | None = None) -> dict[str, float]:
         """Sensor messages older than the timeout (or never received: age inf), with ages."""
@@ -191,7 +198,9 @@ class RealtimeCanLink(CanLinkBase):
         """
         self.poll()
         if self.fresh_wait_s > 0.0 and not self._has_new_set():
-            self._wait_for_new_set()
+            self.last_wait_s = self._wait_for_new_set()
+        else:
+            self.last_wait_s = 0.0
         self._read_seq = dict(self._seq)
         now = self.clock()
         rx = self._rx

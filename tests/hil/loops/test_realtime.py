@@ -507,3 +507,61 @@ def test_supervised_lockstep_stop_event(paper):
     stop.set()
     result = run_lockstep_supervised(controller, link, Supervisor(), n, Recorder(), stop_event=stop)
     assert result.stopped and result.steps == 1
+
+
+class FreeRunningLink(FakeLink):
+    """Sensor frames on their own clock, at ``phase_s`` past each multiple of the period; a
+    read with no frame newer than the last waits for the next one (the synchronous read)."""
+
+    def __init__(self, clock: SimClock, phase_s: float, *, free_running: bool = True, **kw) -> None:
+        super().__init__(clock, **kw)
+        self.phase_s = phase_s
+        self.free_running = free_running
+        self.last_wait_s = math.nan
+        self.waits: list[float] = []
+        self.returned: list[float] = []
+        self.ages: list[float] = []
+        self._last = -math.inf
+
+    def _newest(self, now: float) -> float:
+        return math.floor((now - self.phase_s) / self.sensor_period) * self.sensor_period + self.phase_s
+
+    def read(self) -> SensorSample:
+        self.clock.advance(self.read_cost)
+        now = self.clock.now()
+        newest = self._newest(now)
+        wait = 0.0
+        if newest <= self._last:                   # nothing new: wait for the next frame
+            wait = newest + self.sensor_period - now
+            self.clock.advance(wait)
+            newest += self.sensor_period
+        self.last_wait_s = wait
+        self.waits.append(wait)
+        self.returned.append(newest)
+        self.ages.append(self.clock.now() - newest)
+        self._last = newest
+        self.encoder_rx_s = WALL0 + newest
+        return SensorSample(t_s=newest, measurement=Measurement(0.0, 0.0, 0.0, 5e6, 3e6, 21e6))
+
+
+@pytest.mark.parametrize("phase", [0.02, 0.5, 0.97])
+def test_the_loop_locks_its_phase_just_after_free_running_frames(phase):
+    """Wherever the frames fall in the loop's period, the loop moves its deadlines until its
+    reads come just after them: every read fresh, a sample at most the margin old (half a
+    period at the 0.5 phase without the lock), the waits at most the creep, and it stays
+    there. A link whose frames answer the loop is not moved."""
+    from hil.loops.realtime import PHASE_CREEP, PHASE_MARGIN
+
+    clock = SimClock()
+    link = FreeRunningLink(clock, phase * PERIOD)
+    loop, _sup = make_loop(clock, link)
+    result = loop.run(0.5)
+    settled = link.waits[-200:]
+    assert max(settled) <= PHASE_CREEP * PERIOD * 1.0001
+    assert max(link.ages[-200:]) <= (PHASE_MARGIN + PHASE_CREEP) * PERIOD
+    # a new frame every period, one period apart: none repeated, none skipped
+    assert np.allclose(np.diff(link.returned[-200:]), PERIOD, rtol=0, atol=1e-9)
+    assert result.stats.overruns == 0 and result.stats.skipped_periods == 0
+    answered = FreeRunningLink(SimClock(), phase * PERIOD, free_running=False)
+    loop, _sup = make_loop(answered.clock, answered)
+    assert loop.run(0.05).stats.phase_shift_s == 0.0
