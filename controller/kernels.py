@@ -146,10 +146,14 @@ def pack_arc_parameters(*, arm, cylinder, supply, friction, valve, gains, contro
     return P
 
 
-def pack_chamber_parameters(cylinder, supply) -> np.ndarray:
-    """The parameter array :func:`chamber_rates` reads (A1, A2, Ps, Pr; the rest 0)."""
+def pack_chamber_parameters(arm, cylinder, supply) -> np.ndarray:
+    """The parameter array :func:`chamber_rates` and :func:`pressure_observer_update` read (the
+    geometry of eqs. 2-3 and 9, A1, A2, Ps, Pr; the rest 0)."""
     P = np.zeros(A_COUNT)
     P[A_TWO] = 2.0
+    P[A_Q0], P[A_L13], P[A_LSQ], P[A_L2] = (arm.q0_rad, arm.l1_m * arm.l3_m,
+                                            arm.l1_m ** 2 + arm.l3_m ** 2, arm.l2_m)
+    P[A_V01], P[A_V02] = cylinder.v01_m3, cylinder.v02_m3
     P[A_A1], P[A_A2] = cylinder.area1_m2, cylinder.area2_m2
     P[A_PS], P[A_PR] = supply.supply_pressure_pa, supply.return_pressure_pa
     return P
@@ -682,6 +686,47 @@ def chamber_rates(lever, v1, v2, dq, p1, p2, x_v, th4, th5, th6, ki, kq, seps, P
             (-spool * w3 - th5 * w4 + motion * P[A_A2] + leak) / v2)
 
 
+#: The pressure observer's state (:class:`controller.pressure_observer.PressureObserver`).
+(OB_P1, OB_P2, OB_D1, OB_D2, OB_STARTED, OB_COUNT) = range(6)
+
+
+@compiled
+def pressure_observer_update(dt, q, dq, x_v0, x_v1, p1_meas, p2_meas, th4, th5, th6, ki, kq, seps,
+                             substeps, l1, l2, P, OB):
+    """The pressure observer over ``dt`` (predict by (O1) with the extended states, ``substeps``
+    Euler steps, the spool from ``x_v0`` to ``x_v1``; correct by the measured pressures with
+    the fixed gains l1, l2): (P1_hat, P2_hat) (:meth:`controller.pressure_observer.PressureObserver.update`)."""
+    if OB[OB_STARTED] == 0.0:
+        OB[OB_P1] = p1_meas
+        OB[OB_P2] = p2_meas
+        OB[OB_STARTED] = 1.0
+        return p1_meas, p2_meas
+    p1 = OB[OB_P1]
+    p2 = OB[OB_P2]
+    d1 = OB[OB_D1]
+    d2 = OB[OB_D2]
+    if dt > 0.0:
+        n = substeps
+        h = dt / n
+        lever, _slope, v1, v2 = geometry(q, P)
+        for j in range(n):
+            x_v = x_v0 + (x_v1 - x_v0) * (j + 0.5) / n
+            r1, r2 = chamber_rates(lever, v1, v2, dq, p1, p2, x_v, th4, th5, th6, ki, kq, seps, P)
+            p1 += h * (r1 + d1)
+            p2 += h * (r2 + d2)
+        e1 = p1_meas - p1
+        e2 = p2_meas - p2
+        p1 += l1 * e1
+        p2 += l1 * e2
+        d1 += l2 * e1
+        d2 += l2 * e2
+    OB[OB_P1] = p1
+    OB[OB_P2] = p2
+    OB[OB_D1] = d1
+    OB[OB_D2] = d2
+    return p1, p2
+
+
 @compiled
 def predict(q, dq, acc, p1, p2, path_x, inertia, ki, kq, seps, P, S):
     """The law's input d periods ahead (VA5): (q, dq, ddq, P1, P2) advanced over the delay on
@@ -973,6 +1018,7 @@ _warm = False
 _warm_spool = False
 _warm_filter = False
 _warm_valve_aware = False
+_warm_pressure_observer = False
 
 
 _warm_pid = False

@@ -32,6 +32,7 @@ from controller.model import arm_geometry
 from controller.params import Scenario
 
 _chamber_rates = kernels.chamber_rates
+_update = kernels.pressure_observer_update
 
 
 class ChamberModel:
@@ -48,7 +49,7 @@ class ChamberModel:
         self.arm, self.cyl, self.supply = scenario.arm, scenario.cylinder, scenario.supply
         self.k_i = scenario.valve.spool_gain_m_per_v
         self.kq, self.signed_eps = float(kq), float(signed_eps)
-        self._P = kernels.pack_chamber_parameters(self.cyl, self.supply)
+        self._P = kernels.pack_chamber_parameters(self.arm, self.cyl, self.supply)
         # compiled or loaded now, never inside a loop
         _chamber_rates(1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, self.k_i, self.kq, self.signed_eps,
                        self._P)
@@ -82,41 +83,53 @@ class PressureObserver:
         pole = math.exp(-2.0 * math.pi * bandwidth_hz * self.period_s)
         self.l1 = 1.0 - pole * pole
         self.l2 = (1.0 - pole) ** 2 / self.period_s
-        self.substeps = substeps
+        self.substeps = int(substeps)
         self.model = ChamberModel(scenario, scenario.arc.nominal_flow_gain_m2_per_s_sqrt_pa,
                                   scenario.valve.signed_eps_m)
         self.reset()
 
     def reset(self) -> None:
         """The next sample starts the observer on the measured pressures."""
-        self.p1 = self.p2 = math.nan
-        self.d1 = self.d2 = 0.0
-        self.started = False
+        OB = self._OB = kernels.new_array(kernels.OB_COUNT, 0.0)
+        OB[kernels.OB_P1] = OB[kernels.OB_P2] = math.nan
+        if not kernels._warm_pressure_observer and kernels.COMPILED:
+            m = self.model
+            copy = OB.copy()
+            for dt in (0.0, 1e-3):
+                _update(dt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, m.k_i, m.kq, m.signed_eps,
+                        1, self.l1, self.l2, m._P, copy)
+            kernels._warm_pressure_observer = True
+
+    @property
+    def p1(self) -> float:
+        """P1_hat (Pa) after the last update (NaN before the first)."""
+        return float(self._OB[kernels.OB_P1])
+
+    @property
+    def p2(self) -> float:
+        """P2_hat (Pa)."""
+        return float(self._OB[kernels.OB_P2])
+
+    @property
+    def d1(self) -> float:
+        """The extended state of P1's rate, d1 (Pa/s): what (O1) leaves out."""
+        return float(self._OB[kernels.OB_D1])
+
+    @property
+    def d2(self) -> float:
+        """... and of P2's, d2 (Pa/s)."""
+        return float(self._OB[kernels.OB_D2])
+
+    @property
+    def started(self) -> bool:
+        return self._OB[kernels.OB_STARTED] != 0.0
 
     def update(self, dt: float, q: float, dq: float, x_v0: float, x_v1: float, p1_meas: float,
                p2_meas: float, theta: tuple[float, ...] | list[float]) -> tuple[float, float]:
         """Advance over ``dt`` (s) with the arm at (q, dq) and the spool from ``x_v0`` to ``x_v1``
-        (m), then correct by the measured pressures; returns (P1_hat, P2_hat) in Pa."""
-        if not self.started:
-            self.p1, self.p2 = p1_meas, p2_meas
-            self.started = True
-            return self.p1, self.p2
-        p1, p2, d1, d2 = self.p1, self.p2, self.d1, self.d2
-        if dt > 0.0:
-            n = self.substeps
-            h = dt / n
-            rates = self.model.rates
-            geometry = self.model.geometry(q)
-            for j in range(n):
-                x_v = x_v0 + (x_v1 - x_v0) * (j + 0.5) / n
-                r1, r2 = rates(geometry, dq, p1, p2, x_v, theta)
-                p1 += h * (r1 + d1)
-                p2 += h * (r2 + d2)
-            e1, e2 = p1_meas - p1, p2_meas - p2
-            l1, l2 = self.l1, self.l2                 # fixed gains, as the Kalman filter's
-            p1 += l1 * e1
-            p2 += l1 * e2
-            d1 += l2 * e1
-            d2 += l2 * e2
-        self.p1, self.p2, self.d1, self.d2 = p1, p2, d1, d2
-        return p1, p2
+        (m), then correct by the measured pressures; returns (P1_hat, P2_hat) in Pa (compiled:
+        :func:`controller.kernels.pressure_observer_update`)."""
+        m = self.model
+        return _update(float(dt), float(q), float(dq), float(x_v0), float(x_v1), float(p1_meas),
+                       float(p2_meas), float(theta[3]), float(theta[4]), float(theta[5]), m.k_i,
+                       m.kq, m.signed_eps, self.substeps, self.l1, self.l2, m._P, self._OB)

@@ -1,7 +1,8 @@
 """The ARC laws in plain Python: the readable reference the compiled kernels are held to.
 
 :class:`ReferenceArc` is the paper's law (eqs. 24-45, ARCBF/ARCF/ARCB), :class:`ReferenceValveAwareArc`
-the valve-aware law ([arc.valve]) and :class:`ReferenceChamberModel` eq. (O1) of the predictor,
+the valve-aware law ([arc.valve]) and :class:`ReferenceChamberModel` eq. (O1) of the predictor (and of
+:class:`ReferencePressureObserver`, the estimators' pressure observer),
 as they were written before the arithmetic moved to :mod:`controller.kernels` (issue 22). The
 production classes (:class:`controller.arc.AdaptiveRobustController`,
 :class:`controller.valve_aware.ValveAwareArc`, :class:`controller.pressure_observer.ChamberModel`)
@@ -701,6 +702,61 @@ class ReferenceChamberModel:
         leak = theta[5] * (p1 - p2)
         return ((spool * w.w1 + th5 * w.w2 - motion * cyl.area1_m2 - leak) / v1,
                 (-spool * w.w3 - th5 * w.w4 + motion * cyl.area2_m2 + leak) / v2)
+
+
+class ReferencePressureObserver:
+    """(P1_hat, P2_hat) from (O1) and the transducers; see the module docstring.
+
+    Args:
+        scenario: the design model (geometry, supply, valve, k_q) and the control period.
+        bandwidth_hz: f_o, where both error poles of each chamber sit.
+        substeps: Euler sub-steps of (O1) per period.
+    """
+
+    def __init__(self, scenario: Scenario, bandwidth_hz: float, substeps: int = 1):
+        self.period_s = scenario.timing.control_period_s
+        self.bandwidth_hz = bandwidth_hz
+        pole = math.exp(-2.0 * math.pi * bandwidth_hz * self.period_s)
+        self.l1 = 1.0 - pole * pole
+        self.l2 = (1.0 - pole) ** 2 / self.period_s
+        self.substeps = substeps
+        self.model = ReferenceChamberModel(scenario, scenario.arc.nominal_flow_gain_m2_per_s_sqrt_pa,
+                                  scenario.valve.signed_eps_m)
+        self.reset()
+
+    def reset(self) -> None:
+        """The next sample starts the observer on the measured pressures."""
+        self.p1 = self.p2 = math.nan
+        self.d1 = self.d2 = 0.0
+        self.started = False
+
+    def update(self, dt: float, q: float, dq: float, x_v0: float, x_v1: float, p1_meas: float,
+               p2_meas: float, theta: tuple[float, ...] | list[float]) -> tuple[float, float]:
+        """Advance over ``dt`` (s) with the arm at (q, dq) and the spool from ``x_v0`` to ``x_v1``
+        (m), then correct by the measured pressures; returns (P1_hat, P2_hat) in Pa."""
+        if not self.started:
+            self.p1, self.p2 = p1_meas, p2_meas
+            self.started = True
+            return self.p1, self.p2
+        p1, p2, d1, d2 = self.p1, self.p2, self.d1, self.d2
+        if dt > 0.0:
+            n = self.substeps
+            h = dt / n
+            rates = self.model.rates
+            geometry = self.model.geometry(q)
+            for j in range(n):
+                x_v = x_v0 + (x_v1 - x_v0) * (j + 0.5) / n
+                r1, r2 = rates(geometry, dq, p1, p2, x_v, theta)
+                p1 += h * (r1 + d1)
+                p2 += h * (r2 + d2)
+            e1, e2 = p1_meas - p1, p2_meas - p2
+            l1, l2 = self.l1, self.l2                 # fixed gains, as the Kalman filter's
+            p1 += l1 * e1
+            p2 += l1 * e2
+            d1 += l2 * e1
+            d2 += l2 * e2
+        self.p1, self.p2, self.d1, self.d2 = p1, p2, d1, d2
+        return p1, p2
 
 
 class ReferenceValveAwareArc(ReferenceArc):

@@ -31,6 +31,7 @@ from tests.controller.reference_arc import (
     ReferenceCommandFilter,
     ReferencePaperTrajectory,
     ReferencePid,
+    ReferencePressureObserver,
     ReferenceSpoolObserver,
     ReferenceValveAwareArc,
     reference_smoothstep7,
@@ -477,3 +478,54 @@ def test_any_input_gives_the_reference_pid_s_step(steps, bumpless, back):
 @functools.cache
 def _cached_pid_pair():
     return _pid_pair(_scenario("paper"))
+
+
+# ---------------------------------------------------------------- the pressure observer
+
+
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_the_rig_s_estimator_is_the_same_with_the_reference_pressure_observer(rig, substeps):
+    """The rig's Kalman estimator with its compiled pressure observer and the same estimator
+    with the reference's, on the same samples of a closed loop: the same Measurement, to the bit."""
+    from controller.estimation import make_estimator
+    from controller.pressure_observer import PressureObserver
+    from hil.loops.inprocess import InProcessLink
+    from plant_emulator.plant import HydraulicArmPlant
+    from plant_emulator.sensors import SensorModel
+
+    law, _ = _pair(rig, "ARCBF")
+    est, est_ref = make_estimator(rig), make_estimator(rig)
+    hz = rig.estimation.pressure_observer_hz
+    est.pressure_observer = PressureObserver(rig, hz, substeps)
+    est_ref.pressure_observer = ReferencePressureObserver(rig, hz, substeps)
+    for e in (est, est_ref):
+        e.use_estimates_of(law)
+    link = InProcessLink(HydraulicArmPlant(rig), SensorModel(rig.sensors), rig.timing.control_period_s,
+                         rig.timing.plant_substeps)
+    u = 0.0
+    for _ in range(400):
+        sample = link.read()
+        t = sample.t_s
+        m = est.update(t, sample.measurement, u)
+        assert _same(tuple(m), tuple(est_ref.update(t, sample.measurement, u)))
+        obs, ref = est.pressure_observer, est_ref.pressure_observer
+        assert (obs.p1, obs.p2, obs.d1, obs.d2) == (ref.p1, ref.p2, ref.d1, ref.d2)
+        command = law.step(t, m)
+        u = command.u_v
+        link.write(command)
+
+
+@given(steps=st.lists(st.tuples(st.sampled_from([0.0, 1e-3, 2.5e-3]), st.floats(-0.2, 0.3),
+                                st.floats(-0.5, 0.5), st.floats(-1e-3, 1e-3), st.floats(-1e-3, 1e-3),
+                                st.floats(0.0, 2.1e7), st.floats(0.0, 2.1e7)),
+                      min_size=1, max_size=12))
+@settings(max_examples=60, deadline=None)
+def test_the_pressure_observer_is_the_reference_s_for_any_input(steps):
+    from controller.pressure_observer import PressureObserver
+
+    rig = _scenario("rig")
+    obs, ref = PressureObserver(rig, 17.8, 2), ReferencePressureObserver(rig, 17.8, 2)
+    theta = list(rig.arc.theta_hat0)
+    for dt, q, dq, x0, x1, p1, p2 in steps:
+        assert obs.update(dt, q, dq, x0, x1, p1, p2, theta) == ref.update(dt, q, dq, x0, x1, p1, p2, theta)
+        assert (obs.p1, obs.p2, obs.d1, obs.d2, obs.started) == (ref.p1, ref.p2, ref.d1, ref.d2, ref.started)
