@@ -210,8 +210,9 @@ def run_benchmark(scenario, seconds: float, *, telemetry: bool = True,
              f"{r['step_median_per_period']:14.1%} {r['step_p99_per_period']:11.1%} "
              f"{r['law_median_us']:7.1f} {r['closed_loop_real_time_factor']:15.2f}x")
     emit("compiled (controller.kernels" + ("" if kernels.COMPILED else ", NOT compiled: NUMBA_DISABLE_JIT")
-         + "): the ARC laws, the valve-aware step, the spool model, the command filter, the PID "
-           "and the paper's reference; Python: the estimators, the motion references")
+         + "): the ARC laws, the valve-aware step, the spool model, the command filter, the PID, "
+           "the pressure observer and the paper's reference; Python: the estimators' filters "
+           "and checks, the motion references")
     before = [(r, PYTHON_LAW_US.get((scenario.name, r["controller"]))) for r in results]
     before = [(r, b) for r, b in before if b is not None]
     if before:
