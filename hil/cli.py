@@ -25,6 +25,7 @@ COMMAND_MODULES = (
     "hil.commands.faults",
     "hil.commands.fuzz",
     "hil.commands.soak",
+    "hil.commands.doctor",
     "hil.commands.campaign",
     "hil.commands.margins",
     "hil.commands.tune",

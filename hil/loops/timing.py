@@ -149,3 +149,27 @@ def format_timing(summary: dict[str, object]) -> str:
         line("compute", "compute (read+step+write)"),
         line("latency", "sensor-to-command"),
     ])
+
+
+def name_longest_stall(sample_age_s: float, sender_gap_s: float, loop_late_s: float,
+                       period_s: float) -> dict[str, object]:
+    """Where a real-time run's longest stall was, from what the loop measured.
+
+    ``sample_age_s``: the oldest angle sample a read met (the stall as the loop saw it);
+    ``sender_gap_s``: the longest gap between two angle frames by their send timestamps
+    (the emulator, or a device, not sending); ``loop_late_s``: the loop's latest wake-up.
+    The one that explains at least 70 % of the longest is named: ``"emulator"`` (it did not
+    send), ``"loop"`` (it did not run), else ``"hub"`` (frames sent on time came late: the
+    transport between them). Under two periods: ``"none"``.
+    """
+    longest = max(sample_age_s, sender_gap_s, loop_late_s)
+    if not longest >= 2.0 * period_s:
+        where = "none"
+    elif sender_gap_s >= 0.7 * longest:
+        where = "emulator"
+    elif loop_late_s >= 0.7 * longest:
+        where = "loop"
+    else:
+        where = "hub"
+    return {"where": where, "s": longest, "sample_age_s": sample_age_s, "sender_gap_s": sender_gap_s,
+            "loop_late_s": loop_late_s}

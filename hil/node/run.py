@@ -63,7 +63,7 @@ from hil.loops.plausibility import PlausibilityMonitor, limits_for
 from hil.loops.realtime import RealtimeLoop
 from hil.loops.recording import Recorder
 from hil.loops.supervisor import State, Supervisor
-from hil.loops.timing import TimingStats, format_timing
+from hil.loops.timing import TimingStats, format_timing, name_longest_stall
 from hil.node.options import NodeOptions, node_scenario
 from hil.node.rundir import DiskBudget, RecordingWriter, RunDirectory
 from hil.telemetry import RRD_NAME, Telemetry, telemetry_from_args
@@ -349,14 +349,20 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
                 emit(f"hil run: note: could not set SCHED_FIFO priority {options.rt_priority} "
                      "(needs CAP_SYS_NICE); running at normal priority")
             timing = rt.stats.summary()
+            stall = name_longest_stall(link.longest_sample_age_s, link.longest_sender_gap_s,
+                                       float(timing["jitter_max_s"]), period)
             timing.update(active_s=rt.active_s, safe_commands=rt.safe_commands,
                           first_safe_command_loop_s=rt.first_safe_command_t,
                           samples=link.samples, repeated_samples=link.repeated_samples,
+                          fresh_wait_timeouts=link.fresh_wait_timeouts, longest_stall=stall,
                           drain=options.drain, spin_s=options.spin_s)
             timing_text = format_timing(timing) + (
                 f"\nsamples {link.samples}, of which repeated (no new encoder frame in the "
                 f"period) {link.repeated_samples}; drain {options.drain}; "
-                f"SCHED_FIFO {priority if priority else 'off'}")
+                f"SCHED_FIFO {priority if priority else 'off'}"
+                f"\nlongest stall {stall['s'] * 1e3:.1f} ms: {stall['where']} (oldest sample "
+                f"{stall['sample_age_s'] * 1e3:.1f} ms, emulator's longest gap "
+                f"{stall['sender_gap_s'] * 1e3:.1f} ms, loop's latest wake-up {stall['loop_late_s'] * 1e3:.1f} ms)")
             stopped = stop.is_set()
         if master is not None:
             problems = master.shutdown()

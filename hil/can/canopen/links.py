@@ -110,7 +110,7 @@ class CanopenValveStatus:
 
 
 class _Tpdo:
-    __slots__ = ("codec", "label", "node", "pdo", "rx_s", "seq", "slots", "values")
+    __slots__ = ("codec", "label", "node", "pdo", "rx_s", "sent_s", "seq", "slots", "values")
 
     def __init__(self, node: NodeConfig, pdo: PdoConfig) -> None:
         self.node, self.pdo, self.codec = node, pdo, pdo.codec
@@ -118,6 +118,7 @@ class _Tpdo:
         self.label = f"{node.name} {pdo.label}"
         self.values: dict[str, float] = {}
         self.rx_s = -math.inf
+        self.sent_s = math.nan
         self.seq = 0
 
 
@@ -200,6 +201,7 @@ class CanopenLinkBase(QueuedLogLink):
                 elif channel is not None:
                     values[channel] = (r - offset) * scale
             tpdo.rx_s = self._monotonic()
+            tpdo.sent_s = msg.timestamp
             tpdo.seq += 1
             self.pdos_received += 1
             if "q" in values and tpdo.node.role == "encoder":
@@ -481,6 +483,12 @@ class CanopenRealtimeLink(CanopenLinkBase):
         passed (the loop locks its phase on it)."""
         self.free_running = not sync_from_loop
         """SYNC comes from a producer on its own clock, not from the loop's reads."""
+        self.longest_sample_age_s = 0.0
+        """The oldest encoder TPDO a read met [s] (a sensor timeout's included)."""
+        self.longest_sender_gap_s = 0.0
+        """The longest time between two encoder TPDOs by their send timestamps [s]: the
+        device not answering (a hub's transit does not change the timestamps it carries)."""
+        self._last_sent_s = math.nan
         self._synchronous = tuple(t for t in self.tpdos.values() if t.pdo.synchronous)
         self._read_seq = {id(t): t.seq for t in self._synchronous}
         self.samples = 0
@@ -509,6 +517,9 @@ class CanopenRealtimeLink(CanopenLinkBase):
         self._read_seq = {id(t): t.seq for t in self._synchronous}
         self.supervise()
         now = self._monotonic()
+        encoder = self._encoder
+        if encoder is not None and encoder.rx_s > -math.inf:
+            self.longest_sample_age_s = max(self.longest_sample_age_s, now - encoder.rx_s)
         for tpdo in self.tpdos.values():
             age = now - tpdo.rx_s
             if age > self.sensor_timeout_s:
@@ -519,6 +530,10 @@ class CanopenRealtimeLink(CanopenLinkBase):
         seq = self._encoder.seq if self._encoder is not None else 0
         if seq == self._last_seq:
             self.repeated_samples += 1
+        elif encoder is not None:
+            if encoder.sent_s - self._last_sent_s > self.longest_sender_gap_s:     # False while NaN
+                self.longest_sender_gap_s = encoder.sent_s - self._last_sent_s
+            self._last_sent_s = encoder.sent_s
         self._last_seq = seq
         t_s = self.encoder_rx_s if math.isfinite(self.encoder_rx_s) else self.clock()
         return SensorSample(t_s=t_s, measurement=self._measurement(),
@@ -556,5 +571,6 @@ class CanopenRealtimeLink(CanopenLinkBase):
     def stats(self) -> dict[str, object]:
         d = super().stats()
         d.update(samples=self.samples, repeated_samples=self.repeated_samples,
-                 fresh_wait_timeouts=self.fresh_wait_timeouts)
+                 fresh_wait_timeouts=self.fresh_wait_timeouts,
+                 longest_sample_age_s=self.longest_sample_age_s, longest_sender_gap_s=self.longest_sender_gap_s)
         return d

@@ -89,6 +89,12 @@ class RealtimeCanLink(CanLinkBase):
         passed (the loop locks its phase on it)."""
         self.free_running = True
         """The sensor frames come on the emulator's clock, not in answer to the loop."""
+        self.longest_sample_age_s = 0.0
+        """The oldest angle frame a read met [s] (a sensor timeout's included): a stall as the
+        loop saw it, wherever it was."""
+        self.longest_sender_gap_s = 0.0
+        """The longest time between two angle frames by their send timestamps [s]: the
+        emulator not sending (a hub's transit does not change the timestamps it carries)."""
         self._seq: dict[str, int] = {}
         self._read_seq: dict[str, int] = {}
         self._inbox: collections.deque[can.Message] | None = None
@@ -210,6 +216,9 @@ class RealtimeCanLink(CanLinkBase):
             age = math.inf if t is None else now - t
             ages[name] = age
         self.ages_s = ages
+        angle_age = ages[self.sensor_set.angle_message]
+        if angle_age > self.longest_sample_age_s and not math.isinf(angle_age):
+            self.longest_sample_age_s = angle_age
         stale = {n: a for n, a in ages.items() if a > self.sensor_timeout_s}
         if stale:
             detail = ", ".join(f"{n} {'never received' if math.isinf(a) else f'{a * 1e3:.1f} ms old'}"
@@ -219,6 +228,8 @@ class RealtimeCanLink(CanLinkBase):
         enc_rx = rx[self.sensor_set.angle_message]
         if enc_rx == self._last_encoder_rx:
             self.repeated_samples += 1
+        elif enc_rx - self._last_encoder_rx > self.longest_sender_gap_s:      # False while NaN
+            self.longest_sender_gap_s = enc_rx - self._last_encoder_rx
         self._last_encoder_rx = enc_rx
         self.encoder_rx_s = enc_rx
         self.samples += 1
@@ -264,5 +275,6 @@ class RealtimeCanLink(CanLinkBase):
     def stats(self) -> dict[str, object]:
         d = super().stats()
         d.update(samples=self.samples, repeated_samples=self.repeated_samples,
-                 discarded_at_start=self.discarded_at_start, fresh_wait_timeouts=self.fresh_wait_timeouts)
+                 discarded_at_start=self.discarded_at_start, fresh_wait_timeouts=self.fresh_wait_timeouts,
+                 longest_sample_age_s=self.longest_sample_age_s, longest_sender_gap_s=self.longest_sender_gap_s)
         return d

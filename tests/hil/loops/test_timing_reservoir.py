@@ -38,3 +38,14 @@ def test_a_short_run_keeps_every_value():
         stats.jitter_s.append(k * 1e-6)
     assert list(stats.jitter_s) == [k * 1e-6 for k in range(500)]
     assert quantiles(stats.jitter_s)["max"] == pytest.approx(499e-6)
+
+
+def test_the_longest_stall_is_named_by_what_explains_it():
+    from hil.loops.timing import name_longest_stall
+
+    p = 1e-3
+    assert name_longest_stall(0.052, 0.050, 0.001, p)["where"] == "emulator"   # it did not send
+    assert name_longest_stall(0.052, 0.002, 0.050, p)["where"] == "loop"       # it did not run
+    assert name_longest_stall(0.052, 0.002, 0.001, p)["where"] == "hub"        # sent on time, came late
+    quiet = name_longest_stall(0.0012, 0.0011, 0.0003, p)
+    assert quiet["where"] == "none" and quiet["s"] == 0.0012
