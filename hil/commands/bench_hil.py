@@ -39,6 +39,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--block-s", type=float, default=1.0,
                    help="with --telemetry both: length of the on and off blocks (default 1 s; "
                         f"the first {realtime_bench.SETTLE_S:g} s of each is left out)")
+    p.add_argument("--scenario", type=Path, default=None,
+                   help="scenario file of both processes (default the paper's; a rig runs e.g. "
+                        "controller/scenarios/rig.toml)")
+    p.add_argument("--sample-wait", type=float, default=NodeOptions.sample_wait, metavar="FRACTION",
+                   help=f"the synchronous read's window, a fraction of the period (default "
+                        f"{NodeOptions.sample_wait:g}; 0: the freshest at once)")
     p.add_argument("--out", type=Path, default=Path("runs"), help="root of run directories")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     p.add_argument("--rig", nargs="?", type=Path, const=shipped_rig_path(), default=None, metavar="FILE",
@@ -55,7 +61,8 @@ def run_rig(args: argparse.Namespace) -> int:
         options = NodeOptions(mode="realtime", duration_s=args.duration_s, rate_hz=args.rate_hz,
                               sensor_timeout_s=args.sensor_timeout_s, out=args.out,
                               rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
-                              startup_timeout_s=10.0, no_rrd=True, rig=rig)
+                              startup_timeout_s=10.0, no_rrd=True, rig=rig, scenario=args.scenario,
+                              sample_wait=args.sample_wait)
         options.check()
         stop = threading.Event()
         with stop_on_signals(stop):
@@ -83,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
     options = NodeOptions(mode="realtime", duration_s=args.duration_s, rate_hz=args.rate_hz,
                           sensor_timeout_s=args.sensor_timeout_s, out=args.out,
                           rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
-                          startup_timeout_s=10.0, no_rrd=args.telemetry == "off")
+                          startup_timeout_s=10.0, no_rrd=args.telemetry == "off", scenario=args.scenario,
+                          sample_wait=args.sample_wait)
     options.check()
     if args.telemetry == "both" and args.duration_s < 2 * args.block_s:
         raise ConfigError(f"--duration-s {args.duration_s:g} must cover at least two blocks of "

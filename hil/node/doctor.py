@@ -72,6 +72,14 @@ def _limit(proc: Path, name: str) -> str | None:
     return None
 
 
+def rt_throttling_us(proc: Path = Path("/proc")) -> int | None:
+    """``kernel.sched_rt_runtime_us`` (-1: RT throttling off), None where unknown."""
+    try:
+        return int((_read(proc / "sys" / "kernel" / "sched_rt_runtime_us") or "").strip())
+    except ValueError:
+        return None
+
+
 def check_host(*, proc: Path = Path("/proc"), sys_root: Path = Path("/sys"),
                cores: int | None = None, kernel_version: str | None = None,
                can_socket: bool | None = None) -> list[Check]:

@@ -36,7 +36,7 @@ class NodeOptions:
     """Lockstep: plant period (default the scenario's)."""
     sensor_timeout_s: float = 0.05
     """Real time: maximum age of a sensor frame."""
-    sample_wait: float = 0.5
+    sample_wait: float = 0.25
     """Real time: the synchronous cycle's window, a fraction of the period: a read with no
     sample newer than the last waits this long for one (0: the freshest at once)."""
     lockstep_timeout_s: float = DEAD_PEER_S

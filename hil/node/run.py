@@ -64,6 +64,7 @@ from hil.loops.realtime import RealtimeLoop
 from hil.loops.recording import Recorder
 from hil.loops.supervisor import State, Supervisor
 from hil.loops.timing import TimingStats, format_timing, name_longest_stall
+from hil.node.doctor import rt_throttling_us
 from hil.node.options import NodeOptions, node_scenario
 from hil.node.rundir import DiskBudget, RecordingWriter, RunDirectory
 from hil.telemetry import RRD_NAME, Telemetry, telemetry_from_args
@@ -345,6 +346,12 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
                     rt = loop.run(options.duration_s, stop_event=stop)
             timing_stats = rt.stats
             info["rt_priority"] = priority
+            throttling = rt_throttling_us()
+            info["rt_throttling_us"] = throttling
+            if priority is not None and throttling not in (None, -1):
+                emit(f"hil run: note: RT throttling is on (kernel.sched_rt_runtime_us = {throttling}): "
+                     "SCHED_FIFO threads that take most of a core are stopped for the rest of each second, "
+                     "stalls of ~50 ms (hil doctor; sysctl -w kernel.sched_rt_runtime_us=-1 on a rig PC)")
             if options.rt_priority and priority is None:
                 emit(f"hil run: note: could not set SCHED_FIFO priority {options.rt_priority} "
                      "(needs CAP_SYS_NICE); running at normal priority")
