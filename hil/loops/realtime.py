@@ -17,7 +17,8 @@ Real time (:class:`RealtimeLoop`), after taking the frames queued before it star
    ``heartbeat_period_s``.
 
 Phase lock (a link whose samples come on their own clock, ``link.free_running``: the
-native emulator's sensor frames, or SYNC from a producer): the frames arrive at a phase to
+native emulator's sensor frames, or SYNC from a producer; and whose read waits for a new
+set, ``link.fresh_wait_s > 0``): the frames arrive at a phase to
 the loop's deadlines that the two starts set, and a read taken where they fall raced them
 (a repeated sample in 14-49 % of the periods). The link's synchronous read waits for a
 new set (``link.last_wait_s``), and the loop moves its deadline grid on it: after a wait
@@ -227,7 +228,7 @@ class RealtimeLoop:
                     end_k = min(end_k, k + hold_periods)
             send_safe()                      # the safe command first, in this very period
 
-        lock_phase = bool(getattr(link, "free_running", False))
+        lock_phase = bool(getattr(link, "free_running", False)) and getattr(link, "fresh_wait_s", 0.0) > 0.0
         margin, creep, step_max = PHASE_MARGIN * period, PHASE_CREEP * period, PHASE_STEP_MAX * period
         discard = getattr(link, "discard_backlog", None)
         if discard is not None:

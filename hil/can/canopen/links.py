@@ -510,10 +510,8 @@ class CanopenRealtimeLink(CanopenLinkBase):
         if self.sync_from_loop:
             self._sync()
         self._drain_queued(self._handle)            # a malformed PDO raises here, unlike in poll()
-        if self.fresh_wait_s > 0.0 and not self._has_new_set():
-            self.last_wait_s = self._wait_for_new_set()
-        else:
-            self.last_wait_s = 0.0
+        if self.fresh_wait_s > 0.0:                # NaN stays without a window: no information
+            self.last_wait_s = 0.0 if self._has_new_set() else self._wait_for_new_set()
         self._read_seq = {id(t): t.seq for t in self._synchronous}
         self.supervise()
         now = self._monotonic()

@@ -203,10 +203,8 @@ class RealtimeCanLink(CanLinkBase):
             TransportError: the bus failed.
         """
         self.poll()
-        if self.fresh_wait_s > 0.0 and not self._has_new_set():
-            self.last_wait_s = self._wait_for_new_set()
-        else:
-            self.last_wait_s = 0.0
+        if self.fresh_wait_s > 0.0:                # NaN stays without a window: no information
+            self.last_wait_s = 0.0 if self._has_new_set() else self._wait_for_new_set()
         self._read_seq = dict(self._seq)
         now = self.clock()
         rx = self._rx

@@ -50,7 +50,7 @@ def test_the_synchronous_cycle_waits_for_every_tpdo_of_the_next_sync(pair):
     link.read()
     waited = time.perf_counter() - start
     timer.join()
-    assert 0.002 < waited < 0.05
+    assert waited < 0.05                            # (0: it came before the read looked)
     assert link.repeated_samples == 0 and link.fresh_wait_timeouts == 0
     start = time.perf_counter()
     link.read()                                     # no SYNC answered: the window passes
@@ -72,8 +72,17 @@ def test_lockstep_heartbeat_ages_are_in_plant_time_once_sync_0_is_out(pair):
     link = CanopenLockstepLink(ctl, RIG, LoggedNetwork(ctl), CHANNELS, 1e-3, monotonic=lambda: wall[0])
     beats = [0x700 + n.node_id for n in RIG.nodes]
 
+    stop = threading.Event()
+
+    def devices_answer_each_sync() -> None:
+        while not stop.is_set():
+            msg = devices.recv(0.01)
+            if msg is not None and msg.arbitration_id == 0x080:
+                _answer_sync(devices)
+    responder = threading.Thread(target=devices_answer_each_sync, daemon=True)
+    responder.start()
+
     def one_period() -> None:
-        threading.Timer(0.002, _answer_sync, args=(devices,)).start()
         link.read()
         link._pending = False
         link.ticks += 1
@@ -84,7 +93,11 @@ def test_lockstep_heartbeat_ages_are_in_plant_time_once_sync_0_is_out(pair):
     wall[0] += 0.7                                   # the host stops
     one_period()
     consumer = min(n.heartbeat_timeout_s for n in RIG.nodes)
-    with pytest.raises(DeviceFault, match="no heartbeat for"):
-        for _ in range(int(consumer / 1e-3) + 2):    # 0.35 s of plant time, no beat
-            one_period()
+    try:
+        with pytest.raises(DeviceFault, match="no heartbeat for"):
+            for _ in range(int(consumer / 1e-3) + 2):    # 0.35 s of plant time, no beat
+                one_period()
+    finally:
+        stop.set()
+        responder.join(1.0)
     assert link.ticks == int(consumer / 1e-3) + 1

@@ -517,6 +517,7 @@ class FreeRunningLink(FakeLink):
         super().__init__(clock, **kw)
         self.phase_s = phase_s
         self.free_running = free_running
+        self.fresh_wait_s = 0.5 * PERIOD
         self.last_wait_s = math.nan
         self.waits: list[float] = []
         self.returned: list[float] = []
@@ -564,4 +565,8 @@ def test_the_loop_locks_its_phase_just_after_free_running_frames(phase):
     assert result.stats.overruns == 0 and result.stats.skipped_periods == 0
     answered = FreeRunningLink(SimClock(), phase * PERIOD, free_running=False)
     loop, _sup = make_loop(answered.clock, answered)
+    assert loop.run(0.05).stats.phase_shift_s == 0.0
+    no_window = FreeRunningLink(SimClock(), phase * PERIOD)     # --sample-wait 0: nothing to lock on
+    no_window.fresh_wait_s = 0.0
+    loop, _sup = make_loop(no_window.clock, no_window)
     assert loop.run(0.05).stats.phase_shift_s == 0.0

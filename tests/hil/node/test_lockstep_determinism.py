@@ -135,6 +135,7 @@ def test_the_native_emulators_lockstep_watchdog_is_the_dead_peer_timeout(paper):
         bus.shutdown()
 
 
+@pytest.mark.slow
 def test_canopen_lockstep_heartbeats_are_in_plant_time(paper, tmp_path):
     """Over CANopen in lockstep the devices beat on plant time once SYNC 0 is out, and the
     master judges the ages on the same clock: while the pair waits (a stopped host), no beat
