@@ -93,7 +93,10 @@ def _socket_queue_empty(bus: can.BusABC) -> bool:
 
 def test_lockstep_controller_and_emulator_processes_match_the_offline_run(tmp_path: Path) -> None:
     """``hil run`` and ``python -m plant_emulator`` in lockstep on vcan0: ARCBF, Case 1,
-    eps = 1e-5 m, RMS tracking error within 10 % of the offline run over the same time.
+    eps = 1e-5 m, RMS tracking error within 10 % of the offline run over the same time,
+    with real CAN error frames on the bus for 20 ms (``plant-emulator --faults``: the
+    kernel-CAN part of ``hil faults``), ridden through and counted by the controller.
+    (The detection of a dropout, which needs no kernel CAN, is the fault matrix's.)
 
     The wall-clock limits are widened for the slow VM (lockstep makes the VM's speed
     irrelevant to the result, not to the watchdogs): the emulator's valve watchdog
@@ -105,6 +108,8 @@ def test_lockstep_controller_and_emulator_processes_match_the_offline_run(tmp_pa
     out = results_root(tmp_path, "lockstep")
     duration = LOCKSTEP_DURATION_S
     scenario = load_paper_scenario().with_valve(1e-5, "backlash")
+    schedule = out / "faults.toml"
+    schedule.write_text('[[fault]]\nstart_s = 0.02\nduration_s = 0.02\nkind = "error_frames"\nper_period = 2\n')
     wall0 = time.monotonic()
     # Both processes start at once (the handshake is race-free: the emulator repeats
     # sample set 0 until a controller answers), and the offline reference is computed
@@ -112,7 +117,7 @@ def test_lockstep_controller_and_emulator_processes_match_the_offline_run(tmp_pa
     emulator = Child(python_module(
         "plant_emulator", "--mode", "lockstep", "-i", "socketcan", "-c", CHANNEL,
         "--case", "case1", "--eps", "1e-5", "--log", str(out / "emu.blf"),
-        "--command-timeout-s", "30", "--republish-s", "0.5"))
+        "--command-timeout-s", "30", "--republish-s", "0.5", "--faults", str(schedule)))
     controller = None
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
         try:
@@ -146,9 +151,11 @@ def test_lockstep_controller_and_emulator_processes_match_the_offline_run(tmp_pa
     period = metrics["period_s"]
     assert metrics["outcome"] == "completed"
     assert metrics["samples_recorded"] == round(duration / period) + 1
-    # Every frame the controller received was valid, the emulator's kernel-sent
-    # heartbeats included (a skipped or repeated alive counter would be a rejection).
-    assert metrics["link"]["total_rejected"] == 0, metrics["rejections"]
+    # Every frame the controller received was valid but the error frames (ridden through,
+    # counted), the emulator's kernel-sent heartbeats included (a skipped or repeated alive
+    # counter would be a rejection).
+    assert metrics["rejections"].get("error_frame", 0) >= 2
+    assert {k: n for k, n in metrics["rejections"].items() if n and k != "error_frame"} == {}
     assert metrics["link"]["accepted"].get("EmulatorHeartbeat", 0) >= 1
 
     rms_hil, rms_off = metrics["rms_deg"], offline.metrics["rms_deg"]
@@ -478,44 +485,3 @@ def test_canopen_sync_from_the_kernels_broadcast_manager_is_answered_by_the_devi
     print(f"SYNC from the broadcast manager: {len(syncs)} in 2 s, encoder TPDO1 {len(encoder)}")
     assert 30 <= len(syncs) <= 50
     assert len(encoder) >= len(syncs) - 2
-
-
-# --------------------------------------------------------------------------- faults on vcan0
-
-
-def test_fault_schedule_on_vcan0_rides_error_frames_and_detects_a_dropout(tmp_path: Path) -> None:
-    """The kernel-CAN subset of ``hil faults``: ``plant-emulator --faults`` on vcan0 sends real
-    CAN error frames (ridden through, counted by the controller) and then stops every sensor
-    frame (a sensor timeout: FAULT, with the safe command in the log)."""
-    out = results_root(tmp_path, "faults")
-    schedule = out / "faults.toml"
-    schedule.write_text('[[fault]]\nstart_s = 0.02\nduration_s = 0.02\nkind = "error_frames"\nper_period = 2\n\n'
-                        '[[fault]]\nstart_s = 0.1\nkind = "dropout"\nchannel = "all"\n')
-    emulator = Child(python_module(
-        "plant_emulator", "--mode", "lockstep", "-i", "socketcan", "-c", CHANNEL, "--eps", "1e-5",
-        "--faults", str(schedule), "--command-timeout-s", "30", "--republish-s", "0.5"))
-    controller = None
-    try:
-        emulator.wait_for_line("plant-emulator: lockstep", timeout_s=300)
-        controller = Child(python_module(
-            "hil.cli", "run", "--mode", "lockstep", "-i", "socketcan", "-c", CHANNEL, "--eps", "1e-5",
-            "--duration-s", "0.3", "--out", str(out / "run"), "--lockstep-timeout-s", "5",
-            "--startup-timeout-s", "120", "--no-rrd"))
-        status = controller.wait(timeout_s=900)
-        print(controller.output)
-    finally:
-        if controller is not None:
-            controller.kill()
-        emulator.terminate()
-    assert status == 1, controller.output
-    (metrics_path,) = glob.glob(str(out / "run" / "*" / "metrics.json"))
-    metrics = json.loads(Path(metrics_path).read_text())
-    assert metrics["outcome"] == "fault" and metrics["supervisor"]["fault_reason"] == "sensor_timeout"
-    assert metrics["rejections"].get("error_frame", 0) >= 2                 # ridden through, counted
-    fault_t = next(e["t_s"] for e in metrics["supervisor"]["events"] if e["to_state"] == "fault")
-    assert fault_t == pytest.approx(0.1, abs=0.001)
-    log = list(can.LogReader(str(Path(metrics_path).parent / "can.blf")))
-    assert len(log) == metrics["can_log"]["frames"]
-    command = protocol.database().get_message_by_name("ValveCommand")
-    modes = [str(command.decode(bytes(f.data))["mode"]) for f in log if f.arbitration_id == command.frame_id]
-    assert modes[-1] == "safe_stop"
