@@ -25,30 +25,10 @@ Pure computation: no clock, no I/O. numpy only for the arrays, allocated once.
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 
-
-def _interpreted(fn):
-    return fn
-
-
-#: numba's own switch: with NUMBA_DISABLE_JIT=1 the kernels run as plain Python (numba is not
-#: imported, as for the plant's kernels).
-if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
-    compiled, COMPILED = _interpreted, False
-else:
-    try:
-        from numba import njit as _njit
-
-        def compiled(fn):
-            """``fn`` compiled by numba (cached on disk beside this module)."""
-            return _njit(cache=True, nogil=True)(fn)
-
-        COMPILED = True
-    except ImportError:                               # pragma: no cover - numba is a dependency
-        compiled, COMPILED = _interpreted, False
+from controller.jit import COMPILED, compiled  # numba, or plain Python with NUMBA_DISABLE_JIT=1
 
 # --------------------------------------------------------------------------- the parameter array
 

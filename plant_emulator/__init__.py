@@ -7,6 +7,6 @@ subpackage :mod:`.node`. The model imports the controller's design model and par
 only; nothing of ``hil``.
 
 Imports allowed: controller.model, controller.params, controller.types, controller.errors,
-    plant_emulator.node
+    controller.jit, plant_emulator.node
 Imports forbidden: can, cantools, canopen, rerun
 """

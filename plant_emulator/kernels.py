@@ -14,28 +14,8 @@ separate floats. Every function returns plain floats or tuples of them.
 from __future__ import annotations
 
 import math
-import os
 
-
-def _interpreted(fn):
-    return fn
-
-
-#: numba's own switch: with NUMBA_DISABLE_JIT=1 the kernels run as plain Python and numba is not
-#: even imported (the vcan tier does so: in its emulated VM importing numba alone takes ~40 s).
-if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
-    compiled, COMPILED = _interpreted, False
-else:
-    try:
-        from numba import njit as _njit
-
-        def compiled(fn):
-            """``fn`` compiled by numba (cached on disk beside this module)."""
-            return _njit(cache=True, nogil=True)(fn)
-
-        COMPILED = True
-    except ImportError:                               # pragma: no cover - numba is a dependency
-        compiled, COMPILED = _interpreted, False
+from controller.jit import COMPILED, compiled  # numba, or plain Python with NUMBA_DISABLE_JIT=1
 
 # Indices of the parameter tuple (pack_parameters).
 (P_J, P_MGL, P_B0, P_Q0, P_L13, P_LSQ, P_L2, P_A1, P_A2, P_V01, P_V02, P_PS, P_PR, P_KQ, P_EPS,

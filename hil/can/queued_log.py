@@ -10,6 +10,8 @@ caller. The native links (:class:`hil.can.native.links.CanLinkBase`) and the CAN
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from typing import Protocol
 
 import can
@@ -72,6 +74,25 @@ class QueuedLogLink:
             if self.log is not None:
                 self._pending_log.append(msg)
         return msg
+
+    def _take_until(self, done: Callable[[], bool], take: Callable[[can.Message], None],
+                    window_s: float, monotonic: Callable[[], float]) -> float:
+        """Frames received and given to ``take`` until ``done()``, for at most ``window_s``
+        (the real-time links' synchronous read); the time it took, NaN if the window passed.
+
+        Raises:
+            TransportError: the bus failed; whatever ``take`` raises.
+        """
+        start = monotonic()
+        deadline = start + window_s
+        while not done():
+            remaining = deadline - monotonic()
+            if remaining <= 0.0:
+                return math.nan
+            msg = self._recv(remaining)
+            if msg is not None:
+                take(msg)
+        return monotonic() - start
 
     def _before_close(self) -> None:
         """What a link does first when it closes (nothing here)."""

@@ -548,20 +548,15 @@ class CanopenRealtimeLink(CanopenLinkBase):
         Raises:
             PdoLengthError: a TPDO of the wrong length. DeviceFault: an EMCY or NMT change.
         """
-        monotonic = self._monotonic
-        start = monotonic()
-        deadline = start + self.fresh_wait_s
-        while not self._has_new_set():
-            remaining = deadline - monotonic()
-            if remaining <= 0.0:
-                self.fresh_wait_timeouts += 1
-                return math.nan
-            msg = self._recv(remaining)
-            if msg is not None:
-                self._handle(msg)
-                if self._fault is not None:
-                    raise DeviceFault(self._fault)
-        return monotonic() - start
+        waited = self._take_until(self._has_new_set, self._take_supervised, self.fresh_wait_s, self._monotonic)
+        if waited != waited:
+            self.fresh_wait_timeouts += 1
+        return waited
+
+    def _take_supervised(self, msg: can.Message) -> None:
+        self._handle(msg)
+        if self._fault is not None:
+            raise DeviceFault(self._fault)
 
     def write(self, command: ValveCommand) -> None:
         self._command(command.u_v)

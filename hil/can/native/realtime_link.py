@@ -168,20 +168,15 @@ class RealtimeCanLink(CanLinkBase):
     def _wait_for_new_set(self) -> float:
         """The synchronous read's wait: frames taken until every sensor message has a new one,
         at most :attr:`fresh_wait_s`; returns the time waited (NaN: the window passed)."""
-        monotonic = self._monotonic
-        start = monotonic()
-        deadline = start + self.fresh_wait_s
-        while not self._has_new_set():
-            remaining = deadline - monotonic()
-            if remaining <= 0.0:
-                self.fresh_wait_timeouts += 1
-                return math.nan
-            msg = self._recv(remaining)
-            if msg is not None:
-                decoded = self._accept(msg)
-                if decoded is not None:
-                    self._on_accepted(decoded)
-        return monotonic() - start
+        waited = self._take_until(self._has_new_set, self._take_frame, self.fresh_wait_s, self._monotonic)
+        if waited != waited:
+            self.fresh_wait_timeouts += 1
+        return waited
+
+    def _take_frame(self, msg: can.Message) -> None:
+        decoded = self._accept(msg)
+        if decoded is not None:
+            self._on_accepted(decoded)
 
     def stale_sensors(self, now: float | None = None) -> dict[str, float]:
         """Sensor messages older than the timeout (or never received: age inf), with ages."""
