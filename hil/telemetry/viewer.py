@@ -18,6 +18,17 @@ from hil.errors import TelemetryError
 from hil.telemetry.rrd import readable_copy
 
 
+def last_line(log_path: Path) -> str:
+    """A process's last non-empty line of output in ``log_path`` (why it stopped), at most
+    300 characters; "" if there is none."""
+    try:
+        lines = [ln.strip() for ln in log_path.read_text(errors="replace").splitlines()]
+    except OSError:
+        return ""
+    lines = [ln for ln in lines if ln]
+    return lines[-1][-300:] if lines else ""
+
+
 def viewer_executable() -> str:
     """The ``rerun`` viewer binary shipped with rerun-sdk (``RERUN_CLI_PATH`` overrides it).
 
@@ -68,12 +79,7 @@ class ViewerProcess:
 
     def error_line(self) -> str:
         """The viewer's last non-empty line of output (why it stopped)."""
-        try:
-            lines = [ln.strip() for ln in self.log_path.read_text(errors="replace").splitlines()]
-        except OSError:
-            return ""
-        lines = [ln for ln in lines if ln]
-        return lines[-1][-300:] if lines else ""
+        return last_line(self.log_path)
 
 
 def start_viewer(paths: Iterable[Path] = (), *, port: int | None = None, wait_port: bool = False,

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hil.errors import TelemetryError
-from hil.telemetry.viewer import free_port, viewer_executable
+from hil.telemetry.viewer import free_port, last_line, viewer_executable
 
 #: The only address the web viewer binds.
 HOST = "127.0.0.1"
@@ -116,12 +116,7 @@ class WebViewer:
 
     def error_line(self) -> str:
         """The server's last non-empty line of output (why it stopped)."""
-        try:
-            lines = [ln.strip() for ln in self.log_path.read_text(errors="replace").splitlines()]
-        except OSError:
-            return ""
-        lines = [ln for ln in lines if ln]
-        return lines[-1][-300:] if lines else ""
+        return last_line(self.log_path)
 
     def stop(self, timeout_s: float = 10.0) -> int:
         """Stop the server (SIGINT, then SIGKILL after ``timeout_s``) and return its status;
