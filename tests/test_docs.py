@@ -28,8 +28,8 @@ EXTERNAL = ("http://", "https://", "mailto:")
 GENERATED = {DOCS / "reference" / "cli.md"}
 
 
-def prose_lines(text: str) -> list[str]:
-    """The lines outside fenced code blocks, with inline code spans blanked out."""
+def outside_fences(text: str) -> list[str]:
+    """The lines of ``text`` outside fenced code blocks."""
     out, fence = [], None
     for line in text.splitlines():
         m = FENCE.match(line.lstrip())
@@ -40,8 +40,13 @@ def prose_lines(text: str) -> list[str]:
                 fence = None
             continue
         if fence is None:
-            out.append(CODE_SPAN.sub("``", line))
+            out.append(line)
     return out
+
+
+def prose_lines(text: str) -> list[str]:
+    """The lines outside fenced code blocks, with inline code spans blanked out."""
+    return [CODE_SPAN.sub("``", line) for line in outside_fences(text)]
 
 
 def slug(title: str) -> str:
@@ -54,17 +59,9 @@ def slug(title: str) -> str:
 def anchors(path: Path) -> set[str]:
     """The anchors of a Markdown file's headings (levels 1-4, myst_heading_anchors = 4)."""
     found = set()
-    fence = None
-    for line in path.read_text().splitlines():
-        m = FENCE.match(line.lstrip())
-        if m:
-            if fence is None:
-                fence = m.group(1)[0] * len(m.group(1))
-            elif m.group(1).startswith(fence):
-                fence = None
-            continue
+    for line in outside_fences(path.read_text()):
         h = re.match(r"(#{1,4}) (.+?)\s*#*\s*$", line)
-        if fence is None and h:
+        if h:
             found.add(slug(h.group(2)))
     return found
 
