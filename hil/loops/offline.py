@@ -6,10 +6,12 @@ import math
 import time
 from dataclasses import dataclass
 
+from controller.errors import ConfigError
 from controller.params import Scenario, StudyCase
 from controller.registry import make_controller
 from controller.motion import check_motion
 from controller.trajectory import Reference, start_from
+from hil.loops import compiled as compiled_loop
 from hil.loops.guard import GuardTrip, guarded
 from hil.loops.inprocess import InProcessLink
 from hil.loops.lockstep import run_lockstep
@@ -21,6 +23,10 @@ from hil.loops.telemetry_sink import TelemetrySink
 from plant_emulator.faults import FaultSchedule
 from plant_emulator.plant import HydraulicArmPlant
 from plant_emulator.sensors import SensorModel
+
+
+#: The loops :func:`run_offline` can run (its ``loop`` argument).
+LOOPS = ("auto", "python", "compiled")
 
 
 @dataclass(frozen=True)
@@ -45,7 +51,7 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
                 telemetry: TelemetrySink | None = None,
                 faults: FaultSchedule | None = None, *, record: bool = True,
                 trajectory: Reference | None = None, truth: Scenario | None = None,
-                fallback: str = "watch", residuals: str = "off") -> OfflineResult:
+                fallback: str = "watch", residuals: str = "off", loop: str = "auto") -> OfflineResult:
     """Run ``controller_name`` on ``case`` against the truth plant of ``scenario``, in process.
 
     ``scenario.valve`` is the truth valve of the run (see :meth:`Scenario.with_valve`).
@@ -61,14 +67,21 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     records a trip in the result and changes nothing; the study runs ``fault``). ``residuals``
     is the residual monitor's (:data:`hil.loops.residuals.RESIDUAL_POLICIES`; ``off``, the
     default, costs nothing; ``watch``: its first alarm in the result's ``residual``; campaigns
-    watch).
+    watch). ``loop``: ``auto`` runs the compiled loop (:mod:`hil.loops.compiled`: the whole run
+    in one kernel call, the same metrics, trip and alarm to the last digit) where it can run the
+    run (no telemetry, ``record=False``, :func:`hil.loops.compiled.eligible`) and numba is on,
+    else the Python loop (:func:`hil.loops.lockstep.run_lockstep`); ``python`` always the latter;
+    ``compiled`` the former or ConfigError.
 
     Raises:
         TrajectoryError: the trajectory leaves the workspace, or asks for more rate or
             acceleration than the valve and the cylinder give (:func:`controller.motion.check_motion`).
         ConfigError: unknown controller name.
         ControllerGuardTrip: the guard tripped with the ``fault`` policy.
+        ConfigError: ``loop`` unknown, or ``compiled`` for a run the compiled loop cannot run.
     """
+    if loop not in LOOPS:
+        raise ConfigError(f"loop {loop!r}: choose one of {LOOPS}")
     duration_s = case.duration_s if duration_s is None else duration_s
     what = f"case {case.name}" if trajectory is None else "trajectory"
     trajectory = case_reference(case, scenario) if trajectory is None else trajectory
@@ -90,6 +103,26 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     link = InProcessLink(plant, SensorModel(plant_side.sensors), period, scenario.timing.plant_substeps,
                          faults=faults)
     n_steps = int(round(duration_s / period)) + 1
+    use_compiled = False
+    if loop != "python":
+        why = compiled_loop.eligible(controller, link, telemetry=telemetry, record=record)
+        if why is None and not compiled_loop.COMPILED and loop == "auto":
+            why = "numba is off (NUMBA_DISABLE_JIT)"
+        if why is not None and loop == "compiled":
+            raise ConfigError(f"the compiled loop cannot run this: {why}")
+        use_compiled = why is None
+    if use_compiled:
+        start = time.perf_counter()
+        arrays = compiled_loop.run(controller, link, n_steps, scenario)
+        wall = time.perf_counter() - start
+        metrics = tracking_metrics(arrays.t_s, arrays.e_rad)
+        metrics.update(command_metrics(arrays.u_v, period, arrays.spool_position_m))
+        saturated = arrays.saturated
+        return OfflineResult(recording=None, metrics=metrics, wall_s=wall,
+                             pressure_clamps=plant.counters.pressure_clamps,
+                             saturated_fraction=float(saturated.mean()) if len(saturated) else math.nan,
+                             guard=getattr(controller, "trip", None),
+                             residual=getattr(controller, "residual_alarm", None))
     recorder = Recorder() if record else TrackingRecorder()
     if telemetry is not None:
         telemetry.event(0.0, f"start: {controller_name} on {case.name}, valve {scenario.valve.mode} "
