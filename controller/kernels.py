@@ -327,6 +327,41 @@ def reference_parameters(reference) -> np.ndarray:
     return R
 
 
+@compiled
+def motion_first_violation(R, t0, duration, n, q_min, q_max, P, rod_speed, force_down, force_up,
+                           mgl, b0, inertia):
+    """The first of ``n`` samples of the reference ``R`` over [t0, t0 + duration] that
+    :func:`controller.motion.check_motion` refuses (not finite, outside the workspace, a chamber
+    volume not positive, a rate or an acceleration the arm cannot give), -1 for none; the same
+    operations in the same order as its loop. ``P`` holds the geometry (A_Q0, A_L13, A_LSQ, A_L2,
+    A_V01, A_A1, A_V02, A_A2)."""
+    for i in range(n):
+        t = t0 + duration * i / (n - 1)
+        q, dq, ddq, dddq = reference_sample(t, R)
+        if not math.isfinite(q + dq + ddq + dddq):
+            return i
+        if not q_min <= q <= q_max:
+            return i
+        lever, _slope, v1, v2 = geometry(q, P)
+        if v1 <= 0.0 or v2 <= 0.0:
+            return i
+        m = abs(lever)
+        if 1e-12 > m:
+            m = 1e-12
+        if abs(dq) > rod_speed / m:
+            return i
+        gravity = mgl * math.cos(q + b0)
+        a = (lever * force_down - gravity) / inertia
+        b = (lever * force_up - gravity) / inertia
+        if a <= b:
+            lo, hi = a, b
+        else:
+            lo, hi = b, a
+        if not lo <= ddq <= hi:
+            return i
+    return -1
+
+
 # --------------------------------------------------------------------------- the law, eqs. (24)-(45)
 
 

@@ -28,6 +28,7 @@ import bisect
 import math
 from dataclasses import dataclass
 
+from controller import kernels
 from controller.errors import TrajectoryError
 from controller.model import arm_geometry, full_opening_flow_m3_s
 from controller.params import Scenario
@@ -334,7 +335,22 @@ def check_motion(reference: Reference, t0_s: float, duration_s: float, scenario:
     arm, cyl = scenario.arm, scenario.cylinder
     limits = ArmLimits(scenario)
     n = max(2001, int(duration_s * CHECK_RATE_HZ) + 1)
-    for i in range(n):
+    first = 0
+    R = kernels.reference_parameters(reference)
+    if R[kernels.R_KIND] != kernels.R_PYTHON:
+        # the paper's sine (blended or not): every sample checked by the compiled loop, the
+        # first it refuses (if any) again below for the message
+        P = kernels.new_array(kernels.A_COUNT, 0.0)
+        P[kernels.A_Q0], P[kernels.A_L13] = arm.q0_rad, arm.l1_m * arm.l3_m
+        P[kernels.A_LSQ], P[kernels.A_L2] = arm.l1_m ** 2 + arm.l3_m ** 2, arm.l2_m
+        P[kernels.A_V01], P[kernels.A_A1] = cyl.v01_m3, cyl.area1_m2
+        P[kernels.A_V02], P[kernels.A_A2] = cyl.v02_m3, cyl.area2_m2
+        first = kernels.motion_first_violation(
+            R, float(t0_s), float(duration_s), n, arm.q_min_rad, arm.q_max_rad, P, limits._rod_speed,
+            limits._force_down, limits._force_up, limits._mgl, arm.beta0_rad, arm.inertia_kg_m2)
+        if first < 0:
+            return
+    for i in range(first, n):
         t = t0_s + duration_s * i / (n - 1)
         ref = reference(t)
         q = ref.q

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from controller.jit import COMPILED, compiled
+
 
 def tracking_metrics(t_s: np.ndarray, e_rad: np.ndarray, last_window_s: float = 10.0) -> dict[str, float]:
     """max|e|, mean|e|, RMS e over the run and over its last ``last_window_s`` seconds, in deg.
@@ -76,7 +78,7 @@ class CommandAccumulator:
             u0 = float(u[0])
             self._zi = [[-b0 * u0, b2 * u0], [0.0, 0.0]]
             self._last_u = u[0]
-        self._sum_hp += _highpass_energy(u.tolist(), self._sections, self._zi)
+        self._sum_hp += _highpass_energy(u, self._sections, self._zi)
         self._sum += float(u.sum())
         self._sum_sq += float(np.dot(u, u))
         self._sum_du += float(np.abs(np.diff(u, prepend=self._last_u)).sum())
@@ -120,13 +122,26 @@ def butterworth_highpass_sections(band_hz: float, period_s: float
     return tuple(sections)
 
 
-def _highpass_energy(u: list[float], sections, state: list[list[float]]) -> float:
-    """sum y^2 of ``u`` through ``sections`` (direct form II transposed), ``state`` carried."""
+def _highpass_energy(u: np.ndarray, sections, state: list[list[float]]) -> float:
+    """sum y^2 of ``u`` through ``sections`` (direct form II transposed), ``state`` carried
+    (compiled: :func:`_highpass_kernel`, each operation as in plain floats)."""
     (b0, b1, b2), (a1, a2) = sections[0]
     (c0, c1, c2), (d1, d2) = sections[1]
-    (z1, z2), (w1, w2) = state
+    z = np.array([state[0][0], state[0][1], state[1][0], state[1][1]])
+    energy = _highpass_kernel(u, b0, b1, b2, a1, a2, c0, c1, c2, d1, d2, z)
+    state[0][0], state[0][1], state[1][0], state[1][1] = (float(v) for v in z)
+    return float(energy)
+
+
+@compiled
+def _highpass_kernel(u, b0, b1, b2, a1, a2, c0, c1, c2, d1, d2, z):
+    z1 = z[0]
+    z2 = z[1]
+    w1 = z[2]
+    w2 = z[3]
     energy = 0.0
-    for x in u:
+    for i in range(u.shape[0]):
+        x = u[i]
         y = b0 * x + z1
         z1 = b1 * x - a1 * y + z2
         z2 = b2 * x - a2 * y
@@ -134,7 +149,10 @@ def _highpass_energy(u: list[float], sections, state: list[list[float]]) -> floa
         w1 = c1 * y - d1 * v + w2
         w2 = c2 * y - d2 * v
         energy += v * v
-    state[0][0], state[0][1], state[1][0], state[1][1] = z1, z2, w1, w2
+    z[0] = z1
+    z[1] = z2
+    z[2] = w1
+    z[3] = w2
     return energy
 
 
@@ -197,3 +215,7 @@ class TrackingAccumulator:
             whole = dict.fromkeys(("max_abs_deg", "mean_abs_deg", "rms_deg"), math.nan)
         return {**whole, "max_last10s_deg": last["max_last10s_deg"],
                 "mean_abs_last10s_deg": last["mean_abs_last10s_deg"], "rms_last10s_deg": last["rms_last10s_deg"]}
+
+
+if COMPILED:     # compiled (or loaded from numba's cache) now, never inside a loop that streams
+    _highpass_kernel(np.zeros(1), 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, np.zeros(4))
