@@ -112,7 +112,11 @@ def run(args: argparse.Namespace) -> int:
     for check in result.checks:
         print(check.line())
     problems = [c.name for c in result.checks if not c.ok]
-    print(f"hil commission: {'no problem' if not problems else str(len(problems)) + ' PROBLEM(s): ' + ', '.join(problems)}"
+    unjudged = [c.name for c in result.checks if c.skipped and c.finding.startswith("not judged")]
+    verdict = "no problem" if not problems else f"{len(problems)} PROBLEM(s): {', '.join(problems)}"
+    if unjudged:
+        verdict += f" ({', '.join(unjudged)} not judged: the host's timing)"
+    print(f"hil commission: {verdict}"
           f"; report {result.report_path}" + (f", figure {result.figure_path}" if result.figure_path else ""))
     for fix in result.fixes:
         print(f"hil commission: fixable: {fix.description}")

@@ -28,6 +28,15 @@ Given the log of :class:`~hil.commissioning.program.PulseProgram` and the scenar
 * ``spool``: where the valve reports its spool (CiA 408 0x6301, the native ValveSpool
   frame): f_n, zeta and the delay fitted to the commands, against the scenario's [spool].
 
+In real time the two timing checks (``latency``, the spool's) read the host as much as the
+rig: a loop that missed its deadlines, or an emulated rig that missed its sensor deadlines,
+shifts the samples against the commands by milliseconds (measured: the emulated rig in
+this process starved to 12-55 % missed sensor deadlines gave "the angle +5.6 ms late" and
+a spool delay of 5.6 periods on a rig with neither). :func:`host_timing_problem` names such
+a run from the node's metrics, and :func:`judge` then leaves both checks unjudged (SKIP,
+with the host's figures) rather than blaming a cable; the other checks do not depend on
+the timing and are judged.
+
 Pure computation (numpy, scipy.optimize); no bus, no files.
 """
 
@@ -78,6 +87,33 @@ class Tolerances:
     """In real time: a sample's age and a command's wait for its SYNC add to the delay the
     loop sees (the emulated rig in process: 0.3-1.7 periods over the scenario's one, eight
     runs)."""
+    realtime_miss_limit: float = 0.05
+    """In real time: beyond this share of missed deadlines (the loop's, or an emulated
+    rig's sensor deadlines) or of periods without a fresh sample, the timing checks judge
+    the host, not the rig, and are left unjudged (:func:`host_timing_problem`)."""
+
+
+def host_timing_problem(metrics: dict[str, Any], tolerances: Tolerances | None = None) -> str | None:
+    """Why a real-time run's timing cannot judge the rig's, from the controller node's
+    metrics (its ``timing``; an emulated rig's ``emulator``), or None where it can."""
+    tol = tolerances if tolerances is not None else Tolerances()
+    limit = tol.realtime_miss_limit
+    reasons = []
+    timing = metrics.get("timing") or {}
+    miss = timing.get("deadline_miss_rate")
+    if isinstance(miss, (int, float)) and miss > limit:
+        reasons.append(f"the loop missed {100 * miss:.1f} % of its deadlines")
+    samples, repeated = timing.get("samples"), timing.get("repeated_samples")
+    if isinstance(samples, int) and samples > 0 and isinstance(repeated, int) and repeated / samples > limit:
+        reasons.append(f"{100 * repeated / samples:.1f} % of its periods had no fresh sample")
+    emulator = metrics.get("emulator") or {}
+    ticks, missed = emulator.get("ticks"), emulator.get("missed_sensor_deadlines")
+    if isinstance(ticks, int) and ticks > 0 and isinstance(missed, int) and missed / ticks > limit:
+        reasons.append(f"the emulated rig missed {100 * missed / ticks:.1f} % of its sensor deadlines")
+    if not reasons:
+        return None
+    return (", ".join(reasons) + f" (over {100 * limit:g} %): the timing is the host's; run it again "
+            f"on a quieter host (hil doctor) or in lockstep")
 
 
 @dataclass(frozen=True)
@@ -311,11 +347,14 @@ def fit_spool(commands_v: np.ndarray, x_v_m: np.ndarray, spool_gain_m_per_v: flo
 
 def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
           aborted: str | None = None, tolerances: Tolerances | None = None,
-          protocol: str = "canopen", realtime: bool = False) -> tuple[list[Check], Evidence]:
+          protocol: str = "canopen", realtime: bool = False,
+          host_timing: str | None = None) -> tuple[list[Check], Evidence]:
     """Every check of a commissioning run (see the module docstring), and the evidence.
 
     ``log`` is :attr:`PulseProgram.log`; ``protocol`` (``canopen`` or ``native``) words the
-    fixes; ``realtime``: the log comes from a real-time loop (the spool's delay judged so).
+    fixes; ``realtime``: the log comes from a real-time loop (the spool's delay judged so);
+    ``host_timing``: why the run's timing is the host's (:func:`host_timing_problem`): the
+    latency and spool checks are then not judged.
     """
     tol = tolerances if tolerances is not None else Tolerances()
     period = scenario.timing.control_period_s
@@ -500,11 +539,16 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
                             values=values))
 
     # -- latency: the angle against the pressures' acceleration; the pressures' onsets
-    checks.append(_latency(log, twin, t, w, scenario, tol, rest, dyn, pulsed))
+    if host_timing is not None and pulsed:
+        checks.append(Check("latency", True, f"not judged: {host_timing}", skipped=True))
+    else:
+        checks.append(_latency(log, twin, t, w, scenario, tol, rest, dyn, pulsed))
 
     # -- spool
     x_v = log["x_v_m"]
-    if scenario.spool.enabled and np.isfinite(x_v).mean() > 0.9 and pulsed:
+    if host_timing is not None and pulsed:
+        checks.append(Check("spool", True, f"not judged: {host_timing}", skipped=True))
+    elif scenario.spool.enabled and np.isfinite(x_v).mean() > 0.9 and pulsed:
         fit = fit_spool(u_sent, x_v, scenario.valve.spool_gain_m_per_v, period)
         sp = scenario.spool
         values = {**fit, "scenario_f_n_hz": sp.natural_frequency_hz, "scenario_zeta": sp.damping_ratio,

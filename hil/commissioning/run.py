@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.params import Scenario
-from hil.commissioning.checks import Check, Tolerances, judge
+from hil.commissioning.checks import Check, Tolerances, host_timing_problem, judge
 from hil.commissioning.fixes import Fix, propose_fixes, write_fix
 from hil.commissioning.program import PulsePlan, PulseProgram
 from hil.commissioning.report import write_report
@@ -100,8 +100,10 @@ def run_commission(options: NodeOptions, *, emulate: bool = False, bus_config: d
     if aborted is None and ran_s < plan.duration_s - 0.01:
         aborted = f"the run stopped after {ran_s:.2f} s of the pulses' {plan.duration_s:.2f} s"
     protocol = "canopen" if options.rig is not None else "native"
+    realtime = options.mode == "realtime"
+    host_timing = host_timing_problem(node.metrics, tolerances) if realtime else None
     checks, evidence = judge(log, scenario, plan, aborted, tolerances, protocol=protocol,
-                             realtime=options.mode == "realtime")
+                             realtime=realtime, host_timing=host_timing)
     fixes = propose_fixes(checks, scenario, options.rig)
     written: list[Path] = []
     if fix_path is not None:

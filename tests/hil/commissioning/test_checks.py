@@ -116,3 +116,38 @@ def test_a_run_cut_short_skips_what_it_cannot_judge(rig):
     assert not by["envelope"].ok and "metrics.json" in by["envelope"].fix
     assert all(by[n].skipped for n in ("channels", "polarity", "scale", "latency", "spool"))
     assert by["supply"].ok and by["balance"].ok                   # the rest was long enough
+
+
+def test_a_starved_real_time_run_leaves_the_timing_checks_unjudged(rig):
+    """A host that missed deadlines shifts samples against commands by milliseconds: the
+    latency and spool checks say so (SKIP, the host's figures), the others still judge,
+    and a mistake the timing does not hide is still named."""
+    from hil.commissioning.checks import judge
+    from tests.hil.commissioning.helpers import pulse_offline
+
+    program = pulse_offline(rig)
+    why = "the loop missed 40.3 % of its deadlines (over 5 %)"
+    checks, _ = judge(program.log, rig, program.plan, realtime=True, host_timing=why)
+    by = {c.name: c for c in checks}
+    assert by["latency"].skipped and by["spool"].skipped and why in by["latency"].finding
+    assert "SKIP" in by["spool"].line()
+    assert not any(by[n].skipped for n in ("channels", "polarity", "scale", "supply", "balance"))
+    swapped = pulse_offline(rig, faults=schedule(fault("swapped", 0.0, channel="p1", other="p2")))
+    checks, _ = judge(swapped.log, rig, swapped.plan, realtime=True, host_timing=why)
+    assert [c.name for c in checks if not c.ok] == ["channels"]
+
+
+def test_the_host_timing_is_named_from_the_nodes_metrics():
+    from hil.commissioning.checks import Tolerances, host_timing_problem
+
+    healthy = {"timing": {"deadline_miss_rate": 0.01, "samples": 2000, "repeated_samples": 20},
+               "emulator": {"ticks": 2000, "missed_sensor_deadlines": 30}}
+    assert host_timing_problem(healthy) is None
+    assert host_timing_problem({}) is None                       # lockstep, or no figures
+    loop = host_timing_problem({"timing": {"deadline_miss_rate": 0.403}})
+    assert "the loop missed 40.3 %" in loop and "lockstep" in loop
+    starved = host_timing_problem({**healthy, "emulator": {"ticks": 2000, "missed_sensor_deadlines": 480}})
+    assert "emulated rig missed 24.0 %" in starved and "loop" not in starved
+    repeated = host_timing_problem({"timing": {"samples": 1000, "repeated_samples": 300}})
+    assert "30.0 % of its periods had no fresh sample" in repeated
+    assert host_timing_problem(healthy, Tolerances(realtime_miss_limit=0.005)) is not None

@@ -58,9 +58,14 @@ def test_native_names_a_slower_spool_and_writes_the_corrected_scenario(tmp_path,
 @pytest.mark.slow
 def test_the_shipped_rig_passes_natively_in_real_time(tmp_path, capsys):
     """Real time, as on a rig: the samples judged on the period's grid, the spool's delay
-    with the loop's own (1.5-2.7 periods where the scenario says 1, five runs here)."""
+    with the loop's own (1.5-2.7 periods where the scenario says 1, five runs here). A host
+    that starved the run (the emulated rig shares this process) leaves the timing checks
+    unjudged and says so with its figures: never a false PROBLEM."""
     status = main(["commission", "--emulate", "--mode", "realtime", "--seed", "9",
                    "--out", str(tmp_path / "runs")])
     out = capsys.readouterr().out
     assert status == 0, out
     assert "hil commission: no problem" in out and "PROBLEM" not in out
+    for check in ("latency", "spool"):
+        line = next(x for x in out.splitlines() if x.startswith(check))
+        assert " OK " in line or ("SKIP" in line and "not judged" in line and "the host" in line), line
