@@ -5,7 +5,8 @@ and decoded by cantools; this module adds what a DBC cannot hold:
 
 * the AUTOSAR E2E profile 2 data IDs (:data:`E2E_DATA_ID_BASE`),
 * SI-typed encode helpers (``encode_*``) that encode with ``strict=True`` and
-  then apply the profile 2 CRC-8 (``cantools.autosar.end_to_end``),
+  then apply the profile 2 CRC-8 (:mod:`hil.can.native.e2e`: cantools'
+  ``autosar.end_to_end`` arithmetic from a table, held equal to it by a test),
 * :class:`AliveCounter` for senders, and
 * the checked message specifications (:func:`message_spec`) the receiver
   (:class:`hil.can.native.receiver.FrameReceiver`) decodes and checks with.
@@ -32,13 +33,13 @@ from types import MappingProxyType
 
 import can
 import cantools
-from cantools.autosar.end_to_end import apply_profile2_crc
 from cantools.database.can.database import Database
 from cantools.database.can.message import Message
 from cantools.database.can.signal import Signal
 from cantools.database.conversion import BaseConversion
 from cantools.database.errors import EncodeError
 
+from hil.can.native.e2e import apply_profile2_crc
 from hil.errors import ProtocolError
 
 DBC_RESOURCE = "arcbf.dbc"
@@ -340,8 +341,6 @@ def encode(
     except KeyError as err:  # an enumerated signal given a label the DBC does not define
         raise ProtocolError(f"cannot encode {name}: no such label {err}") from err
     protected = apply_profile2_crc(payload, spec.data_ids[counter])
-    if protected is None:  # pragma: no cover - lengths are checked at load
-        raise ProtocolError(f"{name}: payload too short for E2E profile 2")
     return can.Message(
         timestamp=timestamp_s,
         arbitration_id=spec.frame_id,

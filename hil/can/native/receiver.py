@@ -35,9 +35,9 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 import can
-from cantools.autosar.end_to_end import check_profile2_crc
 from cantools.database.errors import DecodeError
 
+from hil.can.native.e2e import check_profile2_crc
 from hil.can.native.protocol import (
     COUNTER_MODULUS,
     COUNTER_SIGNAL,
