@@ -1,7 +1,8 @@
 """The python-can-remote hub on loopback: two processes on one CAN bus without kernel CAN.
 
-``remote_hub()`` starts ``python -m can_remote -i virtual -H 127.0.0.1 -p PORT`` on a free
-port, waits until it accepts connections and always stops it on exit; clients use
+``remote_hub()`` starts ``python -m hil.can.hub_server -i virtual -H 127.0.0.1 -p PORT``
+(python-can-remote's server, its per-receiver frame copy cheaper: :mod:`hil.can.hub_server`)
+on a free port, waits until it accepts connections and always stops it on exit; clients use
 ``can.Bus(interface="remote", channel="ws://127.0.0.1:PORT/")``. Used by ``hil bench-hil``
 and the cross-process tests. It never binds anything but 127.0.0.1.
 """
@@ -81,13 +82,13 @@ def set_fifo(pid: int, priority: int) -> bool:
 @contextlib.contextmanager
 def remote_hub(log_path: Path | None = None, timeout_s: float = 15.0,
                rt_priority: int | None = None) -> Iterator[str]:
-    """``python -m can_remote -i virtual -H 127.0.0.1 -p PORT``; yields ``ws://127.0.0.1:PORT/``.
+    """``python -m hil.can.hub_server -i virtual -H 127.0.0.1 -p PORT``; yields ``ws://127.0.0.1:PORT/``.
 
     The hub is killed on exit, whatever happens.
     """
     port = free_port()
     out = open(log_path, "wb") if log_path is not None else subprocess.DEVNULL
-    proc = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-H", HUB_HOST,
+    proc = subprocess.Popen([sys.executable, "-m", "hil.can.hub_server", "-i", "virtual", "-H", HUB_HOST,
                              "-p", str(port)], stdout=out, stderr=subprocess.STDOUT, env=child_env())
     try:
         if rt_priority:

@@ -175,7 +175,7 @@ def run_hub_row(row: Row, out: Path, *, telemetry: bool = True) -> RowResult:
     port = free_port()
     url = f"ws://{HUB_HOST}:{port}/"
     hub_log, emu_log = open(out / "hub.log", "wb"), open(out / "emulator.log", "wb")
-    hub = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-H", HUB_HOST, "-p", str(port)],
+    hub = subprocess.Popen([sys.executable, "-m", "hil.can.hub_server", "-i", "virtual", "-H", HUB_HOST, "-p", str(port)],
                            stdout=hub_log, stderr=subprocess.STDOUT, env=child_env())
     emu = bus = None
     try:

@@ -237,7 +237,7 @@ def test_the_hub_dying_faults_the_controller_and_the_log_stays_readable(tmp_path
     from tests.hubutil import HOST, free_port, wait_for_port
 
     port = free_port()
-    hub = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-H", HOST, "-p", str(port)],
+    hub = subprocess.Popen([sys.executable, "-m", "hil.can.hub_server", "-i", "virtual", "-H", HOST, "-p", str(port)],
                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, env=python_env())
     url = f"ws://{HOST}:{port}/"
     emu = run = None

@@ -1,0 +1,38 @@
+"""The hub's cheaper per-receiver copy: the same frame as deepcopy gives, sharing nothing mutable."""
+
+from __future__ import annotations
+
+import copy
+
+import can
+
+from hil.can.hub import remote_hub
+from hil.can.hub_server import copy_frame
+
+
+def test_the_copy_is_what_deepcopy_gives():
+    msg = can.Message(timestamp=12.5, arbitration_id=0x181, is_extended_id=False, dlc=8,
+                      data=bytes(range(8)), channel="hub", is_rx=True)
+    ours, theirs = copy_frame(msg), copy.deepcopy(msg)
+    assert ours.equals(theirs, timestamp_delta=0.0) and ours.channel == theirs.channel
+    assert ours.is_rx == theirs.is_rx and ours.dlc == theirs.dlc
+    ours.data[0] = 0xFF                                           # its own bytes
+    assert msg.data[0] == 0
+    error = can.Message(is_error_frame=True, arbitration_id=0x20000004, is_extended_id=True, dlc=8,
+                        data=bytes(8))
+    assert copy_frame(error).equals(copy.deepcopy(error))
+
+
+def test_the_hub_carries_frames_between_two_clients():
+    with remote_hub() as url:
+        a = can.Bus(interface="remote", channel=url)
+        b = can.Bus(interface="remote", channel=url)
+        try:
+            for i in range(20):
+                a.send(can.Message(arbitration_id=0x100 + i, data=[i] * 8, is_extended_id=False))
+            got = [b.recv(5.0) for _ in range(20)]
+        finally:
+            a.shutdown()
+            b.shutdown()
+    assert [m.arbitration_id for m in got] == [0x100 + i for i in range(20)]
+    assert [bytes(m.data) for m in got] == [bytes([i] * 8) for i in range(20)]
