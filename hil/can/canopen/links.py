@@ -13,8 +13,8 @@ supervisor, telemetry and recordings do not know which protocol runs. After
   transmit PDO answering it; the sample is at ``t = k * period``. ``write`` sends the
   valve's receive PDO (control word ACTIVE, spool setpoint). A missing PDO is a
   :class:`~hil.errors.SensorTimeoutError`.
-* :class:`CanopenRealtimeLink`: SYNC from python-canopen's producer (or from ``read``,
-  ``[master] sync_source = "loop"``); ``read`` returns the freshest value of every
+* :class:`CanopenRealtimeLink`: SYNC from python-canopen's producer (or from the loop,
+  right after each RPDO: ``[master] sync_source = "loop"``); ``read`` returns the freshest value of every
   channel, and raises SensorTimeoutError when one is older than ``sensor_timeout_s``.
 * Supervision, which python-canopen leaves to the application (it stores heartbeats and
   EMCYs, it watches nothing): every read checks each node's last heartbeat against its
@@ -483,6 +483,7 @@ class CanopenRealtimeLink(CanopenLinkBase):
         passed (the loop locks its phase on it)."""
         self.free_running = not sync_from_loop
         """SYNC comes from a producer on its own clock, not from the loop's reads."""
+        self._sync_sent = False
         self.longest_sample_age_s = 0.0
         """The oldest encoder TPDO a read met [s] (a sensor timeout's included)."""
         self.longest_sender_gap_s = 0.0
@@ -507,8 +508,9 @@ class CanopenRealtimeLink(CanopenLinkBase):
             SensorTimeoutError: a channel's PDO is older than ``sensor_timeout_s`` (or never came).
             DeviceFault, PdoLengthError, TransportError: as in lockstep.
         """
-        if self.sync_from_loop:
-            self._sync()
+        if self.sync_from_loop and not self._sync_sent:
+            self._sync()                            # the first read, or one after no write
+        self._sync_sent = False
         self._drain_queued(self._handle)            # a malformed PDO raises here, unlike in poll()
         if self.fresh_wait_s > 0.0:                # NaN stays without a window: no information
             self.last_wait_s = 0.0 if self._has_new_set() else self._wait_for_new_set()
@@ -560,6 +562,20 @@ class CanopenRealtimeLink(CanopenLinkBase):
 
     def write(self, command: ValveCommand) -> None:
         self._command(command.u_v)
+        self._sync_after_write()
+
+    def write_safe(self) -> float:
+        """Control word DISABLED, the hold setpoint; with SYNC from the loop, the SYNC that
+        makes a synchronous valve act on it (every period in FAULT, as the loop sends it)."""
+        sent = super().write_safe()
+        self._sync_after_write()
+        return sent
+
+    def _sync_after_write(self) -> None:
+        """With SYNC from the loop: the next period's SYNC right after the RPDO (see the class)."""
+        if self.sync_from_loop:
+            self._sync()
+            self._sync_sent = True
 
     def stats(self) -> dict[str, object]:
         d = super().stats()

@@ -101,3 +101,41 @@ def test_lockstep_heartbeat_ages_are_in_plant_time_once_sync_0_is_out(pair):
         stop.set()
         responder.join(1.0)
     assert link.ticks == int(consumer / 1e-3) + 1
+
+
+def test_sync_from_the_loop_follows_each_rpdo(pair):
+    """sync_source = "loop": the SYNC goes out right after the RPDO (CiA 301's order: the
+    valve acts on it and the devices sample at that SYNC), the safe command's included, so
+    in FAULT a synchronous valve still acts; a read sends its own only where no write came
+    before it."""
+    from controller.types import ValveCommand
+
+    ctl, devices = pair
+    link = CanopenRealtimeLink(ctl, RIG, LoggedNetwork(ctl), CHANNELS, 1.0, sync_from_loop=True,
+                               fresh_wait_s=0.0)
+
+    def sent() -> list[int]:
+        ids = []
+        while (msg := devices.recv(0.0)) is not None:
+            ids.append(msg.arbitration_id)
+        return ids
+
+    _answer_sync(devices)
+    link.read()
+    assert sent() == [0x080]                        # the first read: its own SYNC
+    link.write(ValveCommand(u_v=1.0))
+    rpdo = link._rpdo.cob_id
+    assert sent() == [rpdo, 0x080]
+    _answer_sync(devices)
+    link.read()
+    assert sent() == []                             # the SYNC after the write was this period's
+    link.write_safe()
+    assert sent() == [rpdo, 0x080]
+    link.read()
+    link.read()                                     # no write in between: its own SYNC
+    assert sent() == [0x080]
+    producer = CanopenRealtimeLink(ctl, RIG, LoggedNetwork(ctl), CHANNELS, 1.0)
+    _answer_sync(devices)
+    producer.read()
+    producer.write(ValveCommand(u_v=1.0))
+    assert sent() == [rpdo]                         # a producer's SYNC: none from the link
