@@ -6,10 +6,19 @@ way: :meth:`ServedNode.run` loops over the node's ``step_once`` until a stop eve
 :meth:`ServedNode.close` is called or plant time reaches a duration; ``close`` (from any
 thread, twice if need be) stops the loop, waits for its pass to end, then lets the node
 release what it holds (its last heartbeat, its log). The bus belongs to the caller.
+
+In real time the heap is collected and frozen once the node has started (``gc.collect();
+gc.freeze()``, unfrozen after the run): a full collection walks every object the process
+holds (numba, scipy, cantools, canopen: 126 000 tracked objects, 70 ms a collection on an
+idle host here), and the emulator's frames allocate enough to set one off every few
+seconds: a stall of the emulated rig's sensor frames of tens of milliseconds (a 30-minute
+soak faulted on a 128 ms one). Frozen objects are never scanned again; what the run
+allocates is still collected (0.003 ms a collection after the freeze).
 """
 
 from __future__ import annotations
 
+import gc
 import threading
 from typing import Any
 
@@ -66,10 +75,18 @@ class ServedNode:
             if self._closed:
                 return self.stats
             self.start()
-            while not (stop.is_set() or self._stop.is_set()):
-                if duration_s is not None and self._finished(duration_s):
-                    break
-                self.step_once(wait)
+            frozen = getattr(self, "mode", None) == "realtime"
+            if frozen:
+                gc.collect()
+                gc.freeze()
+            try:
+                while not (stop.is_set() or self._stop.is_set()):
+                    if duration_s is not None and self._finished(duration_s):
+                        break
+                    self.step_once(wait)
+            finally:
+                if frozen:
+                    gc.unfreeze()
         return self.stats
 
     def close(self) -> None:

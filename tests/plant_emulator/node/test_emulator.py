@@ -410,3 +410,30 @@ def test_configuration_errors(paper, buses, tmp_path):
         EmulatorNode(emu_bus, paper, fault_recovery="never")
     with pytest.raises(ConfigError, match="CAN log"):
         EmulatorNode(emu_bus, paper, log_path=tmp_path / "emu.unknownsuffix")
+
+
+def test_a_real_time_run_freezes_the_heap_and_a_lockstep_one_does_not(paper, buses):
+    """A full collection walks every object loaded (70 ms here): in real time the node
+    freezes what it holds at start, so a collection never stalls its frames; after the
+    run the heap is as it was."""
+    import gc
+
+    emu_bus, _ = buses
+    assert gc.get_freeze_count() == 0
+    seen = {}
+    for mode in ("realtime", "lockstep"):
+        node = EmulatorNode(emu_bus, paper, mode=mode, **QUIET)
+        stop = threading.Event()
+        thread = threading.Thread(target=node.run, args=(stop,), daemon=True)
+        thread.start()
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and not (mode == "realtime" and gc.get_freeze_count() > 0):
+            time.sleep(0.01)
+            if mode == "lockstep" and time.monotonic() > deadline - 4.8:
+                break
+        seen[mode] = gc.get_freeze_count()
+        stop.set()
+        thread.join(5.0)
+        node.close()
+        assert gc.get_freeze_count() == 0
+    assert seen["realtime"] > 0 and seen["lockstep"] == 0
