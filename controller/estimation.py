@@ -102,7 +102,8 @@ from collections import deque
 from operator import mul
 from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 
-from controller.errors import ConfigError, MeasurementError
+from controller import kernels
+from controller.errors import ArcHilError, ConfigError, MeasurementError
 from controller.model import dxp_dq_m_per_rad, friction_n, valve_rate_bound_rad_s
 from controller.params import EstimationParams, Scenario
 from controller.pressure_observer import PressureObserver
@@ -501,6 +502,12 @@ class BackwardDifference(Estimator):
         self._q, self._v = q, v
 
 
+_estimator_update = kernels.estimator_update
+#: The law's state where the estimator takes no estimates from a law (the PID).
+_NO_LAW = kernels.initial_state(type("_G", (), {"theta_hat0": (0.0,) * 6, "z_hat0_rad": 0.0})(), True)
+_NONE = kernels.new_array(kernels.SP_QUEUE + 1, 0.0)
+
+
 class KalmanEstimator(Estimator):
     """Fixed-gain Kalman filter on x = [q, dq, r], r the residual acceleration.
 
@@ -508,7 +515,13 @@ class KalmanEstimator(Estimator):
     model acceleration of eq. (5) from the pressures entering as a known input, linear over
     the period between its two samples (exact for a ramp: q gains dt^2 (a0/3 + a1/6), dq
     gains dt (a0 + a1)/2). Without: r is ddq itself (a white-jerk kinematic filter).
-    Prediction and correction in plain floats; gains from :func:`kalman_gains`.
+    Gains from :func:`kalman_gains`.
+
+    The update is compiled (:func:`controller.kernels.estimator_update`: the checks, the
+    pressure observer on its spool model, the bristle observer, the predict-correct); this
+    class packs its parameters once, keeps its state in the kernel's array and words the
+    kernel's codes as MeasurementError. The readable Python the kernel is held to, bit for
+    bit, is tests/controller/reference_estimation.py.
     """
 
     name = "kalman"
@@ -516,6 +529,9 @@ class KalmanEstimator(Estimator):
     def __init__(self, scenario: Scenario, params: EstimationParams):
         super().__init__(scenario, params)
         self.gains = self._design()
+        self._EP = self._parameters()
+        self._CP = kernels.pack_chamber_parameters(scenario.arm, scenario.cylinder, scenario.supply)
+        self._warm()
 
     def _accel_std(self) -> float:
         if self._model is None or not self.model_input:
@@ -530,23 +546,149 @@ class KalmanEstimator(Estimator):
         return kalman_gains(self.period_s, self.angle_std_rad, self.params.jerk_rms_rad_s3,
                             self._accel_std())
 
-    def _start(self, q, a):
-        # at rest: dq = 0 and ddq = 0, so the residual is what the model's acceleration at the
-        # first pressures leaves out (on an arm heavier or lighter than the design's, -a)
-        self._q, self._v, self._r = q, 0.0, -a
-        self._acc = 0.0
+    def _parameters(self):
+        """The kernel's parameter array (indices ``EP_*``), every constant as the Python
+        estimator computes it."""
+        from controller.model import _n_series, _series_radius
 
-    def _advance(self, dt, q, a_prev, a_now):
-        r = self._r
-        qp = self._q + dt * self._v + dt * dt * (a_prev / 3.0 + a_now / 6.0 + 0.5 * r)
-        vp = self._v + dt * (0.5 * (a_prev + a_now) + r)
-        e = q - qp
-        kq, kv, kr = self.gains
-        self._q = qp + kq * e
-        self._v = vp + kv * e
-        self._r = r = r + kr * e
-        self._acc = a_now + r
-        self._innovation = e
+        K = kernels
+        s, fr = self.scenario, self.scenario.friction
+        EP = K.new_array(K.EP_COUNT, 0.0)
+        EP[K.EP_KQ], EP[K.EP_KV], EP[K.EP_KR] = self.gains
+        EP[K.EP_PLO], EP[K.EP_PHI], EP[K.EP_PS] = self._p_lo, self._p_hi, self._ps
+        EP[K.EP_MAXRATE], EP[K.EP_JUMP] = self.max_rate_rad_s, self._jump_counts_rad
+        EP[K.EP_MODEL] = 1.0 if self._model is not None else 0.0
+        EP[K.EP_MODEL_INPUT] = 1.0 if self.model_input else 0.0
+        EP[K.EP_DDQ_MODEL] = 1.0 if self._ddq_model else 0.0
+        EP[K.EP_TH1], EP[K.EP_TH2], EP[K.EP_TH3] = self._theta0
+        if self._model is not None:
+            m = self._model
+            EP[K.EP_A1], EP[K.EP_A2], EP[K.EP_MGL], EP[K.EP_B0], EP[K.EP_INVJ] = (
+                m._a1, m._a2, m._mgl, m._b0, m._inv_j)
+        g1, g3 = _n_series(fr)
+        EP[K.EP_FS], EP[K.EP_FC], EP[K.EP_C1], EP[K.EP_C2], EP[K.EP_C3] = (
+            fr.fs_rad, fr.fc_rad, fr.c1_s_per_rad, fr.c2_s_per_rad, fr.c3_s_per_rad)
+        EP[K.EP_NRAD], EP[K.EP_G1], EP[K.EP_G3] = _series_radius(fr), g1, g3
+        observer = self.pressure_observer
+        EP[K.EP_PO] = 1.0 if observer is not None else 0.0
+        EP[K.EP_SPOOL] = 1.0 if self._spool_model is not None else 0.0
+        EP[K.EP_KI], EP[K.EP_PERIOD] = s.valve.spool_gain_m_per_v, self.period_s
+        if observer is not None:
+            om = observer.model
+            EP[K.EP_OL1], EP[K.EP_OL2], EP[K.EP_OSUB] = observer.l1, observer.l2, observer.substeps
+            EP[K.EP_OKI], EP[K.EP_OKQ], EP[K.EP_OSEPS] = om.k_i, om.kq, om.signed_eps
+        th0 = s.arc.theta_hat0
+        EP[K.EP_TH04], EP[K.EP_TH05], EP[K.EP_TH06] = th0[3], th0[4], th0[5]
+        return EP
+
+    @property
+    def pressure_observer(self) -> PressureObserver | None:
+        """The pressure observer the kernel runs (its state array); replacing it re-packs the
+        parameters (its bandwidth, its sub-steps)."""
+        return self._pressure_observer
+
+    @pressure_observer.setter
+    def pressure_observer(self, observer: PressureObserver | None) -> None:
+        self._pressure_observer = observer
+        EP = getattr(self, "_EP", None)
+        if EP is not None:
+            K = kernels
+            flags = EP[K.EP_ADAPTIVE], EP[K.EP_HAS_LAW]
+            self._EP = self._parameters()
+            self._EP[K.EP_ADAPTIVE], self._EP[K.EP_HAS_LAW] = flags
+
+    def _warm(self) -> None:
+        """The kernel compiled (or loaded) now, on copies, never inside a loop."""
+        if not kernels.COMPILED or kernels._warm_estimator:
+            return
+        ES, OB, SP = self._ES.copy(), self._OB().copy(), self._SP().copy()
+        for t in (0.0, self.period_s):
+            _estimator_update(t, 0.0, math.nan, math.nan, self._ps, self._ps, math.nan, math.nan, 0.0,
+                              self._EP, ES, self._CP, OB, SP, _NO_LAW)
+        kernels._warm_estimator = True
+
+    def reset(self) -> None:
+        super().reset()
+        ES = self._ES = kernels.new_array(kernels.ES_COUNT, 0.0)
+        ES[kernels.ES_XVPREV] = math.nan
+
+    def use_estimates_of(self, controller: Any) -> bool:
+        adaptive = super().use_estimates_of(controller)
+        self._EP[kernels.EP_ADAPTIVE] = 1.0 if adaptive else 0.0
+        self._EP[kernels.EP_HAS_LAW] = 1.0 if self._law is not None else 0.0
+        return adaptive
+
+    def _OB(self):
+        return self.pressure_observer._OB if self.pressure_observer is not None else _NONE
+
+    def _SP(self):
+        return self._spool_model._SP if self._spool_model is not None else _NONE
+
+    def _law_state(self):
+        law = self._law
+        if law is None:
+            return _NO_LAW
+        S = getattr(law, "_S", None)
+        if S is not None:
+            return S
+        S = _NO_LAW.copy()                          # a law whose state is not a kernel's
+        K = kernels
+        S[K.S_TH:K.S_TH + 6] = [float(v) for v in law.theta_hat]
+        z = getattr(law, "z_hat", (0.0, 0.0))
+        S[K.S_Z1], S[K.S_Z2] = float(z[0]), float(z[1])
+        return S
+
+    def update(self, t: float, raw: Measurement, u_prev_v: float = 0.0) -> Measurement:
+        """One sample in, the law's Measurement out (see :class:`Estimator`)."""
+        ES = self._ES
+        po, spool = self.pressure_observer, self._spool_model
+        code = _estimator_update(float(t), raw.q_rad, raw.dq_rad_s, raw.ddq_rad_s2, raw.p1_pa, raw.p2_pa,
+                                 raw.ps_pa, raw.x_v_m, float(u_prev_v), self._EP, ES, self._CP,
+                                 po._OB if po is not None else _NONE,
+                                 spool._SP if spool is not None else _NONE, self._law_state())
+        if code:
+            self._raise(code, t, raw)
+        self._signals = None
+        self._signal_values = t
+        dq, ddq, p1, p2, ps = ES[kernels.ES_OUT_DQ:kernels.ES_OUT_PS + 1].tolist()
+        return Measurement(q_rad=raw.q_rad, dq_rad_s=dq, ddq_rad_s2=ddq, p1_pa=p1, p2_pa=p2, ps_pa=ps,
+                           x_v_m=raw.x_v_m)
+
+    def _raise(self, code: int, t: float, raw: Measurement) -> None:
+        K, ES, name = kernels, self._ES, self.name
+        if code == K.EST_Q_NOT_FINITE:
+            raise MeasurementError(f"estimator {name}: arm angle q is not finite ({raw.q_rad})")
+        if code == K.EST_P_NOT_FINITE:
+            raise MeasurementError(f"estimator {name}: a chamber pressure is not finite "
+                                   f"(P1 = {raw.p1_pa}, P2 = {raw.p2_pa})")
+        if code == K.EST_P_OUT:
+            lo, hi = self._p_lo, self._p_hi
+            raise MeasurementError(f"estimator {name}: P1 = {raw.p1_pa:.0f} Pa or P2 = {raw.p2_pa:.0f} Pa "
+                                   f"is outside the physical range {lo:.0f} .. {hi:.0f} Pa")
+        if code == K.EST_T_NOT_FINITE:
+            raise MeasurementError(f"estimator {name}: time is not finite ({t})")
+        if code == K.EST_T_BACKWARDS:
+            raise MeasurementError(f"estimator {name}: time went backwards or is not finite "
+                                   f"({float(ES[K.ES_TPREV])} -> {t} s)")
+        if code == K.EST_JUMP:
+            jump, dt, limit = float(ES[K.ES_ERR_A]), float(ES[K.ES_ERR_B]), float(ES[K.ES_ERR_C])
+            raise MeasurementError(
+                f"estimator {name}: q jumped {jump:.3e} rad in {dt:.3e} s, more than the "
+                f"{limit:.3e} rad the valve's full flow allows ({self.max_rate_rad_s:.3f} rad/s "
+                f"x dt + {self.params.jump_margin_counts:g} counts)")
+        raise ArcHilError(f"spool observer: more than {self._spool_model._capacity} commands in flight")
+
+    @property
+    def signals(self) -> EstimatorSignals | None:
+        """The estimator's terms at the last step (None before the first)."""
+        if self._signals is None and self._signal_values is not None:
+            K, ES = kernels, self._ES
+            a = float(ES[K.ES_SIG_A])
+            self._signals = EstimatorSignals(
+                self._signal_values, float(ES[K.ES_Q]), float(ES[K.ES_V]), float(ES[K.ES_SIG_DDQ]), a,
+                (float(ES[K.ES_ACC]) - a) if self._model is not None else math.nan,
+                float(ES[K.ES_INNOV]), ES[K.ES_DQ_FILL] != 0.0, ES[K.ES_DDQ_FILL] != 0.0)
+        return self._signals
 
 
 class LinearEso(KalmanEstimator):

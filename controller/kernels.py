@@ -1027,6 +1027,182 @@ def pid_step(t, q, dq, rq, rdq, G, I, Q, R):
     return OK, u, saturated
 
 
+# --------------------------------------------------------------------------- the estimator (issue 10)
+
+#: The Kalman filter's and the ESO's parameters (:class:`controller.estimation.KalmanEstimator`).
+(EP_KQ, EP_KV, EP_KR, EP_PLO, EP_PHI, EP_PS, EP_MAXRATE, EP_JUMP, EP_MODEL, EP_ADAPTIVE,
+ EP_MODEL_INPUT, EP_DDQ_MODEL, EP_TH1, EP_TH2, EP_TH3, EP_A1, EP_A2, EP_MGL, EP_B0, EP_INVJ,
+ EP_FS, EP_FC, EP_C1, EP_C2, EP_C3, EP_NRAD, EP_G1, EP_G3,
+ EP_PO, EP_SPOOL, EP_KI, EP_PERIOD, EP_OL1, EP_OL2, EP_OSUB, EP_OKI, EP_OKQ, EP_OSEPS, EP_HAS_LAW,
+ EP_TH04, EP_TH05, EP_TH06, EP_COUNT) = range(43)
+#: Its state, and what the last update gave (ES_OUT_* the law's Measurement, ES_SIG_* the signals).
+(ES_HAS_T, ES_TPREV, ES_QRAW, ES_Q, ES_V, ES_ACC, ES_R, ES_APREV, ES_ZB, ES_INNOV, ES_XVPREV,
+ ES_OUT_DQ, ES_OUT_DDQ, ES_OUT_P1, ES_OUT_P2, ES_OUT_PS, ES_SIG_DDQ, ES_SIG_A, ES_DQ_FILL, ES_DDQ_FILL,
+ ES_ERR_A, ES_ERR_B, ES_ERR_C, ES_COUNT) = range(24)
+#: What the estimator's kernel returns: 0, or what was wrong (the class words it).
+(EST_OK, EST_Q_NOT_FINITE, EST_P_NOT_FINITE, EST_P_OUT, EST_T_NOT_FINITE, EST_T_BACKWARDS, EST_JUMP,
+ EST_QUEUE_FULL) = range(8)
+
+
+@compiled
+def _friction_n_est(x2, EP):
+    """N(x2) of eq. (8) with its series at x2 -> 0 (:func:`controller.model.friction_n`)."""
+    if abs(x2) < EP[EP_NRAD]:
+        g1 = EP[EP_G1]
+        return 1.0 / g1 - EP[EP_G3] * x2 * x2 / (g1 * g1)
+    return x2 / ((EP[EP_FS] - EP[EP_FC]) * (math.tanh(EP[EP_C1] * x2) - math.tanh(EP[EP_C2] * x2))
+                 + EP[EP_FC] * math.tanh(EP[EP_C3] * x2))
+
+
+@compiled
+def _model_acceleration(q, dq, n, p1, p2, th1, th2, th3, z1, z2, EP, CP):
+    """ddq of eq. (5) from the pressures (controller.estimation.AccelerationModel)."""
+    lever = geometry(q, CP)[0]
+    friction = th1 * z1 - th2 * n * z2 + th3 * dq
+    return (lever * (p1 * EP[EP_A1] - p2 * EP[EP_A2]) - EP[EP_MGL] * math.cos(q + EP[EP_B0])
+            - friction) * EP[EP_INVJ]
+
+
+@compiled
+def _model_at(q, dq, n, p1, p2, EP, ES, CP, LS):
+    if EP[EP_ADAPTIVE] != 0.0:
+        return _model_acceleration(q, dq, n, p1, p2, LS[S_TH], LS[S_TH + 1], LS[S_TH + 2], LS[S_Z1],
+                                   LS[S_Z2], EP, CP)
+    z = ES[ES_ZB]
+    return _model_acceleration(q, dq, n, p1, p2, EP[EP_TH1], EP[EP_TH2], EP[EP_TH3], z, z, EP, CP)
+
+
+@compiled
+def _round_half_even(x):
+    """Python's round(x) of a float, as an int."""
+    r = math.floor(x)
+    d = x - r
+    if d > 0.5 or (d == 0.5 and r % 2.0 != 0.0):
+        r += 1.0
+    return int(r)
+
+
+@compiled
+def estimator_update(t, q, dq_meas, ddq_meas, p1, p2, ps, x_v, u_prev, EP, ES, CP, OB, SP, LS):
+    """One sample of the fixed-gain Kalman filter (or the ESO, its structure with placed poles)
+    on x = [q, dq, r], r the residual of the model acceleration of eq. (5)
+    (:meth:`controller.estimation.KalmanEstimator.update`): the checks, the pressure observer
+    (O1) on its spool model, the LuGre bristle observer of eq. (7) for the nominal model, the
+    predict-correct over the elapsed time; the law's Measurement in ES_OUT_*. Returns 0 or an
+    ``EST_*`` code (its numbers in ES_ERR_*). ``LS``: the law's state (theta_hat, z_hat)."""
+    if not math.isfinite(q):
+        return EST_Q_NOT_FINITE
+    if not (math.isfinite(p1) and math.isfinite(p2)):
+        return EST_P_NOT_FINITE
+    lo = EP[EP_PLO]
+    hi = EP[EP_PHI]
+    if not (lo <= p1 <= hi and lo <= p2 <= hi):
+        return EST_P_OUT
+    first = ES[ES_HAS_T] == 0.0
+    dt = 0.0
+    if first:
+        if not math.isfinite(t):
+            return EST_T_NOT_FINITE
+    else:
+        dt = t - ES[ES_TPREV]
+        if not dt >= 0.0:
+            ES[ES_ERR_A] = t
+            return EST_T_BACKWARDS
+        jump = abs(q - ES[ES_QRAW])
+        limit = EP[EP_MAXRATE] * dt + EP[EP_JUMP]
+        if jump > limit:
+            ES[ES_ERR_A] = jump
+            ES[ES_ERR_B] = dt
+            ES[ES_ERR_C] = limit
+            return EST_JUMP
+    p1_raw = p1
+    p2_raw = p2
+    if EP[EP_PO] != 0.0:                       # the pressure observer (O1)
+        if EP[EP_SPOOL] != 0.0:
+            x0 = SP[SP_X] + SP[SP_BIAS]
+            if not first and dt > 0.0:
+                if not spool_push(SP, u_prev):
+                    return EST_QUEUE_FULL
+                periods = _round_half_even(dt / EP[EP_PERIOD])
+                spool_advance(SP, periods if periods > 1 else 1)
+            x1 = SP[SP_X] + SP[SP_BIAS]
+        else:
+            x0 = EP[EP_KI] * u_prev
+            x1 = x0
+        if math.isfinite(x_v):
+            x_prev = ES[ES_XVPREV]
+            x0 = x_prev if math.isfinite(x_prev) else x_v
+            x1 = x_v
+        ES[ES_XVPREV] = x_v
+        if EP[EP_HAS_LAW] != 0.0:
+            th4 = LS[S_TH + 3]
+            th5 = LS[S_TH + 4]
+            th6 = LS[S_TH + 5]
+        else:
+            th4 = EP[EP_TH04]
+            th5 = EP[EP_TH05]
+            th6 = EP[EP_TH06]
+        p1, p2 = pressure_observer_update(dt, ES[ES_Q], ES[ES_V], x0, x1, p1_raw, p2_raw, th4, th5, th6,
+                                          EP[EP_OKI], EP[EP_OKQ], EP[EP_OSEPS], int(EP[EP_OSUB]),
+                                          EP[EP_OL1], EP[EP_OL2], CP, OB)
+    model = EP[EP_MODEL] != 0.0
+    model_input = EP[EP_MODEL_INPUT] != 0.0
+    if first:                                   # the first sample: start at rest
+        a_now = (_model_at(q, 0.0, _friction_n_est(0.0, EP), p1, p2, EP, ES, CP, LS) if model
+                 else math.nan)
+        a = a_now if model and model_input else 0.0
+        ES[ES_Q] = q
+        ES[ES_V] = 0.0
+        ES[ES_R] = -a
+        ES[ES_ACC] = 0.0
+    elif dt > 0.0:
+        if model:
+            v_prev = ES[ES_V]
+            n = _friction_n_est(v_prev, EP)
+            if EP[EP_ADAPTIVE] == 0.0:          # LuGre bristle observer, eq. (7), Euler
+                z = ES[ES_ZB]
+                ES[ES_ZB] = z + dt * (v_prev - n * z)
+            a_now = _model_at(q, v_prev + dt * ES[ES_ACC], n, p1, p2, EP, ES, CP, LS)
+        else:
+            a_now = math.nan
+        if model_input and model:
+            a_prev = ES[ES_APREV]
+            a_in = a_now
+        else:
+            a_prev = 0.0
+            a_in = 0.0
+        r = ES[ES_R]
+        qp = ES[ES_Q] + dt * ES[ES_V] + dt * dt * (a_prev / 3.0 + a_in / 6.0 + 0.5 * r)
+        vp = ES[ES_V] + dt * (0.5 * (a_prev + a_in) + r)
+        e = q - qp
+        ES[ES_Q] = qp + EP[EP_KQ] * e
+        ES[ES_V] = vp + EP[EP_KV] * e
+        r = r + EP[EP_KR] * e
+        ES[ES_R] = r
+        ES[ES_ACC] = a_in + r
+        ES[ES_INNOV] = e
+    else:                                       # the same instant again: nothing new
+        a_now = ES[ES_APREV]
+    ES[ES_HAS_T] = 1.0
+    ES[ES_TPREV] = t
+    ES[ES_QRAW] = q
+    ES[ES_APREV] = a_now
+    dq_hat = ES[ES_V]
+    ddq_hat = a_now if EP[EP_DDQ_MODEL] != 0.0 else ES[ES_ACC]
+    dq_fill = not math.isfinite(dq_meas)
+    ddq_fill = not math.isfinite(ddq_meas)
+    ES[ES_OUT_DQ] = dq_hat if dq_fill else dq_meas
+    ES[ES_OUT_DDQ] = ddq_hat if ddq_fill else ddq_meas
+    ES[ES_OUT_P1] = p1
+    ES[ES_OUT_P2] = p2
+    ES[ES_OUT_PS] = ps if math.isfinite(ps) else EP[EP_PS]
+    ES[ES_SIG_DDQ] = ddq_hat
+    ES[ES_SIG_A] = a_now
+    ES[ES_DQ_FILL] = 1.0 if dq_fill else 0.0
+    ES[ES_DDQ_FILL] = 1.0 if ddq_fill else 0.0
+    return EST_OK
+
+
 # --------------------------------------------------------------------------- compiled before a loop
 
 _warm = False
@@ -1034,6 +1210,7 @@ _warm_spool = False
 _warm_filter = False
 _warm_valve_aware = False
 _warm_pressure_observer = False
+_warm_estimator = False
 
 
 _warm_pid = False

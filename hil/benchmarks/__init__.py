@@ -7,6 +7,6 @@ loopback hub against the emulator in a second process, with telemetry on and off
 alternate blocks of one run.
 
 Imports allowed: controller, hil.errors, hil.can, hil.loops, hil.node, hil.telemetry,
-    plant_emulator.plant, plant_emulator.sensors
+    hil.campaign.execute, hil.campaign.spec, plant_emulator.plant, plant_emulator.sensors
 Imports forbidden: canopen
 """

@@ -485,16 +485,19 @@ def _cached_pid_pair():
 
 @pytest.mark.parametrize("substeps", [1, 3])
 def test_the_rig_s_estimator_is_the_same_with_the_reference_pressure_observer(rig, substeps):
-    """The rig's Kalman estimator with its compiled pressure observer and the same estimator
-    with the reference's, on the same samples of a closed loop: the same Measurement, to the bit."""
+    """The rig's compiled Kalman estimator with its compiled pressure observer and the readable
+    estimator with the reference's, on the same samples of a closed loop: the same Measurement,
+    to the bit."""
     from controller.estimation import make_estimator
     from controller.pressure_observer import PressureObserver
     from hil.loops.inprocess import InProcessLink
     from plant_emulator.plant import HydraulicArmPlant
     from plant_emulator.sensors import SensorModel
 
+    from tests.controller.reference_estimation import ReferenceKalman
+
     law, _ = _pair(rig, "ARCBF")
-    est, est_ref = make_estimator(rig), make_estimator(rig)
+    est, est_ref = make_estimator(rig), ReferenceKalman(rig, rig.estimation)
     hz = rig.estimation.pressure_observer_hz
     est.pressure_observer = PressureObserver(rig, hz, substeps)
     est_ref.pressure_observer = ReferencePressureObserver(rig, hz, substeps)
