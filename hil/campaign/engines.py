@@ -51,11 +51,13 @@ class LocalEngine:
 
     name = "local"
 
-    def __init__(self, jobs: int | None = None) -> None:
+    def __init__(self, jobs: int | None = None, loop: str = "auto") -> None:
         jobs = jobs or os.cpu_count() or 1
         if jobs < 1:
             raise CampaignError(f"--jobs must be >= 1, got {jobs}")
         self.jobs = jobs
+        #: The offline loop of every run (:func:`hil.campaign.execute.execute_run`).
+        self.loop = loop
         #: Times a worker died during :meth:`run` (the pool was replaced each time).
         self.worker_deaths = 0
         #: Called with the pool's worker PIDs whenever a pool starts (tests kill one).
@@ -98,7 +100,7 @@ class LocalEngine:
             while queue and len(in_flight) < self.jobs:
                 run = queue.pop()
                 attempts[run.run_id] += 1
-                in_flight[pool.submit(execute_run, run)] = run
+                in_flight[pool.submit(execute_run, run, self.loop)] = run
             if not announced and self.on_pool is not None:
                 announced = True
                 self.on_pool(list(pool._processes))      # noqa: SLF001 - started by submit
@@ -124,13 +126,14 @@ class DaskEngine:
     name = "dask"
 
     def __init__(self, address: str | None = None, jobs: int | None = None,
-                 connect_timeout_s: float = 10.0) -> None:
+                 connect_timeout_s: float = 10.0, loop: str = "auto") -> None:
         try:
             from distributed import Client, LocalCluster
         except ImportError as exc:
             raise CampaignError("--engine dask needs dask.distributed: pip install "
                                 "'arcbf-hil[dask]' (or 'dask[distributed]')") from exc
         self._cluster = None
+        self.loop = loop
         if address is None:
             self._cluster = LocalCluster(n_workers=jobs or os.cpu_count() or 1, threads_per_worker=1,
                                          processes=True, host="127.0.0.1", dashboard_address=None)
@@ -155,7 +158,7 @@ class DaskEngine:
         by_key = {}
         futures = []
         for run in runs:
-            fut = self.client.submit(execute_run, run, key=f"arcbf-run-{run.run_id}", pure=False)
+            fut = self.client.submit(execute_run, run, self.loop, key=f"arcbf-run-{run.run_id}", pure=False)
             by_key[fut.key] = run
             futures.append(fut)
         try:
@@ -186,14 +189,15 @@ class DaskEngine:
             self._cluster = None
 
 
-#: Engine name -> constructor taking (address, jobs).
-ENGINES: dict[str, Callable[[str | None, int | None], Engine]] = {
-    "local": lambda address, jobs: LocalEngine(jobs),
-    "dask": lambda address, jobs: DaskEngine(address, jobs),
+#: Engine name -> constructor taking (address, jobs, loop).
+ENGINES: dict[str, Callable[[str | None, int | None, str], Engine]] = {
+    "local": lambda address, jobs, loop: LocalEngine(jobs, loop),
+    "dask": lambda address, jobs, loop: DaskEngine(address, jobs, loop=loop),
 }
 
 
-def make_engine(name: str, *, scheduler: str | None = None, jobs: int | None = None) -> Engine:
+def make_engine(name: str, *, scheduler: str | None = None, jobs: int | None = None,
+                loop: str = "auto") -> Engine:
     """The engine called ``name`` (:data:`ENGINES`).
 
     Raises:
@@ -203,4 +207,4 @@ def make_engine(name: str, *, scheduler: str | None = None, jobs: int | None = N
         raise CampaignError(f"unknown engine {name!r}; choose from {sorted(ENGINES)}")
     if scheduler is not None and name != "dask":
         raise CampaignError("--scheduler needs --engine dask")
-    return ENGINES[name](scheduler, jobs)
+    return ENGINES[name](scheduler, jobs, loop)

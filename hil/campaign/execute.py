@@ -49,8 +49,12 @@ def _no_metrics(status: str, error: str) -> dict[str, Any]:
             "loop_wall_s": math.nan, "status": status, "error": error}
 
 
-def execute_run(run: CampaignRun) -> dict[str, Any]:
-    """Run ``run`` in this process and return its row (see :mod:`hil.campaign.store`)."""
+def execute_run(run: CampaignRun, loop: str = "auto") -> dict[str, Any]:
+    """Run ``run`` in this process and return its row (see :mod:`hil.campaign.store`).
+
+    ``loop``: :func:`hil.loops.offline.run_offline`'s (``auto``: the compiled loop, which the
+    shipped campaigns' runs can all use; ``python``: the Python loop, the reference the
+    compiled one is held to: the same row to the last digit but the wall times)."""
     start = time.perf_counter()
     row = _row_of(run)
     try:
@@ -58,7 +62,7 @@ def execute_run(run: CampaignRun) -> dict[str, Any]:
         plant = (load_scenario_mapping(run.plant_mapping, f"run {run.run_id} (the plant)")
                  if run.plant_mapping is not None else None)
         result = run_offline(scenario, scenario.case(run.case), run.controller, run.duration_s,
-                             record=False, truth=plant, residuals="watch")
+                             record=False, truth=plant, residuals="watch", loop=loop)
     except (ArithmeticError, ArcHilError, ValueError) as exc:   # diverged, refused
         row.update(_no_metrics("failed", f"{type(exc).__name__}: {exc}"))
     except Exception as exc:     # noqa: BLE001 - a bug in one sample must not end the campaign
@@ -78,13 +82,15 @@ def execute_run(run: CampaignRun) -> dict[str, Any]:
 
 
 def warm_up() -> None:
-    """Import and load everything a run needs (the plant's compiled kernels: about 0.3 s the
-    first time in a process), so that no run's wall time carries it. The local engine calls it
-    before its pool forks, the Dask engine on every worker."""
+    """Import and load everything a run needs (the compiled kernels of the laws, the plant and
+    the compiled loop: loaded from numba's cache in about a second, compiled in tens of seconds
+    the first time after an install), so that no run compiles and no run's wall time carries
+    it. The local engine calls it before its pool forks, the Dask engine on every worker."""
     from controller.params import load_paper_scenario
 
     scenario = load_paper_scenario()
-    run_offline(scenario, scenario.cases[0], "ARCBF", 0.005, record=False)
+    for name in ("ARCBF", "PID"):
+        run_offline(scenario, scenario.cases[0], name, 0.005, record=False, residuals="watch")
 
 
 def lost_row(run: CampaignRun, attempts: int, reason: str) -> dict[str, Any]:

@@ -49,6 +49,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           "on 127.0.0.1 with --jobs workers)")
     run.add_argument("--jobs", type=int, default=None,
                      help="local workers (default: all cores, %d here)" % (os.cpu_count() or 1))
+    run.add_argument("--loop", choices=("auto", "python"), default="auto",
+                     help="auto (default): each run in the compiled offline loop where it can be "
+                          "(hil.loops.compiled); python: the Python loop, the reference it is held "
+                          "to (the same table to the last digit, several times slower)")
     run.set_defaults(func=_run)
 
     report = sub.add_parser("report", help="error distribution per controller, the worst runs, plots")
@@ -77,7 +81,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     campaign = load_campaign(args.file or shipped_campaign_path("robustness"), samples=args.samples,
                              duration_s=args.duration_s)
-    engine = make_engine(args.engine, scheduler=args.scheduler, jobs=args.jobs)
+    engine = make_engine(args.engine, scheduler=args.scheduler, jobs=args.jobs, loop=args.loop)
     try:
         summary = run_campaign(campaign, args.out, engine, emit=lambda s: print(s, flush=True))
     finally:

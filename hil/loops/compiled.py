@@ -27,8 +27,8 @@ its metrics, its guard trip and its residual alarm to the last digit either way
 What it runs (:func:`eligible` says why not, and :func:`hil.loops.offline.run_offline` then
 runs the Python loop): the paper's law or the PID without an estimator in front, the paper's
 sine as the reference (blended or not), the ideal sensor set, the ideal valve (no spool, no
-delay), no fault schedule, the guard ``watch`` or ``off``, the residual monitor ``watch`` or
-``off``. The rig scenario (estimator, spool, valve-aware law, transducers) runs the Python loop.
+delay), no fault schedule, the guard ``watch``, ``fault`` (raised after the run, at its trip's
+instant and with its message) or ``off``, the residual monitor ``watch`` or ``off``. The rig scenario (estimator, spool, valve-aware law, transducers) runs the Python loop.
 """
 
 from __future__ import annotations
@@ -46,7 +46,13 @@ from controller.params import SensorParams
 from controller.pid import PidController
 from controller.trajectory import start_from
 from controller.types import Measurement
-from hil.loops.guard import GuardedController, GuardTrip, LIMIT_CYCLE_SWINGS, PINNED_TRAVEL
+from hil.loops.guard import (
+    LIMIT_CYCLE_SWINGS,
+    PINNED_TRAVEL,
+    ControllerGuardTrip,
+    GuardedController,
+    GuardTrip,
+)
 from hil.loops.residuals import MAX_GAP_PERIODS, MonitoredController
 from plant_emulator import kernels as pk
 
@@ -77,6 +83,35 @@ E_INDEX, E_LO, E_HI, E_FAR_LO, E_FAR_HI, E_SINCE, E_COUNT = range(7)
 
 #: What the kernel returns first: 0 (the run finished) or the law's code at the step it refused.
 DONE = 0
+
+
+def _drop_stale_cache() -> None:
+    """numba's cache checks only the source file of a cached function, not the files of the
+    kernels it calls (controller/kernels.py, plant_emulator/kernels.py, whose code and
+    constants it compiles in): this module's cached kernels are dropped when those change."""
+    import hashlib
+    from pathlib import Path
+
+    here = Path(__file__).resolve()
+    digest = hashlib.sha256(b"".join(Path(m.__file__).read_bytes() for m in (ck, pk))).hexdigest()
+    cache = here.parent / "__pycache__"
+    stamp = cache / f"{here.stem}.kernels-digest"
+    try:
+        if stamp.read_text() == digest:
+            return
+    except OSError:
+        pass
+    try:
+        for f in cache.glob(f"{here.stem}.*.nb[ic]"):
+            f.unlink()
+        cache.mkdir(exist_ok=True)
+        stamp.write_text(digest)
+    except OSError:                                   # a read-only install: numba caches elsewhere
+        pass
+
+
+if COMPILED:
+    _drop_stale_cache()
 
 
 @compiled
@@ -413,8 +448,8 @@ def eligible(controller: Any, link: Any, *, telemetry: Any = None, record: bool 
     law, guard, monitor = _unwrap(controller)
     if type(law) not in (AdaptiveRobustController, PidController):
         return f"the law is a {type(law).__name__} (an estimator, the valve-aware law)"
-    if guard is not None and guard.policy != "watch":
-        return f"the guard's policy is {guard.policy!r}"
+    if guard is not None and guard.policy not in ("watch", "fault"):
+        return f"the guard's policy is {guard.policy!r} (a fallback takes over)"
     if monitor is not None and monitor.policy != "watch":
         return f"the residual monitor's policy is {monitor.policy!r}"
     if getattr(link, "injector", None) is not None:
@@ -572,7 +607,12 @@ def run(controller: Any, link: Any, n_steps: int, scenario: Any) -> CompiledRun:
         _monitor_alarm(monitor, MS, WB)
     if guard is not None and WS[WS_TRIP] != TRIP_NONE:
         reason, message = _guard_message(guard, int(WS[WS_TRIP]), WS, E)
-        guard.trip = GuardTrip(float(WS[WS_TRIP_T]), reason, message, float(WS[WS_TRIP_UMEAN]), guard.policy)
+        trip_t = float(WS[WS_TRIP_T])
+        guard.trip = GuardTrip(trip_t, reason, message, float(WS[WS_TRIP_UMEAN]), guard.policy)
+        if guard.policy == "fault" and (code == DONE or trip_t < float(X[0])):
+            # the Python loop raises at the trip; the run after it changes nothing of what it says
+            guard._notify(trip_t, reason, f"{guard.name} guard ({reason}): {message}")
+            raise ControllerGuardTrip(f"{guard.name} guard ({reason}): {message}")
     law._stepped = k > 0
     law._signals = None
     if code != DONE:

@@ -96,8 +96,9 @@ def execute(scenario: Scenario, spec: RunSpec) -> RunOutcome:
     try:
         # a law the controller guard finds gone wrong is a result of the study, not handed to
         # the PID (which would hide it): the fault policy
+        # (a sweep run keeps no recording: the compiled loop, hil.loops.compiled)
         result = run_offline(run_scenario, run_scenario.case(spec.case), spec.controller,
-                             spec.duration_s, fallback="fault")
+                             spec.duration_s, fallback="fault", record=spec.kind == "study")
     except (ArithmeticError, MeasurementError, TrajectoryError, ControllerGuardTrip) as exc:
         nan = math.nan
         metrics = dict.fromkeys(("max_abs_deg", "mean_abs_deg", "rms_deg", "max_last10s_deg",
