@@ -1,18 +1,25 @@
 """The offline benchmark (``hil benchmark``): controller compute per step and closed-loop speed.
 
 Measured in one run and reported as ratios (step time per control period, simulated
-seconds per wall second, and the compute per period with telemetry on against off), as
-absolute timings on a shared 2-core machine are noisy. Telemetry may add at most
-:data:`TELEMETRY_BUDGET` (10 %, the ratio of the means). :mod:`hil.benchmarks.realtime`
-measures the same in the real-time loop over the bus.
+seconds per wall second, telemetry's cost per control period), as absolute timings on a
+shared 2-core machine are noisy. Telemetry's own time per period (the timing dict and the
+push, :func:`measure_telemetry`) may take at most 5 % of a control period
+(:data:`TELEMETRY_PERIOD_BUDGET`): what a real-time loop has to spare for it, whatever the compute costs (a ratio of the
+compute with telemetry on against off grew from 1.05 to 1.5 when the laws were compiled and the
+compute shrank, the telemetry unchanged). :mod:`hil.benchmarks.realtime` measures the same in
+the real-time loop over the bus.
 
 Every controller of the registry is timed, the law alone beside the whole step where an
 estimator is in front (``[estimation]``); the closed loop is also timed as campaigns run it
-(:func:`hil.loops.offline.run_offline`, recording off and on). Since issue 22 the ARC laws'
-arithmetic is compiled (:mod:`controller.kernels`); the plain-Python laws they replaced live in
-tests/ only (which ``hil`` does not import), so the report sets the compiled numbers beside
-the Python law's as measured on the commit before the change (:data:`PYTHON_LAW_US`), with
-that measurement's date: a ratio across days on this host is good to a factor of 2-3.
+(:func:`hil.loops.offline.run_offline`: the compiled loop of :mod:`hil.loops.compiled` beside
+the Python loop, recording off, and the Python loop recording on) and a campaign's runs per
+minute (the shipped robustness campaign's first runs, whole, in this process, by either loop).
+Since issue 22 the laws' and the Kalman filter's arithmetic is compiled
+(:mod:`controller.kernels`); the plain-Python laws they replaced live in tests/ only (which
+``hil`` does not import), so the report sets the compiled numbers beside the Python law's as
+measured on the commit before the change (:data:`PYTHON_LAW_US`), with that measurement's
+date: a ratio across days on this host is good to a factor of 2-3. The loops are both in
+``hil``, and are measured side by side.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from controller import kernels
+from controller.errors import ConfigError
 from controller.registry import CONTROLLERS, make_controller
 from controller.trajectory import PaperTrajectory
 from hil.loops.inprocess import InProcessLink
@@ -31,7 +39,12 @@ from hil.loops.offline import run_offline
 from plant_emulator.plant import HydraulicArmPlant
 from plant_emulator.sensors import SensorModel
 
-#: Telemetry may add at most 10 % to the compute per period (the mean, on/off).
+#: Telemetry's own time per period (the mean) may be at most this share of a control period
+#: (``hil benchmark``'s judgement).
+TELEMETRY_PERIOD_BUDGET = 0.05
+#: The on/off ratio of the mean work per period that :mod:`hil.benchmarks.realtime` judges a
+#: real-time loop's telemetry by (``hil benchmark`` reports the offline ratio, and no longer
+#: judges by it: offline the compute is the compiled law and plant, a few us).
 TELEMETRY_BUDGET = 1.10
 
 #: The plain-Python laws' step medians (us) on the commit before they were compiled (a9d20fb),
@@ -107,14 +120,49 @@ def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
 
 
 def measure_offline_loop(scenario, controller_name: str, seconds: float) -> dict[str, float]:
-    """:func:`hil.loops.offline.run_offline` on Case 1 as campaigns run it: simulated seconds
-    per wall second of its loop, recording off (a campaign's runs) and on."""
+    """:func:`hil.loops.offline.run_offline` on Case 1 as campaigns run it (the residual monitor
+    watching): simulated seconds per wall second of its loop, recording off by the compiled loop
+    (NaN where it cannot run the scenario) and by the Python loop, and recording on."""
     case = scenario.cases[0]
-    run_offline(scenario, case, controller_name, 0.05, record=False)      # imports, kernels
-    off = run_offline(scenario, case, controller_name, seconds, record=False)
-    on = run_offline(scenario, case, controller_name, seconds, record=True)
+    kw = dict(record=False, residuals="watch")
+    run_offline(scenario, case, controller_name, 0.05, **kw)              # imports, kernels
+    try:
+        fast = run_offline(scenario, case, controller_name, seconds, loop="compiled", **kw)
+        compiled_rtf = seconds / fast.wall_s
+    except ConfigError:
+        compiled_rtf = math.nan
+    off = run_offline(scenario, case, controller_name, seconds, loop="python", **kw)
+    on = run_offline(scenario, case, controller_name, seconds, record=True, residuals="watch")
     return {"controller": controller_name, "seconds": seconds,
-            "rtf_recording_off": seconds / off.wall_s, "rtf_recording_on": seconds / on.wall_s}
+            "rtf_compiled": compiled_rtf, "rtf_recording_off": seconds / off.wall_s,
+            "rtf_recording_on": seconds / on.wall_s}
+
+
+def measure_campaign(runs: int = 4) -> dict[str, float]:
+    """The shipped robustness campaign's first ``runs`` runs (20 s each), one after the other in
+    this process, as a worker executes them (:func:`hil.campaign.execute.execute_run`): runs per
+    minute per core by the compiled loop and by the Python loop, and whether their rows agree."""
+    from hil.campaign.execute import execute_run, warm_up
+    from hil.campaign.spec import load_campaign, shipped_campaign_path
+
+    campaign = load_campaign(shipped_campaign_path("robustness"))
+    todo = list(campaign.runs[:runs])
+    warm_up()
+    out: dict[str, float] = {"runs": len(todo)}
+    rows = {}
+    for loop in ("auto", "python"):
+        start = time.perf_counter()
+        rows[loop] = [execute_run(r, loop) for r in todo]
+        out[f"runs_per_min_{'compiled' if loop == 'auto' else 'python'}"] = (
+            60.0 * len(todo) / (time.perf_counter() - start))
+    skip = {"wall_s", "loop_wall_s", "worker", "attempts"}
+
+    def same(a, b) -> bool:
+        return all(a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]) for k in a if k not in skip)
+
+    out["rows_identical"] = all(same(a, b) for a, b in zip(rows["auto"], rows["python"]))
+    out["campaign_runs"] = len(campaign.runs)
+    return out
 
 
 def measure_telemetry(scenario, seconds: float, block: int = 250) -> dict[str, float]:
@@ -189,12 +237,13 @@ def measure_telemetry(scenario, seconds: float, block: int = 250) -> dict[str, f
             "rrd_bytes_per_s": rrd_bytes / ((2 * n + 2000) * period)}
 
 
-def run_benchmark(scenario, seconds: float, *, telemetry: bool = True,
+def run_benchmark(scenario, seconds: float, *, telemetry: bool = True, campaign_runs: int = 4,
                   emit: Callable[[str], None] = print) -> tuple[list[dict], bool]:
-    """``hil benchmark``: :func:`measure` ARCBF and PID, then (``telemetry``)
+    """``hil benchmark``: :func:`measure` every controller, :func:`measure_offline_loop` ARCBF and
+    PID, :func:`measure_campaign` (``campaign_runs`` runs; 0: skip), then (``telemetry``)
     :func:`measure_telemetry`; ``emit`` gets the report's lines as they are measured.
     Returns the results (as the ``--json`` file holds them) and whether telemetry stayed
-    within :data:`TELEMETRY_BUDGET`."""
+    within :data:`TELEMETRY_PERIOD_BUDGET` of a control period."""
     period_ms = scenario.timing.control_period_s * 1e3
     results: list[dict] = [measure(scenario, name, seconds) for name in CONTROLLERS]
     estimator = scenario.estimation.method
@@ -211,8 +260,8 @@ def run_benchmark(scenario, seconds: float, *, telemetry: bool = True,
              f"{r['law_median_us']:7.1f} {r['closed_loop_real_time_factor']:15.2f}x")
     emit("compiled (controller.kernels" + ("" if kernels.COMPILED else ", NOT compiled: NUMBA_DISABLE_JIT")
          + "): the ARC laws, the valve-aware step, the spool model, the command filter, the PID, "
-           "the pressure observer and the paper's reference; Python: the estimators' filters "
-           "and checks, the motion references")
+           "the pressure observer, the Kalman filter and ESO, the paper's reference; Python: the "
+           "other estimators (difference, savgol, levant), the motion references")
     before = [(r, PYTHON_LAW_US.get((scenario.name, r["controller"]))) for r in results]
     before = [(r, b) for r, b in before if b is not None]
     if before:
@@ -225,23 +274,36 @@ def run_benchmark(scenario, seconds: float, *, telemetry: bool = True,
                 text += f", law {law_us:6.1f} us -> {r['law_median_us']:5.1f} us " \
                         f"({law_us / r['law_median_us']:.1f}x)"
             emit(text)
-    loop = measure_offline_loop(scenario, "ARCBF", seconds)
-    emit(f"closed loop as campaigns run it (run_offline, ARCBF, Case 1): "
-         f"{loop['rtf_recording_off']:.1f}x real time per core recording off, "
-         f"{loop['rtf_recording_on']:.1f}x recording on")
-    results.append({"offline_loop": loop})
+    for name in ("ARCBF", "PID"):
+        loop = measure_offline_loop(scenario, name, seconds)
+        compiled_text = (f"{loop['rtf_compiled']:.0f}x compiled (hil.loops.compiled), "
+                         if math.isfinite(loop["rtf_compiled"]) else
+                         "the compiled loop cannot run this scenario (hil.loops.compiled.eligible), ")
+        emit(f"closed loop as campaigns run it (run_offline, {name}, Case 1, real time per core): "
+             f"{compiled_text}{loop['rtf_recording_off']:.1f}x by the Python loop recording off, "
+             f"{loop['rtf_recording_on']:.1f}x recording on")
+        results.append({"offline_loop": loop})
+    if campaign_runs:
+        c = measure_campaign(campaign_runs)
+        emit(f"the robustness campaign's first {c['runs']} runs (20 s each) in one process: "
+             f"{c['runs_per_min_compiled']:.0f} runs per minute per core compiled, "
+             f"{c['runs_per_min_python']:.0f} by the Python loop; rows identical: {c['rows_identical']} "
+             f"(its {c['campaign_runs']} runs on 2 cores: ~{c['campaign_runs'] / (2 * c['runs_per_min_compiled']):.1f} min "
+             f"compiled, ~{c['campaign_runs'] / (2 * c['runs_per_min_python']):.1f} min Python)")
+        results.append({"campaign": c})
     within = True
     if telemetry:
         t = measure_telemetry(scenario, seconds)
-        emit(f"telemetry on/off (ARCBF, compute = read + step + write per period): mean "
-             f"{t['on_mean_us']:.1f} / {t['off_mean_us']:.1f} us = {t['mean_ratio']:.3f} "
-             f"(budget {TELEMETRY_BUDGET:.2f}), median {t['on_median_us']:.1f} / "
-             f"{t['off_median_us']:.1f} us = {t['median_ratio']:.3f}")
-        emit(f"  telemetry {t['telemetry_mean_us']:.2f} us a period ({t['telemetry_per_step']:.1%} "
-             f"of the controller step alone); one push, hot, {t['push_us']:.2f} us; .rrd "
-             f"{t['rrd_bytes_per_s'] / 1e6:.2f} MB per simulated s")
+        share = t["telemetry_mean_us"] * 1e-3 / period_ms
+        t["telemetry_per_period"] = share
+        emit(f"telemetry (ARCBF): {t['telemetry_mean_us']:.2f} us a period, {share:.2%} of the "
+             f"{period_ms:g} ms control period (budget {TELEMETRY_PERIOD_BUDGET:.0%}); compute = read + "
+             f"step + write per period, mean {t['on_mean_us']:.1f} us on / {t['off_mean_us']:.1f} us off "
+             f"= {t['mean_ratio']:.3f}, median {t['median_ratio']:.3f}")
+        emit(f"  telemetry {t['telemetry_per_step']:.1%} of the controller step alone; one push, hot, "
+             f"{t['push_us']:.2f} us; .rrd {t['rrd_bytes_per_s'] / 1e6:.2f} MB per simulated s")
         results.append({"controller": "ARCBF", "telemetry": t})
-        if t["mean_ratio"] > TELEMETRY_BUDGET:
-            emit(f"telemetry adds more than {TELEMETRY_BUDGET - 1:.0%} to the compute per period")
+        if share > TELEMETRY_PERIOD_BUDGET:
+            emit(f"telemetry takes more than {TELEMETRY_PERIOD_BUDGET:.0%} of a control period")
             within = False
     return results, within

@@ -23,3 +23,12 @@ def test_benchmark_times_the_law_behind_its_estimator_and_the_campaign_loop(pape
     assert math.isnan(measure(paper, "PID", 0.01)["law_median_us"])      # no estimator there
     loop = measure_offline_loop(paper, "ARCBF", 0.05)
     assert loop["rtf_recording_off"] > 0.0 and loop["rtf_recording_on"] > 0.0
+    assert loop["rtf_compiled"] > 0.0
+    assert math.isnan(measure_offline_loop(rig, "PID", 0.02)["rtf_compiled"])   # the Python loop's
+
+
+def test_benchmark_times_a_campaigns_runs_by_both_loops():
+    from hil.benchmarks.offline import measure_campaign
+
+    c = measure_campaign(1)
+    assert c["rows_identical"] and c["runs_per_min_compiled"] > 0.0 and c["runs_per_min_python"] > 0.0
