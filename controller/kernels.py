@@ -1229,11 +1229,12 @@ def warm_pid() -> None:
 
 
 def warm_up(P: np.ndarray, S: np.ndarray) -> None:
-    """Compile every kernel for the argument types the laws pass (the valve-aware step's and
-    the spool model's too), or load it from numba's cache (about 9 s the first time after an
-    install, milliseconds after), so that it never happens inside a running loop. Called by
-    every law's constructor with its own parameter and state arrays (copies are stepped, not
-    these); idempotent."""
+    """Compile the paper's law's kernels for the argument types the laws pass, or load them
+    from numba's cache (seconds the first time after an install, milliseconds after), so that
+    it never happens inside a running loop. Called by every law's constructor with its own
+    parameter and state arrays (copies are stepped, not these); idempotent. The valve-aware
+    law's kernels are :func:`warm_up_valve_aware`'s (its constructor calls it; so does a
+    campaign's warm-up, before its workers fork)."""
     global _warm
     if _warm or not COMPILED:
         return
@@ -1250,12 +1251,28 @@ def warm_up(P: np.ndarray, S: np.ndarray) -> None:
     alpha2_robust(q, 0.0, 0.0, 0.0, 0.0, P)
     project_rate(0.0, 0.0, -1.0, 1.0)
     chamber_rates(1.0, 1.0, 1.0, 0.0, p, p, 0.0, 1.0, 1.0, 0.0, 1e-4, 1e-3, 0.0, P)
+    warm_pid()
+    _warm = True
+
+
+def warm_up_valve_aware(P: np.ndarray, S: np.ndarray) -> None:
+    """:func:`warm_up` for the valve-aware law: the step, the prediction, the compensated
+    errors and the spool model's and command filter's kernels, on a made-up spool. Called by
+    :class:`controller.valve_aware.ValveAwareArc`'s constructor and by a campaign's warm-up;
+    idempotent."""
+    global _warm_spool, _warm_filter, _warm_valve_aware
+    if _warm_valve_aware or not COMPILED:
+        return
+    warm_up(P, S)
+    S = S.copy()
+    O = new_array(O_COUNT)
+    q = 0.5 * (P[A_QMIN] + P[A_QMAX])
+    p = 0.5 * P[A_PS]
+    R = np.zeros(R_COUNT)
     Pv = P.copy()
     Pv[A_DELAY], Pv[A_SUBSTEPS], Pv[A_PERIOD] = 1.0, 1.0, 1e-3
     predict(q, 0.0, 0.0, p, p, new_array(2, 0.0), 1.0, 1e-4, 1e-3, 0.0, Pv, S)
     advance_xi(0.0, Pv, S)
-    # the valve-aware step and the spool model's kernels, on a made-up spool (so that any law,
-    # the paper's too, warms them: a campaign's warm-up before its workers fork)
     SP = new_array(SP_QUEUE + 4, 0.0)
     SP[SP_P11] = SP[SP_P22] = SP[SP_KI] = SP[SP_OMEGA] = SP[SP_ZETA] = SP[SP_DELAY] = 1.0
     SP[SP_CAPACITY] = 4.0
@@ -1272,6 +1289,4 @@ def warm_up(P: np.ndarray, S: np.ndarray) -> None:
     spool_push(SP, 0.0)
     command_filter_update(CF, 0.0)
     spool_command(0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0)
-    warm_pid()
-    global _warm_spool, _warm_filter, _warm_valve_aware
-    _warm = _warm_spool = _warm_filter = _warm_valve_aware = True
+    _warm_spool = _warm_filter = _warm_valve_aware = True

@@ -109,6 +109,7 @@ class ValveAwareArc(AdaptiveRobustController):
         """The step's kernel compiled (or loaded) now, on copies of the state, never in a loop."""
         if kernels._warm_valve_aware or not kernels.COMPILED:
             return
+        kernels.warm_up_valve_aware(self._P, self._S)
         P = self._P
         q = 0.5 * (self.arm.q_min_rad + self.arm.q_max_rad)
         p = 0.5 * self.supply.supply_pressure_pa

@@ -86,11 +86,17 @@ def warm_up() -> None:
     the compiled loop: loaded from numba's cache in about a second, compiled in tens of seconds
     the first time after an install), so that no run compiles and no run's wall time carries
     it. The local engine calls it before its pool forks, the Dask engine on every worker."""
-    from controller.params import load_paper_scenario
+    from controller.params import load_paper_scenario, load_scenario
+    from hil.campaign.spec import shipped_scenario_path
 
     scenario = load_paper_scenario()
     for name in ("ARCBF", "PID"):
         run_offline(scenario, scenario.cases[0], name, 0.005, record=False, residuals="watch")
+    rig_path = shipped_scenario_path("rig")          # the valve-aware law, the estimator, the sensors
+    if rig_path is not None:
+        rig = load_scenario(rig_path)
+        for name in ("ARCBF", "PID"):
+            run_offline(rig, rig.cases[0], name, 0.003, record=False, residuals="watch")
 
 
 def lost_row(run: CampaignRun, attempts: int, reason: str) -> dict[str, Any]:
