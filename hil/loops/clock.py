@@ -3,9 +3,7 @@
 :class:`LoopClock` sleeps until ``spin_s`` before a deadline, then spins to it (Linux
 wakes a sleeping thread ~50-100 us late; the spin absorbs that), with the thread's timer
 slack set low. :func:`realtime_priority` runs a block in ``SCHED_FIFO`` where the process
-may (CAP_SYS_NICE), :func:`memory_locked` with the process's pages locked in RAM
-(``mlockall``, where it may: CAP_IPC_LOCK or a memlock limit), :func:`gc_paused` with the
-garbage collector collected, frozen and off.
+may (CAP_SYS_NICE), :func:`gc_paused` with the garbage collector collected, frozen and off.
 """
 
 from __future__ import annotations
@@ -100,31 +98,6 @@ def realtime_priority(priority: int | None) -> Iterator[int | None]:
             os.sched_setscheduler(0, old_policy, old_param)
         except OSError:
             pass
-
-
-MCL_CURRENT, MCL_FUTURE = 1, 2
-
-
-@contextlib.contextmanager
-def memory_locked(enabled: bool = True) -> Iterator[bool]:
-    """Run the block with every page of the process locked in RAM (``mlockall(MCL_CURRENT |
-    MCL_FUTURE)``), as a real-time Linux process does so that no page fault or swap-in
-    stalls its loop; unlocked after. Yields whether it worked: without CAP_IPC_LOCK or a
-    large enough ``ulimit -l`` (``hil doctor`` checks both) the block runs unlocked.
-    """
-    if not enabled or not sys.platform.startswith("linux"):
-        yield False
-        return
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        locked = libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0
-    except (OSError, AttributeError):
-        locked = False
-    try:
-        yield locked
-    finally:
-        if locked:
-            libc.munlockall()
 
 
 #: Depth of nested :func:`gc_paused` blocks (the outermost one unfreezes the heap).

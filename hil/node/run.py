@@ -53,7 +53,7 @@ from hil.can.native.links import controller_can_filters
 from hil.can.native.lockstep_link import LockstepCanLink
 from hil.can.native.realtime_link import RealtimeCanLink
 from hil.can.native.sensor_set import sensor_set
-from hil.loops.clock import LoopClock, gc_paused, memory_locked, realtime_priority
+from hil.loops.clock import LoopClock, gc_paused, realtime_priority
 from hil.loops.guard import guarded
 from hil.loops.residuals import monitored
 from hil.loops.lockstep import run_lockstep_supervised
@@ -342,12 +342,10 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
                                     plausibility=prepared.plausibility)
                 if prepared.observer is not None:
                     prepared.observer(loop)
-                with realtime_priority(options.rt_priority) as priority, \
-                        memory_locked(bool(options.rt_priority)) as locked:
+                with realtime_priority(options.rt_priority) as priority:
                     rt = loop.run(options.duration_s, stop_event=stop)
             timing_stats = rt.stats
             info["rt_priority"] = priority
-            info["memory_locked"] = locked
             throttling = rt_throttling_us()
             info["rt_throttling_us"] = throttling
             if priority is not None and throttling not in (None, -1):

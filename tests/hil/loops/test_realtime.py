@@ -570,32 +570,3 @@ def test_the_loop_locks_its_phase_just_after_free_running_frames(phase):
     no_window.fresh_wait_s = 0.0
     loop, _sup = make_loop(no_window.clock, no_window)
     assert loop.run(0.05).stats.phase_shift_s == 0.0
-
-
-def _locked_kb() -> int:
-    for line in open("/proc/self/status"):
-        if line.startswith("VmLck:"):
-            return int(line.split()[1])
-    return 0
-
-
-def test_memory_is_locked_for_the_block_where_the_process_may():
-    import sys
-
-    from hil.loops.clock import memory_locked
-
-    if not sys.platform.startswith("linux"):
-        pytest.skip("mlockall is Linux's")
-    before = _locked_kb()
-    with memory_locked() as locked:
-        inside = _locked_kb()
-        buf = bytearray(4 << 20)                     # a mapping made in the block is locked too
-        grown = _locked_kb()
-    after = _locked_kb()
-    if not locked:                                   # no CAP_IPC_LOCK, a small ulimit -l
-        assert inside == before
-        return
-    assert inside > before and grown >= inside + 3000 and after == before
-    del buf
-    with memory_locked(enabled=False) as off:
-        assert off is False and _locked_kb() == before
