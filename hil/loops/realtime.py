@@ -247,6 +247,8 @@ class RealtimeLoop:
                 clock.sleep_until(deadline)
                 t0 = now()
                 late = t0 - deadline
+                if late > stats.longest_late_s:
+                    stats.longest_late_s = late
                 if late >= period:           # woke a whole period late or more: skip, no burst
                     skip = int(late // period)
                     stats.skipped_periods += skip

@@ -102,6 +102,9 @@ class TimingStats:
     skipped_periods: int = 0
     phase_shift_s: float = 0.0
     """The phase lock's moves of the deadline grid, summed [s]."""
+    longest_late_s: float = 0.0
+    """The latest wake-up after its deadline [s], skipped periods included (``jitter_s``
+    holds the lateness after the skip, under a period)."""
 
     @property
     def deadline_misses(self) -> int:
@@ -156,8 +159,10 @@ def name_longest_stall(sample_age_s: float, sender_gap_s: float, loop_late_s: fl
     """Where a real-time run's longest stall was, from what the loop measured.
 
     ``sample_age_s``: the oldest angle sample a read met (the stall as the loop saw it);
-    ``sender_gap_s``: the longest gap between two angle frames by their send timestamps
-    (the emulator, or a device, not sending); ``loop_late_s``: the loop's latest wake-up.
+    ``sender_gap_s``: the longest gap between two consecutive angle frames by their
+    timestamps, every frame received (the emulator, or a device, not sending);
+    ``loop_late_s``: the loop's longest stall (its latest wake-up, skipped periods
+    included, or its longest cycle).
     The one that explains at least 70 % of the longest is named: ``"emulator"`` (it did not
     send), ``"loop"`` (it did not run), else ``"hub"`` (frames sent on time came late: the
     transport between them). Under two periods: ``"none"``.

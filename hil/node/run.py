@@ -357,7 +357,7 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
                      "(needs CAP_SYS_NICE); running at normal priority")
             timing = rt.stats.summary()
             stall = name_longest_stall(link.longest_sample_age_s, link.longest_sender_gap_s,
-                                       float(timing["jitter_max_s"]), period)
+                                       max(rt.stats.longest_late_s, float(timing["work_max_s"])), period)
             timing.update(active_s=rt.active_s, safe_commands=rt.safe_commands,
                           first_safe_command_loop_s=rt.first_safe_command_t,
                           samples=link.samples, repeated_samples=link.repeated_samples,

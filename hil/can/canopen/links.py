@@ -155,6 +155,10 @@ class CanopenLinkBase(QueuedLogLink):
         self.valve_status: CanopenValveStatus | None = None
         self.spool_position_m = math.nan
         self.pdos_received = 0
+        self.longest_sender_gap_s = 0.0
+        """The longest time between two consecutive encoder TPDOs by their timestamps [s],
+        every one received: the device not answering (over the hub: its frames not reaching
+        the hub, whose channel stamps them)."""
         self.emcys: list[dict[str, Any]] = []
         self.length_errors = 0
         self.unexpected_frames = 0
@@ -201,11 +205,14 @@ class CanopenLinkBase(QueuedLogLink):
                 elif channel is not None:
                     values[channel] = (r - offset) * scale
             tpdo.rx_s = self._monotonic()
+            if "q" in values and tpdo.node.role == "encoder":
+                self.encoder_rx_s = self.clock()
+                gap = msg.timestamp - tpdo.sent_s      # every encoder TPDO, read or not
+                if gap > self.longest_sender_gap_s:    # False while NaN
+                    self.longest_sender_gap_s = gap
             tpdo.sent_s = msg.timestamp
             tpdo.seq += 1
             self.pdos_received += 1
-            if "q" in values and tpdo.node.role == "encoder":
-                self.encoder_rx_s = self.clock()
             if "x_v" in values:
                 self.spool_position_m = values["x_v"]
             return tpdo
@@ -486,10 +493,7 @@ class CanopenRealtimeLink(CanopenLinkBase):
         self._sync_sent = False
         self.longest_sample_age_s = 0.0
         """The oldest encoder TPDO a read met [s] (a sensor timeout's included)."""
-        self.longest_sender_gap_s = 0.0
-        """The longest time between two encoder TPDOs by their send timestamps [s]: the
-        device not answering (a hub's transit does not change the timestamps it carries)."""
-        self._last_sent_s = math.nan
+
         self._synchronous = tuple(t for t in self.tpdos.values() if t.pdo.synchronous)
         self._read_seq = {id(t): t.seq for t in self._synchronous}
         self.samples = 0
@@ -530,10 +534,6 @@ class CanopenRealtimeLink(CanopenLinkBase):
         seq = self._encoder.seq if self._encoder is not None else 0
         if seq == self._last_seq:
             self.repeated_samples += 1
-        elif encoder is not None:
-            if encoder.sent_s - self._last_sent_s > self.longest_sender_gap_s:     # False while NaN
-                self.longest_sender_gap_s = encoder.sent_s - self._last_sent_s
-            self._last_sent_s = encoder.sent_s
         self._last_seq = seq
         t_s = self.encoder_rx_s if math.isfinite(self.encoder_rx_s) else self.clock()
         return SensorSample(t_s=t_s, measurement=self._measurement(),

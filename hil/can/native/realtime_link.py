@@ -93,8 +93,12 @@ class RealtimeCanLink(CanLinkBase):
         """The oldest angle frame a read met [s] (a sensor timeout's included): a stall as the
         loop saw it, wherever it was."""
         self.longest_sender_gap_s = 0.0
-        """The longest time between two angle frames by their send timestamps [s]: the
-        emulator not sending (a hub's transit does not change the timestamps it carries)."""
+        """The longest time between two consecutive angle frames by their timestamps [s],
+        every frame received (a loop that did not read in between changes nothing): the
+        emulator not sending (over the hub: its frames not reaching the hub, whose channel
+        stamps them; :func:`hil.loops.timing.name_longest_stall`)."""
+        self._last_angle_frame_s = math.nan
+        self._angle_message = self.sensor_set.angle_message
         self._seq: dict[str, int] = {}
         self._read_seq: dict[str, int] = {}
         self._inbox: collections.deque[can.Message] | None = None
@@ -158,7 +162,12 @@ class RealtimeCanLink(CanLinkBase):
         name = decoded.name
         if name in self._sensor_messages:
             self._latest[name] = decoded
-            self._rx[name] = self._rx_time(decoded.timestamp_s)
+            rx = self._rx_time(decoded.timestamp_s)
+            if name == self._angle_message:            # every angle frame, read or not
+                if rx - self._last_angle_frame_s > self.longest_sender_gap_s:   # False while NaN
+                    self.longest_sender_gap_s = rx - self._last_angle_frame_s
+                self._last_angle_frame_s = rx
+            self._rx[name] = rx
             self._seq[name] = self._seq.get(name, 0) + 1
 
     def _has_new_set(self) -> bool:
@@ -221,8 +230,6 @@ class RealtimeCanLink(CanLinkBase):
         enc_rx = rx[self.sensor_set.angle_message]
         if enc_rx == self._last_encoder_rx:
             self.repeated_samples += 1
-        elif enc_rx - self._last_encoder_rx > self.longest_sender_gap_s:      # False while NaN
-            self.longest_sender_gap_s = enc_rx - self._last_encoder_rx
         self._last_encoder_rx = enc_rx
         self.encoder_rx_s = enc_rx
         self.samples += 1

@@ -335,6 +335,9 @@ def test_a_slow_cycle_counts_an_overrun_and_skips_missed_periods_without_a_burst
     # the cycle of 100 ms ended at 102.62 ms: the 101 ms deadline is skipped, 102 ms runs late
     assert stats.skipped_periods == 1
     assert stats.deadline_misses == 2 and stats.miss_rate == pytest.approx(2 / 200)
+    # the stall is the late wake-up before the skip (1.6 periods), not what jitter keeps of it
+    assert stats.longest_late_s == pytest.approx(1.62 * PERIOD, abs=0.05 * PERIOD)
+    assert max(stats.jitter_s) < PERIOD
     starts = np.asarray(link.reads)
     # never two cycles in one period: no burst to catch up
     slots = np.floor(starts / PERIOD + 1e-9)

@@ -519,3 +519,21 @@ def test_realtime_synchronous_read_waits_for_the_next_sample_set(buses):
     with pytest.raises(ValueError):
         RealtimeCanLink(ctl, sensor_timeout_s=1.0, fresh_wait_s=-1.0)
     assert without.fresh_wait_s == 0.0
+
+
+def test_realtime_sender_gap_is_between_frames_not_between_reads(buses):
+    """A loop that stalls reads once after many frames: the emulator did send them, so its
+    gap is the frames' (about a period), not the loop's; a pause in the frames is the gap."""
+    emu, ctl = buses
+    link = RealtimeCanLink(ctl, sensor_timeout_s=1.0)
+    emu.sensors(q=0.1)
+    link.read()
+    for _ in range(40):                         # 40 ms of frames while the loop does not read
+        time.sleep(0.001)
+        emu.sensors(q=0.1)
+    link.read()
+    assert link.longest_sender_gap_s < 0.015
+    time.sleep(0.05)                            # the emulator stops 50 ms
+    emu.sensors(q=0.1)
+    link.read()
+    assert 0.045 < link.longest_sender_gap_s < 0.5
