@@ -33,9 +33,11 @@ AIMS = {"engine_overhead": (0.10, True), "two_worker_speedup": (1.8, False),
         "closed_loop_rtf_per_core": (20.0, False)}
 
 
-#: The default benchmark: 16 runs of 5 s, about 4 s of work for one core here; the engines'
-#: one-off costs (a pool, the journal's first part, the table) are about 0.1 s of that.
-BENCH_SAMPLES, BENCH_DURATION_S = 16, 5.0
+#: The default benchmark: 16 runs of 20 s (the shipped campaign's), about 3 s of work for one
+#: core here in the compiled loop (16 runs of 5 s had been 4 s in the Python loop; compiled,
+#: 0.9 s, the engines' one-off costs, a pool, the journal's first part, the table, some 0.2 s,
+#: were a quarter of it and a second worker could not pay for its start).
+BENCH_SAMPLES, BENCH_DURATION_S = 16, 20.0
 #: Rounds of the benchmark: bare, 1 and 2 workers in turn, the best of each kept.
 BENCH_ROUNDS = 3
 
