@@ -168,7 +168,9 @@ CAN_SCRIPT = textwrap.dedent(
     }
     with open(os.path.join(os.environ["VCAN_VM_RESULTS"], "evidence.json"), "w") as fh:
         json.dump(evidence, fh)
-    print("received", hex(got.arbitration_id), got.data.hex())
+    print("received", hex(got.arbitration_id), got.data.hex(), flush=True)
+    print("to-stderr", file=sys.stderr, flush=True)
+    sys.exit(3)                                 # the command's status reaches the host
     """
 )
 
@@ -184,7 +186,7 @@ def vm_ready() -> None:
 
 @pytest.mark.vcan
 @pytest.mark.slow
-def test_python_can_frame_crosses_vcan0_in_the_vm(
+def test_python_can_frame_crosses_vcan0_in_the_vm_and_the_status_comes_back(
     vm_ready: None, tmp_path: Path
 ) -> None:
     script = tmp_path / "can_roundtrip.py"
@@ -200,8 +202,8 @@ def test_python_can_frame_crosses_vcan0_in_the_vm(
     print(
         f"boot {result.boot_s:.1f} s, command {result.command_s:.1f} s, total {result.total_s:.1f} s"
     )
-    assert result.exit_status == 0, result.output
-    assert "received 0x1a5 deadbeef0102" in result.output
+    assert result.exit_status == 3, result.output
+    assert result.output.splitlines()[-2:] == ["received 0x1a5 deadbeef0102", "to-stderr"]
     assert "Linux version" not in result.output, "boot noise stays out of the output"
     evidence = json.loads((results / "evidence.json").read_text())
     assert evidence["id"] == 0x1A5 and evidence["data"] == "deadbeef0102"
@@ -215,21 +217,6 @@ def test_python_can_frame_crosses_vcan0_in_the_vm(
     assert not (tmp_path / "written_in_vm.txt").exists(), (
         "the host tree is read-only for the VM"
     )
-
-
-@pytest.mark.vcan
-@pytest.mark.slow
-def test_failing_command_returns_its_exit_status(
-    vm_ready: None, tmp_path: Path
-) -> None:
-    result = vcan_vm.run_in_vm(
-        ["sh", "-c", "echo to-stdout; echo to-stderr >&2; exit 3"],
-        workdir=tmp_path,
-        results_dir=tmp_path,
-        timeout_s=300,
-    )
-    assert result.exit_status == 3
-    assert result.output.splitlines() == ["to-stdout", "to-stderr"]
 
 
 @pytest.mark.vcan
