@@ -139,3 +139,40 @@ def test_bad_limits_are_refused():
         MotionLimits(0.0, 1.0, 1.0)
     with pytest.raises(TrajectoryError, match="finite angle"):
         PointToPoint(math.nan, _limits())
+
+
+def test_the_compiled_check_of_the_papers_sine_refuses_what_the_python_check_refuses(paper, monkeypatch):
+    """check_motion's compiled samples (the paper's sine, blended or not) against its Python loop:
+    the same first refusal, the same message, or none."""
+    import random
+
+    import numpy as np
+
+    from controller import kernels
+    from controller.errors import TrajectoryError
+    from controller.motion import check_motion
+    from controller.params import TrajectoryParams
+    from controller.trajectory import PaperTrajectory, start_from
+
+    def outcome(ref, duration):
+        try:
+            check_motion(ref, 0.0, duration, paper)
+        except TrajectoryError as exc:
+            return str(exc)
+        return None
+
+    rng = random.Random(5)
+    compiled, python = [], []
+    for i in range(40):
+        tp = TrajectoryParams(amplitude_rad=rng.uniform(0.0, 0.6 if i % 2 else 0.05),
+                              omega_rad_s=rng.uniform(0.1, 20.0), ramp_rate_per_s=rng.uniform(0.01, 3.0))
+        ref = PaperTrajectory(tp)
+        if i % 3 == 0:
+            ref = start_from(ref, 0.0, rng.uniform(-0.05, 0.2), 1.0)
+        duration = rng.uniform(0.5, 25.0)
+        compiled.append(outcome(ref, duration))
+        with monkeypatch.context() as m:
+            m.setattr(kernels, "reference_parameters", lambda r: np.zeros(kernels.R_COUNT))
+            python.append(outcome(ref, duration))
+    assert compiled == python
+    assert any(c is None for c in compiled) and any(c is not None for c in compiled)

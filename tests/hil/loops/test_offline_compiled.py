@@ -209,3 +209,33 @@ def test_the_residual_monitor_steps_as_residual_monitor(paper, seed):
             break
         assert got == cl.ALARM_NONE, k
     assert first is not None
+
+
+def test_the_compiled_high_pass_is_the_plain_float_loop():
+    """The chatter metric's two biquads (hil.loops.metrics._highpass_energy, compiled) against
+    the same loop in plain floats: the same energy and the same carried state, bit for bit."""
+    from hil.loops.metrics import _highpass_energy, butterworth_highpass_sections
+
+    def plain(u, sections, state):
+        (b0, b1, b2), (a1, a2) = sections[0]
+        (c0, c1, c2), (d1, d2) = sections[1]
+        (z1, z2), (w1, w2) = state
+        energy = 0.0
+        for x in u:
+            y = b0 * x + z1
+            z1 = b1 * x - a1 * y + z2
+            z2 = b2 * x - a2 * y
+            v = c0 * y + w1
+            w1 = c1 * y - d1 * v + w2
+            w2 = c2 * y - d2 * v
+            energy += v * v
+        state[0][0], state[0][1], state[1][0], state[1][1] = z1, z2, w1, w2
+        return energy
+
+    rng = np.random.default_rng(3)
+    sections = butterworth_highpass_sections(20.0, 5e-4)
+    for n in (1, 7, 4001):
+        u = rng.normal(size=n) * 3.0
+        s1, s2 = [[0.1, -0.2], [0.3, 0.05]], [[0.1, -0.2], [0.3, 0.05]]
+        assert _highpass_energy(u, sections, s1) == plain(u.tolist(), sections, s2)
+        assert s1 == s2
