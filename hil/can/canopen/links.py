@@ -493,7 +493,6 @@ class CanopenRealtimeLink(CanopenLinkBase):
         self._sync_sent = False
         self.longest_sample_age_s = 0.0
         """The oldest encoder TPDO a read met [s] (a sensor timeout's included)."""
-
         self._synchronous = tuple(t for t in self.tpdos.values() if t.pdo.synchronous)
         self._read_seq = {id(t): t.seq for t in self._synchronous}
         self.samples = 0
