@@ -313,6 +313,9 @@ class Estimator:
         self.angle_std_rad = math.sqrt(self.count_rad ** 2 / 12.0 + params.angle_noise_rad ** 2)
         self.max_rate_rad_s = params.rate_margin * valve_rate_bound_rad_s(scenario)
         self._jump_counts_rad = params.jump_margin_counts * self.count_rad
+        #: How old a sample may be when it arrives [s] (0 offline and in lockstep): see
+        #: :meth:`allow_sample_age`.
+        self.sample_age_allowance_s = 0.0
         self._model = AccelerationModel(scenario) if params.acceleration_model != "none" else None
         self._ddq_model = params.ddq_from == "model"
         self._theta0 = tuple(scenario.arc.theta_hat0[:3])
@@ -397,13 +400,46 @@ class Estimator:
             raise MeasurementError(f"estimator {self.name}: time went backwards or is not finite "
                                    f"({t_prev} -> {t} s)")
         jump = abs(q - self._q_raw_prev)
-        limit = self.max_rate_rad_s * dt + self._jump_counts_rad
+        limit = self.max_rate_rad_s * dt + self._jump_limit_rad()
         if jump > limit:
-            raise MeasurementError(
-                f"estimator {self.name}: q jumped {jump:.3e} rad in {dt:.3e} s, more than the "
-                f"{limit:.3e} rad the valve's full flow allows ({self.max_rate_rad_s:.3f} rad/s "
-                f"x dt + {self.params.jump_margin_counts:g} counts)")
+            raise MeasurementError(self._jump_message(jump, dt, limit))
         return dt
+
+    def allow_sample_age(self, age_s: float) -> None:
+        """Let the jump check allow for samples up to ``age_s`` old when they arrive.
+
+        In real time a sample's time is its frame's arrival. A frame that went out late (a
+        sender stalled between its sample and its frame, a hub) arrives just before the next
+        one: two samples taken tens of milliseconds apart look 0.2 ms apart (a 30-minute soak
+        faulted so: "q jumped 2.3e-4 rad in 1.6e-4 s" after a 68 ms stall). The limit then
+        grows by full flow over ``age_s``, as the plausibility monitor's angle step does
+        (:mod:`hil.loops.plausibility`); the node passes its sensor timeout. 0 (the default,
+        offline and in lockstep) is the check as it was.
+
+        Raises:
+            ValueError: ``age_s`` negative or not finite.
+        """
+        if not (math.isfinite(age_s) and age_s >= 0.0):
+            raise ValueError(f"sample age allowance must be finite and >= 0 s, got {age_s!r}")
+        self.sample_age_allowance_s = float(age_s)
+        self._on_allowance()
+
+    def _on_allowance(self) -> None:
+        """A subclass that keeps the limit elsewhere (a kernel's parameters) updates it."""
+
+    def _jump_limit_rad(self) -> float:
+        """The jump check's allowance beyond full flow over dt: the counts, and full flow
+        over the sample age allowed (exactly the counts where none is)."""
+        if self.sample_age_allowance_s == 0.0:
+            return self._jump_counts_rad
+        return self._jump_counts_rad + self.max_rate_rad_s * self.sample_age_allowance_s
+
+    def _jump_message(self, jump: float, dt: float, limit: float) -> str:
+        age = self.sample_age_allowance_s
+        return (f"estimator {self.name}: q jumped {jump:.3e} rad in {dt:.3e} s, more than the "
+                f"{limit:.3e} rad the valve's full flow allows ({self.max_rate_rad_s:.3f} rad/s "
+                f"x dt + {self.params.jump_margin_counts:g} counts"
+                + (f", a sample up to {age:g} s old allowed" if age else "") + ")")
 
     def _model_acceleration(self, q: float, dq: float, n: float, p1: float, p2: float) -> float:
         src = self._estimates
@@ -556,7 +592,7 @@ class KalmanEstimator(Estimator):
         EP = K.new_array(K.EP_COUNT, 0.0)
         EP[K.EP_KQ], EP[K.EP_KV], EP[K.EP_KR] = self.gains
         EP[K.EP_PLO], EP[K.EP_PHI], EP[K.EP_PS] = self._p_lo, self._p_hi, self._ps
-        EP[K.EP_MAXRATE], EP[K.EP_JUMP] = self.max_rate_rad_s, self._jump_counts_rad
+        EP[K.EP_MAXRATE], EP[K.EP_JUMP] = self.max_rate_rad_s, self._jump_limit_rad()
         EP[K.EP_MODEL] = 1.0 if self._model is not None else 0.0
         EP[K.EP_MODEL_INPUT] = 1.0 if self.model_input else 0.0
         EP[K.EP_DDQ_MODEL] = 1.0 if self._ddq_model else 0.0
@@ -606,6 +642,9 @@ class KalmanEstimator(Estimator):
             _estimator_update(t, 0.0, math.nan, math.nan, self._ps, self._ps, math.nan, math.nan, 0.0,
                               self._EP, ES, self._CP, OB, SP, _NO_LAW)
         kernels._warm_estimator = True
+
+    def _on_allowance(self) -> None:
+        self._EP[kernels.EP_JUMP] = self._jump_limit_rad()
 
     def reset(self) -> None:
         super().reset()
@@ -672,10 +711,7 @@ class KalmanEstimator(Estimator):
                                    f"({float(ES[K.ES_TPREV])} -> {t} s)")
         if code == K.EST_JUMP:
             jump, dt, limit = float(ES[K.ES_ERR_A]), float(ES[K.ES_ERR_B]), float(ES[K.ES_ERR_C])
-            raise MeasurementError(
-                f"estimator {name}: q jumped {jump:.3e} rad in {dt:.3e} s, more than the "
-                f"{limit:.3e} rad the valve's full flow allows ({self.max_rate_rad_s:.3f} rad/s "
-                f"x dt + {self.params.jump_margin_counts:g} counts)")
+            raise MeasurementError(self._jump_message(jump, dt, limit))
         raise ArcHilError(f"spool observer: more than {self._spool_model._capacity} commands in flight")
 
     @property

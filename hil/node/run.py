@@ -155,9 +155,14 @@ def prepare_controller_node(options: NodeOptions, *, can_bitrate_bps: float | No
 
     if controller is None:
         trajectory = node_trajectory(options, scenario, case)
-        controller = monitored(guarded(make_controller(options.controller, scenario, trajectory), scenario,
-                                       options.fallback, on_switch), scenario, options.residuals,
-                               on_alarm=on_alarm)
+        law = make_controller(options.controller, scenario, trajectory)
+        estimator = getattr(law, "estimator", None)
+        if options.mode == "realtime" and estimator is not None:
+            # a sample's time is its frame's arrival: a late frame arrives just before the
+            # next (controller.estimation.Estimator.allow_sample_age), as plausibility allows
+            estimator.allow_sample_age(options.sensor_timeout_s)
+        controller = monitored(guarded(law, scenario, options.fallback, on_switch), scenario,
+                               options.residuals, on_alarm=on_alarm)
     rig = None
     if options.rig is not None:
         rig = load_rig(options.rig)

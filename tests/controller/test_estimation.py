@@ -298,6 +298,28 @@ def test_a_jump_beyond_the_valves_full_flow_raises(paper, kalman):
     kalman.update(10 * T, _m(q=0.3 + 5 * bound))           # a longer gap allows more
 
 
+@pytest.mark.parametrize("method", ["kalman", "difference"])
+def test_a_late_frame_is_no_jump_where_the_sample_age_is_allowed(paper, method):
+    """Real time: two samples taken 68 ms apart whose frames came 0.16 ms apart (a sender
+    stalled between its sample and its frame) pass once the node allows for its sensor
+    timeout; a jump beyond full flow over that age still raises, and says what was allowed.
+    Without the allowance (offline, lockstep) the check is as it was."""
+    est = make_estimator(_scenario(paper, method=method, acceleration_model="nominal"))
+    moved = est.max_rate_rad_s * 0.068 * 0.5                 # half of full flow for 68 ms
+    est.update(0.0, _m(q=0.3))
+    with pytest.raises(MeasurementError, match="q jumped"):
+        est.update(1.6e-4, _m(q=0.3 + moved))
+    est.reset()
+    assert est.sample_age_allowance_s == 0.0
+    est.allow_sample_age(0.2)
+    est.update(0.0, _m(q=0.3))
+    est.update(1.6e-4, _m(q=0.3 + moved))
+    with pytest.raises(MeasurementError, match=r"a sample up to 0.2 s old allowed"):
+        est.update(3.2e-4, _m(q=0.3 + moved + est.max_rate_rad_s * 0.25))
+    with pytest.raises(ValueError, match="allowance"):
+        est.allow_sample_age(-1.0)
+
+
 def test_valve_rate_bound_is_the_full_opening_flow(paper):
     v, s = paper.valve, paper.supply
     flow = v.flow_gain_m2_per_s_sqrt_pa * (v.spool_gain_m_per_v * v.u_max_v + v.eps_m) * math.sqrt(

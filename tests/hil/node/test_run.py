@@ -344,3 +344,23 @@ def test_a_commissioning_mistake_faults_the_node_with_what_it_points_at(tmp_path
         before = force.time_s < 1.0
         assert force.values[before].max() < 1.0 and flow.values[before].max() < 1.0
         assert max(force.values[~before].max(), flow.values[flow.time_s >= 1.0].max()) > 1.0
+
+
+@pytest.mark.parametrize("mode, allowed", [("realtime", 0.2), ("lockstep", 0.0)])
+def test_the_estimator_allows_for_a_late_frame_in_real_time_only(tmp_path, mode, allowed):
+    """In real time the rig law's estimator allows for a sample as old as the sensor
+    timeout (a frame that came late), as the plausibility monitor does; lockstep is exact."""
+    from pathlib import Path
+
+    from hil.node.run import prepare_controller_node
+
+    rig = Path(__file__).resolve().parents[3] / "controller" / "scenarios" / "rig.toml"
+    options = NodeOptions(mode=mode, scenario=rig, out=tmp_path, no_rrd=True, sensor_timeout_s=0.2,
+                          duration_s=0.1)
+    prepared = prepare_controller_node(options, emit=lambda text: None)
+    node = prepared.controller
+    for attribute in ("inner", "primary"):                  # the residual monitor, the guard
+        node = getattr(node, attribute, node)
+    assert node.estimator.sample_age_allowance_s == allowed
+    if prepared.telemetry is not None:
+        prepared.telemetry.close()
