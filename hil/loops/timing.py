@@ -18,42 +18,61 @@ class Reservoir(list):
     algorithm R), so the kept ones stay a uniform sample of the run and memory stays flat on a
     long run. The replacement slot comes from a hash of n, the same in every series, so series
     appended once per period together (a tick and its value) stay aligned. ``n``, the exact
-    ``max_value`` and ``sum_value`` cover every value appended (kept from the moment the list
-    is full; before, the list itself has every value); a run shorter than ``capacity`` keeps
-    them all.
+    ``max_value`` and ``sum_value`` cover every value appended (the values that left the list
+    are counted as they leave, so that no append walks it); a run shorter than ``capacity``
+    keeps them all.
     """
 
     def __init__(self, iterable=(), capacity: int = RESERVOIR_CAPACITY) -> None:
         super().__init__(iterable)
         self.capacity = capacity
         self.n = len(self)
-        self.max_value = -math.inf
-        self.sum_value = 0.0
-        self.n_finite = 0
-        if self.n >= capacity:
-            self._start_tracking()
-
-    def _start_tracking(self) -> None:
-        finite = [v for v in self if isinstance(v, (int, float)) and math.isfinite(v)]
-        self.max_value = max(finite, default=-math.inf)
-        self.sum_value = float(sum(finite))
-        self.n_finite = len(finite)
+        self._gone_max = -math.inf        # the finite values no longer in the list: dropped or
+        self._gone_sum = 0.0              # replaced, counted as they leave; the list's own are
+        self._gone_n = 0                  # counted when asked (at the end of a run)
 
     def append(self, value) -> None:
+        # O(1) and no more than a list's append until the list is full. It once took max, sum
+        # and count over the full list in the append that filled it: 12 series of 50,000
+        # values stalled one period of every long real-time run by 146 ms at 50 s, and the
+        # valve's watchdog faulted.
         n = self.n
         self.n = n + 1
         if n < self.capacity:
-            super().append(value)
-            if n + 1 == self.capacity:
-                self._start_tracking()
+            list.append(self, value)
             return
-        if math.isfinite(value):
-            self.max_value = max(self.max_value, value)
-            self.sum_value += value
-            self.n_finite += 1
         j = (((n + 1) * 0x9E3779B97F4A7C15) & 0xFFFFFFFFFFFFFFFF) % (n + 1)
         if j < self.capacity:
-            super().__setitem__(j, value)
+            self._count_gone(self[j])
+            list.__setitem__(self, j, value)
+        else:
+            self._count_gone(value)
+
+    def _count_gone(self, value) -> None:
+        if value - value == 0.0:                     # finite (inf - inf and nan - nan are nan)
+            self._gone_sum += value
+            self._gone_n += 1
+            if value > self._gone_max:
+                self._gone_max = value
+
+    def totals(self) -> tuple[int, float, float]:
+        """(count, sum, max) of the finite values appended (max -inf if none). Walks the
+        list: for the end of a run, not for the loop."""
+        kept = [v for v in self if isinstance(v, (int, float)) and math.isfinite(v)]
+        return (len(kept) + self._gone_n, float(sum(kept)) + self._gone_sum,
+                max(max(kept, default=-math.inf), self._gone_max))
+
+    @property
+    def n_finite(self) -> int:
+        return self.totals()[0]
+
+    @property
+    def sum_value(self) -> float:
+        return self.totals()[1]
+
+    @property
+    def max_value(self) -> float:
+        return self.totals()[2]
 
     def __setitem__(self, key, value) -> None:       # slice assignment (tests) keeps the figures true
         super().__setitem__(key, value)
@@ -70,9 +89,11 @@ def quantiles(values: list[float]) -> dict[str, float]:
         return {"p50": math.nan, "p99": math.nan, "max": math.nan, "mean": math.nan}
     out = {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
            "max": float(a.max()), "mean": float(a.mean())}
-    if isinstance(values, Reservoir) and values.n > len(values) and values.n_finite:
-        out["max"] = float(values.max_value)
-        out["mean"] = values.sum_value / values.n_finite
+    if isinstance(values, Reservoir) and values.n > len(values):
+        count, total, largest = values.totals()
+        if count:
+            out["max"] = float(largest)
+            out["mean"] = total / count
     return out
 
 

@@ -49,3 +49,31 @@ def test_the_longest_stall_is_named_by_what_explains_it():
     assert name_longest_stall(0.052, 0.002, 0.001, p)["where"] == "hub"        # sent on time, came late
     quiet = name_longest_stall(0.0012, 0.0011, 0.0003, p)
     assert quiet["where"] == "none" and quiet["s"] == 0.0012
+
+
+def test_the_append_that_fills_a_reservoir_does_not_walk_it():
+    # it once did (max, sum and count taken over the full list): 12 series of 50,000 values
+    # stalled one period of every long real-time run by 146 ms, and the valve's watchdog faulted
+    import time
+
+    def fill_then_time_last(capacity: int) -> float:
+        r = Reservoir(capacity=capacity)
+        for k in range(capacity - 1):
+            r.append(float(k))
+        t0 = time.perf_counter()
+        r.append(float(capacity))
+        return time.perf_counter() - t0
+
+    small = min(fill_then_time_last(1_000) for _ in range(5))
+    large = min(fill_then_time_last(300_000) for _ in range(5))
+    assert large < 50 * max(small, 1e-7)          # O(1), not O(capacity): the list is 300x longer
+
+
+def test_max_sum_and_count_hold_before_and_after_the_reservoir_fills():
+    r = Reservoir(capacity=100)
+    values = [float(k % 37) for k in range(250)] + [float("nan"), 99.0]
+    for i, v in enumerate(values):
+        r.append(v)
+        seen = [x for x in values[: i + 1] if x == x]
+        assert r.max_value == max(seen) and r.n_finite == len(seen)
+        assert r.sum_value == pytest.approx(sum(seen))
