@@ -58,6 +58,14 @@ PYTHON_LAW_US: dict[tuple[str, str], tuple[float, float | None]] = {
 PYTHON_LAW_MEASURED = "2026-12-21, two rounds interleaved with the compiled law's"
 
 
+def _shipped_rig():
+    """The shipped rig scenario (controller/scenarios/rig.toml), None where it is not installed."""
+    from controller.params import load_scenario, paper_scenario_path
+
+    path = paper_scenario_path().with_name("rig.toml")
+    return load_scenario(path) if path.exists() else None
+
+
 def _percentile(sorted_values: list[float], q: float) -> float:
     return sorted_values[min(len(sorted_values) - 1, int(q * len(sorted_values)))]
 
@@ -240,7 +248,8 @@ def measure_telemetry(scenario, seconds: float, block: int = 250) -> dict[str, f
 def run_benchmark(scenario, seconds: float, *, telemetry: bool = True, campaign_runs: int = 4,
                   emit: Callable[[str], None] = print) -> tuple[list[dict], bool]:
     """``hil benchmark``: :func:`measure` every controller, :func:`measure_offline_loop` ARCBF and
-    PID, :func:`measure_campaign` (``campaign_runs`` runs; 0: skip), then (``telemetry``)
+    PID (on ``scenario`` and, when it is another, on the shipped rig scenario: the closed loop
+    issue 22 aims at 150x real time), :func:`measure_campaign` (``campaign_runs`` runs; 0: skip), then (``telemetry``)
     :func:`measure_telemetry`; ``emit`` gets the report's lines as they are measured.
     Returns the results (as the ``--json`` file holds them) and whether telemetry stayed
     within :data:`TELEMETRY_PERIOD_BUDGET` of a control period."""
@@ -274,15 +283,20 @@ def run_benchmark(scenario, seconds: float, *, telemetry: bool = True, campaign_
                 text += f", law {law_us:6.1f} us -> {r['law_median_us']:5.1f} us " \
                         f"({law_us / r['law_median_us']:.1f}x)"
             emit(text)
-    for name in ("ARCBF", "PID"):
-        loop = measure_offline_loop(scenario, name, seconds)
-        compiled_text = (f"{loop['rtf_compiled']:.0f}x compiled (hil.loops.compiled), "
-                         if math.isfinite(loop["rtf_compiled"]) else
-                         "the compiled loop cannot run this scenario (hil.loops.compiled.eligible), ")
-        emit(f"closed loop as campaigns run it (run_offline, {name}, Case 1, real time per core): "
-             f"{compiled_text}{loop['rtf_recording_off']:.1f}x by the Python loop recording off, "
-             f"{loop['rtf_recording_on']:.1f}x recording on")
-        results.append({"offline_loop": loop})
+    rig = None if scenario.name == "rig" else _shipped_rig()
+    for where, sc in (("", scenario), ("the rig scenario's ", rig)):
+        if sc is None:
+            continue
+        for name in ("ARCBF", "PID"):
+            loop = measure_offline_loop(sc, name, seconds)
+            compiled_text = (f"{loop['rtf_compiled']:.0f}x compiled (hil.loops.compiled), "
+                             if math.isfinite(loop["rtf_compiled"]) else
+                             "the compiled loop cannot run this scenario (hil.loops.compiled.eligible), ")
+            emit(f"{where or ''}closed loop as campaigns run it (run_offline, {name}, Case 1"
+                 + (f", {sc.timing.control_period_s * 1e3:g} ms period" if where else "")
+                 + f", real time per core): {compiled_text}{loop['rtf_recording_off']:.1f}x by the Python "
+                   f"loop recording off, {loop['rtf_recording_on']:.1f}x recording on")
+            results.append({"rig_offline_loop" if where else "offline_loop": loop})
     if campaign_runs:
         c = measure_campaign(campaign_runs)
         emit(f"the robustness campaign's first {c['runs']} runs (20 s each) in one process: "

@@ -1,34 +1,61 @@
-"""The compiled offline loop (issue 22): sensor, law, watches and plant of a whole run in one
-kernel call, for the runs that need no telemetry and no recording rows (campaigns, ``hil
-margins``, ``hil tune``, the study's sweep).
+"""The compiled offline loop (issue 22): sensors, estimator, law, watches and plant of a whole
+run in one kernel call, for the runs that need no telemetry and no recording rows (campaigns,
+``hil margins``, ``hil tune``, the study's sweep).
 
-:func:`closed_loop` is :func:`hil.loops.lockstep.run_lockstep` over the in-process link
+:func:`closed_loop` (the paper's run) and :func:`rig_loop` (everything else it runs: the rig's)
+are :func:`hil.loops.lockstep.run_lockstep` over the in-process link
 (:class:`hil.loops.inprocess.InProcessLink`) with its controller stack
-(:func:`hil.loops.residuals.monitored` over :func:`hil.loops.guard.guarded` over the law),
-period after period, in the same order and with the same kernels the Python loop calls:
+(:func:`hil.loops.residuals.monitored` over :func:`hil.loops.guard.guarded` over the law, the
+estimator in front of it where the scenario has one), period after period, in the same order
+and with the same kernels the Python loop calls:
 
-1. the sample: the plant's state, the acceleration of eq. (5) under the held input
-   (:func:`plant_emulator.kernels.derivatives`), the supply pressure (the ideal sensor set);
+1. the sample: the ideal sensor set (the plant's state, the acceleration of eq. (5) under the
+   held input, :func:`plant_emulator.kernels.derivatives`, the supply pressure) or the rig's
+   (:func:`sensor_measure`, :class:`plant_emulator.sensors.SensorModel` line by line: the
+   encoder's latency and sample instants on the plant's sub-step history, the gyro's latency
+   and bias, the transducers' lag, calibration, white noise and steps), and the valve's spool
+   position where it reports it;
 2. the residual monitor's update on it (``watch``; :class:`hil.loops.residuals.ResidualMonitor`,
    its force balance of eq. (5) and its chamber-1 flow balance of eq. (9) line by line);
-3. the law: :func:`controller.kernels.arc_law` (eqs. 24-45) or :func:`controller.kernels.pid_step`;
+3. the estimator (:func:`controller.kernels.estimator_update`: the Kalman filter or the ESO,
+   the pressure observer on its spool model), then the law: :func:`controller.kernels.arc_law`
+   (eqs. 24-45), the valve-aware law (:func:`controller.kernels.valve_aware_step`, with
+   :meth:`controller.valve_aware.ValveAwareArc.step`'s own checks and spool advance) or
+   :func:`controller.kernels.pid_step`;
 4. the guard's watch (``watch``; :class:`hil.loops.guard.ControllerWatch` line by line);
-5. what the metrics need (t, e = q - q_d, u, saturated, x_v), kept in arrays;
-6. the plant's RK4 over the period (:func:`plant_emulator.kernels.rk4_substeps`), its time put
-   back on the control grid.
+5. what the metrics need (t, e = q - q_d on the true and on the measured angle, u, saturated,
+   x_v), kept in arrays;
+6. the plant over the period: the paper's RK4 (:func:`plant_emulator.kernels.rk4_substeps`) or,
+   with a spool, a transport delay or a sub-step history, :func:`plant_advance_extended`
+   (:meth:`~plant_emulator.plant.HydraulicArmPlant._advance_extended` line by line); its time
+   put back on the control grid.
 
-The metrics are then computed from those arrays by the same functions as the Python loop's
-(:func:`hil.loops.metrics.tracking_metrics`, :func:`~hil.loops.metrics.command_metrics`), and a
-watch's first trip or alarm gets its message from the Python classes' own code; so a run gives
-its metrics, its guard trip and its residual alarm to the last digit either way
-(tests/hil/loops/test_offline_compiled.py holds them equal). numba compiles without
-``fastmath`` (:mod:`controller.jit`).
+The sensors' white noise comes from the model's own ``random.Random``: every sample's draws are
+made before the run by the same calls in the same order (``rng.gauss(0.0, sigma)``, channel by
+channel as :meth:`~plant_emulator.sensors.SensorModel.measure` draws them), so they are the
+same numbers, and the stream is left where the Python loop leaves it (redrawn from its saved
+state up to the sample a run stopped at). Python's ``round`` of the steps is np.rint (both round
+half to even, exactly). The metrics are then computed from the arrays by the same functions as
+the Python loop's (:func:`hil.loops.metrics.tracking_metrics`,
+:func:`~hil.loops.metrics.command_metrics`), and a watch's first trip or alarm and a refusal of
+the estimator or the law get their message from the Python classes' own code; so a run gives
+its metrics, its guard trip, its residual alarm and its MeasurementError to the last digit
+either way (tests/hil/loops/test_offline_compiled.py holds them equal, and the states the run
+leaves: plant, history, sensors' lag and random stream, estimator, law). numba compiles
+without ``fastmath`` (:mod:`controller.jit`).
 
 What it runs (:func:`eligible` says why not, and :func:`hil.loops.offline.run_offline` then
-runs the Python loop): the paper's law or the PID without an estimator in front, the paper's
-sine as the reference (blended or not), the ideal sensor set, the ideal valve (no spool, no
-delay), no fault schedule, the guard ``watch``, ``fault`` (raised after the run, at its trip's
-instant and with its message) or ``off``, the residual monitor ``watch`` or ``off``. The rig scenario (estimator, spool, valve-aware law, transducers) runs the Python loop.
+runs the Python loop): the paper's law (ARCBF, ARCF, ARCB), the valve-aware law and the PID,
+with the Kalman filter or the ESO in front or no estimator, the paper's sine as the reference
+(blended or not), any :class:`~plant_emulator.sensors.SensorModel` set, the ideal valve or the
+spool with its rate limit and transport delay, no fault schedule, the guard ``watch``,
+``fault`` (the run stops at the trip, and its ControllerGuardTrip is raised) or ``off``, the
+residual monitor ``watch`` or ``off``. Not: telemetry, a recording, a fault schedule, a
+fallback that takes over (``pid``, ``hold``), the residual monitor's ``fault`` policy, the other
+estimators (difference, savgol, levant), the motion references (hold, move, table, sequence).
+
+Speed (``hil benchmark``; rig.toml at 1 kHz, Case 1, the residual monitor watching, real time
+per core, both loops in one run): see docs/measurements.md (issue 22's aim is 150x).
 """
 
 from __future__ import annotations
@@ -41,11 +68,13 @@ import numpy as np
 
 from controller import kernels as ck
 from controller.arc import AdaptiveRobustController
+from controller.errors import ArcHilError, MeasurementError
+from controller.estimation import EstimatingController, KalmanEstimator, LinearEso
 from controller.jit import COMPILED, compiled
-from controller.params import SensorParams
 from controller.pid import PidController
 from controller.trajectory import start_from
-from controller.types import Measurement
+from controller.types import Measurement, ValveCommand
+from controller.valve_aware import ValveAwareArc
 from hil.loops.guard import (
     LIMIT_CYCLE_SWINGS,
     PINNED_TRAVEL,
@@ -55,6 +84,9 @@ from hil.loops.guard import (
 )
 from hil.loops.residuals import MAX_GAP_PERIODS, MonitoredController
 from plant_emulator import kernels as pk
+from plant_emulator import sensors as sensor_models
+from plant_emulator.sensors import _INSTANT_SLACK as INSTANT_SLACK
+from plant_emulator.sensors import SensorModel
 
 #: The law's kind in the kernel.
 LAW_ARC, LAW_PID = 0, 1
@@ -76,7 +108,8 @@ E_INDEX, E_LO, E_HI, E_FAR_LO, E_FAR_HI, E_SINCE, E_COUNT = range(7)
 # the residual monitor's parameters (M_*) and state (MS_*)
 (M_ON, M_PERIOD, M_NDIFF, M_NWINDOW, M_NHOLD, M_Q0, M_L13, M_LSQ, M_L2, M_V01, M_V02, M_A1, M_A2,
  M_MGL, M_J, M_B0, M_SIGMA0, M_SIGMA2, M_ULOAD, M_DVISC, M_FIXED, M_FNOISE, M_PS, M_PR, M_EPS,
- M_KI, M_KQ, M_CT, M_INVBETA, M_UFLOW, M_DINVBETA, M_DCT, M_SNOISE, M_CNOISE, M_COUNT) = range(35)
+ M_KI, M_KQ, M_CT, M_INVBETA, M_UFLOW, M_DINVBETA, M_DCT, M_SNOISE, M_CNOISE, M_FLOWOK,
+ M_COUNT) = range(36)
 (MS_HAS_T, MS_TLAST, MS_HHEAD, MS_HLEN, MS_WHEAD, MS_WLEN, MS_FLOW, MS_ABS, MS_LEAK, MS_NF, MS_NV,
  MS_ALARM, MS_ALARM_T, MS_F0, MS_F1, MS_F2, MS_F3, MS_F4, MS_F5, MS_F6, MS_F7,
  MS_STROKE, MS_FLOWSTROKE, MS_V1, MS_COUNT) = range(25)
@@ -93,7 +126,8 @@ def _drop_stale_cache() -> None:
     from pathlib import Path
 
     here = Path(__file__).resolve()
-    digest = hashlib.sha256(b"".join(Path(m.__file__).read_bytes() for m in (ck, pk))).hexdigest()
+    digest = hashlib.sha256(b"".join(Path(m.__file__).read_bytes()
+                                     for m in (ck, pk, sensor_models))).hexdigest()
     cache = here.parent / "__pycache__"
     stamp = cache / f"{here.stem}.kernels-digest"
     try:
@@ -143,9 +177,18 @@ def _force(q, dq, ddq, p1, p2, lever, M, PD):
 
 @compiled
 def monitor_update(t, q, p1, p2, ps, u_prev, M, PD, MS, H, WB):
-    """One period of the residual monitor (ResidualMonitor.update with the valve's spool
-    unreported, x_v = k_i u of the command that acted); returns the first alarm's code or 0.
-    ``H``: the angles' ring (t, q, P1, P2, dx_p/dq), ``WB``: the flow window's ring."""
+    """:func:`monitor_update_at` with the valve's spool unreported (x_v = k_i u of the command
+    that acted)."""
+    return monitor_update_at(t, q, p1, p2, ps, math.nan, u_prev, M, PD, MS, H, WB)
+
+
+@compiled
+def monitor_update_at(t, q, p1, p2, ps, x_v_m, u_prev, M, PD, MS, H, WB):
+    """One period of the residual monitor (ResidualMonitor.update): the sample (q, P1, P2, Ps as
+    measured, NaN channels not used; ``x_v_m`` the valve's reported spool position, NaN: none,
+    then k_i u of the command that acted where the design has no spool, else no flow balance);
+    returns the first alarm's code or 0. ``H``: the angles' ring (t, q, P1, P2, dx_p/dq),
+    ``WB``: the flow window's ring."""
     if not math.isfinite(q + p1 + p2):
         return ALARM_NONE
     if MS[MS_HAS_T] != 0.0 and t <= MS[MS_TLAST]:
@@ -216,7 +259,11 @@ def monitor_update(t, q, p1, p2, ps, u_prev, M, PD, MS, H, WB):
         MS[MS_ALARM_T] = t
         return ALARM_FORCE
     # the flow balance of chamber 1 over the window (the spool unreported: k_i u)
-    x_v = M[M_KI] * u_prev
+    x_v = x_v_m
+    if x_v != x_v:
+        if M[M_FLOWOK] == 0.0:
+            return ALARM_NONE
+        x_v = M[M_KI] * u_prev
     a1 = M[M_A1]
     x_p = (v1 - M[M_V01]) / a1
     if ps != ps:
@@ -428,15 +475,503 @@ def closed_loop(n_steps, period, substeps, law, PP, X, P, S, O, R, G, I, Q,
     return DONE, n_steps
 
 
+# --------------------------------------------------------------------------- the rig's loop
+
+#: The law's kind in :func:`rig_loop` besides LAW_ARC and LAW_PID: the valve-aware law.
+LAW_VALVE_AWARE = 2
+#: Where :func:`rig_loop` stopped (its first return value): the run finished, a sensor's value
+#: could not be rounded (Python's round raises), the estimator refused the sample, the law
+#: refused it, the guard tripped with the ``fault`` policy, the valve's command queue overflowed.
+(STOP_DONE, STOP_SENSOR, STOP_ESTIMATOR, STOP_LAW, STOP_TRIP, STOP_QUEUE) = range(6)
+#: The valve-aware law's own refusal (its step's "time went backwards", before its kernel).
+VA_TIME_BACKWARDS = 20
+
+# the plant beyond the paper's valve (XP_*: parameters, XS_*: state) and its rings
+(XP_EXT, XP_SPOOL, XP_WN2, XP_CDAMP, XP_VMAX, XP_DELAY, XP_HIST, XP_KI, XP_REPORTED,
+ XP_COUNT) = range(10)
+(XS_XV, XS_VV, XS_UA, XS_QHEAD, XS_QLEN, XS_HHEAD, XS_HLEN, XS_HCOUNT, XS_COUNT) = range(9)
+#: Columns of the plant's sub-step history (:data:`plant_emulator.plant.HISTORY_FIELDS`).
+HB_T, HB_Q, HB_DQ, HB_P1, HB_P2, HB_XV = range(6)
+
+# the sensor model (SN_*: parameters, SS_*: state; D: the noise draws, one row a sample)
+(SN_IDEAL, SN_HAS_DQ, SN_HAS_DDQ, SN_HAS_PS, SN_QSTEP, SN_QLAT, SN_QPER, SN_QNOW, SN_DQLAT,
+ SN_TAU, SN_HISTORY, SN_CAL, SN_OFF1, SN_OFF2, SN_OFFS, SN_GAIN1, SN_GAIN2, SN_GAINS, SN_BIAS,
+ SN_DRAW_Q, SN_DRAW_DQ, SN_DRAW_DDQ, SN_DRAW_P, SN_DRAW_PS, SN_RSTEP, SN_ASTEP, SN_PSTEP,
+ SN_COUNT) = range(28)
+(SS_STARTED, SS_SEEN, SS_T0, SS_U1, SS_U2, SS_Y1, SS_Y2, SS_DT, SS_A, SS_C, SS_GAPS, SS_ERR,
+ SS_COUNT) = range(13)
+#: The sensor channels in the order the white noise is drawn (D's columns).
+CH_Q, CH_DQ, CH_DDQ, CH_P1, CH_P2, CH_PS = range(6)
+
+# the valve-aware law's step beyond its arrays (LV_*) and the loop's carried values (LX_*)
+(LV_INVERT, LV_FEEDBACK, LV_CKI, LV_CKQ, LV_CSEPS, LV_DELAY, LV_PERIOD, LV_HAS_T, LV_T,
+ LV_HAS_CMD, LV_U, LV_SAT, LV_TLAW, LV_COUNT) = range(14)
+#: LX_RAW, LX_LAW, LX_LAST: 7 values each, (q, dq, ddq, P1, P2, Ps, x_v) of the sample, of the
+#: law's input at the step that stopped, and of the last law input it stepped with.
+(LX_UEST, LX_UMON, LX_STOP_TRIP, LX_T, LX_TEST) = range(5)
+LX_RAW, LX_LAW, LX_LAST = 5, 12, 19
+LX_COUNT = 26
+
+
+@compiled
+def _round_to(value, step):
+    """``round(value / step) * step`` as Python computes it (round half to even; an exact
+    operation, so np.rint gives the same integer; + 0.0: Python's int 0 has no sign). Returns
+    (value, whether it was finite: Python's round raises on NaN and infinity)."""
+    x = value / step
+    if not math.isfinite(x):
+        return value, False
+    return (np.rint(x) + 0.0) * step, True
+
+
+@compiled
+def _history_at(HB, head, n, s, col, SS):
+    """SensorModel._at on the ring ``HB`` (oldest at ``head``, ``n`` entries): q (``col``
+    HB_Q, cubic Hermite with dq) or dq (HB_DQ, linear) at plant time ``s``."""
+    cap = HB.shape[0]
+    last = (head + n - 1) % cap
+    if s >= HB[last, HB_T]:
+        return HB[last, col]
+    i = -1
+    while -i < n and HB[(head + n + i - 1) % cap, HB_T] > s:
+        i -= 1
+    if -i >= n:                                   # s is at or before the oldest entry
+        if s < HB[head, HB_T] and HB[head, HB_T] > 0.0:
+            SS[SS_GAPS] += 1.0
+        return HB[head, col]
+    e0 = (head + n + i - 1) % cap
+    e1 = (head + n + i) % cap
+    dt = HB[e1, HB_T] - HB[e0, HB_T]
+    th = (s - HB[e0, HB_T]) / dt
+    if th < INSTANT_SLACK:
+        return HB[e0, col]
+    if th > 1.0 - INSTANT_SLACK:
+        return HB[e1, col]
+    if col == HB_DQ:
+        return HB[e0, HB_DQ] + th * (HB[e1, HB_DQ] - HB[e0, HB_DQ])
+    one = 1.0 - th
+    return ((1.0 + 2.0 * th) * one * one * HB[e0, HB_Q] + th * one * one * dt * HB[e0, HB_DQ]
+            + th * th * (3.0 - 2.0 * th) * HB[e1, HB_Q] - th * th * one * dt * HB[e1, HB_DQ])
+
+
+@compiled
+def _lagged(HB, head, n, count, SN, SS):
+    """SensorModel._lagged on the ring: (P1, P2) through the transducers' first-order lag,
+    brought up to the newest sub-step."""
+    cap = HB.shape[0]
+    if SS[SS_STARTED] == 0.0:                     # the first sample of this plant: settled
+        SS[SS_STARTED] = 1.0
+        SS[SS_SEEN] = count - n + 1
+        SS[SS_T0] = HB[head, HB_T]
+        SS[SS_U1] = HB[head, HB_P1]
+        SS[SS_U2] = HB[head, HB_P2]
+        SS[SS_Y1] = HB[head, HB_P1]
+        SS[SS_Y2] = HB[head, HB_P2]
+    new = int(count - SS[SS_SEEN])
+    if new > n:
+        SS[SS_GAPS] += 1.0
+        new = n
+    if new > 0:
+        tau = SN[SN_TAU]
+        t0 = SS[SS_T0]
+        u1 = SS[SS_U1]
+        u2 = SS[SS_U2]
+        y1 = SS[SS_Y1]
+        y2 = SS[SS_Y2]
+        for p in range(n - new, n):
+            e = (head + p) % cap
+            t1 = HB[e, HB_T]
+            v1 = HB[e, HB_P1]
+            v2 = HB[e, HB_P2]
+            dt = t1 - t0
+            if dt <= 0.0:
+                t0 = t1
+                u1 = v1
+                u2 = v2
+                continue
+            if dt != SS[SS_DT]:
+                a = math.exp(-dt / tau)
+                SS[SS_DT] = dt
+                SS[SS_A] = a
+                SS[SS_C] = tau / dt * (1.0 - a)
+            a = SS[SS_A]
+            c = SS[SS_C]
+            y1 = v1 + (y1 - u1) * a - (v1 - u1) * c
+            y2 = v2 + (y2 - u2) * a - (v2 - u2) * c
+            t0 = t1
+            u1 = v1
+            u2 = v2
+        SS[SS_T0] = t0
+        SS[SS_U1] = u1
+        SS[SS_U2] = u2
+        SS[SS_Y1] = y1
+        SS[SS_Y2] = y2
+        SS[SS_SEEN] = count
+    return SS[SS_Y1], SS[SS_Y2]
+
+
+@compiled
+def sensor_measure(t, q, dq, acc, p1, p2, ps, draws, HB, head, n, count, SN, SS):
+    """SensorModel.measure: the sample (q, dq, ddq, P1, P2, Ps) of the plant at grid time ``t``
+    (its state q..P2, its acceleration ``acc``, supply Ps, its sub-step history in ``HB``),
+    ``draws`` this sample's white noise (D's row: drawn beforehand from the model's own
+    ``random.Random``, in its order). Returns (0 or 1 + the channel whose rounding Python's
+    round refuses, its value in SS_ERR; then the six values)."""
+    nan = math.nan
+    if SN[SN_IDEAL] != 0.0:
+        return 0, q, dq, acc, p1, p2, ps
+    if SN[SN_HISTORY] != 0.0:
+        if SN[SN_QNOW] == 0.0:
+            s = t - SN[SN_QLAT]
+            if SN[SN_QPER] > 0.0:
+                s = math.floor(s / SN[SN_QPER] + INSTANT_SLACK) * SN[SN_QPER]
+            q = _history_at(HB, head, n, s, HB_Q, SS)
+        if SN[SN_DQLAT] > 0.0:
+            dq = _history_at(HB, head, n, t - SN[SN_DQLAT], HB_DQ, SS)
+        if SN[SN_TAU] > 0.0:
+            p1, p2 = _lagged(HB, head, n, count, SN, SS)
+    if SN[SN_HAS_DQ] != 0.0 and SN[SN_BIAS] != 0.0:
+        dq += SN[SN_BIAS]
+    if SN[SN_CAL] != 0.0:
+        p1 = SN[SN_OFF1] + (1.0 + SN[SN_GAIN1]) * p1
+        p2 = SN[SN_OFF2] + (1.0 + SN[SN_GAIN2]) * p2
+        ps = SN[SN_OFFS] + (1.0 + SN[SN_GAINS]) * ps
+    # the channels in the order the noise is drawn (q, dq, ddq, P1, P2, Ps)
+    if SN[SN_DRAW_Q] != 0.0:
+        q += draws[CH_Q]
+    if SN[SN_QSTEP] > 0.0:
+        q, ok = _round_to(q, SN[SN_QSTEP])
+        if not ok:
+            SS[SS_ERR] = q
+            return 1 + CH_Q, q, dq, acc, p1, p2, ps
+    m_dq = nan
+    if SN[SN_HAS_DQ] != 0.0:
+        m_dq = dq
+        if SN[SN_DRAW_DQ] != 0.0:
+            m_dq += draws[CH_DQ]
+        if SN[SN_RSTEP] > 0.0:
+            m_dq, ok = _round_to(m_dq, SN[SN_RSTEP])
+            if not ok:
+                SS[SS_ERR] = m_dq
+                return 1 + CH_DQ, q, m_dq, acc, p1, p2, ps
+    m_ddq = nan
+    if SN[SN_HAS_DDQ] != 0.0:
+        m_ddq = acc
+        if SN[SN_DRAW_DDQ] != 0.0:
+            m_ddq += draws[CH_DDQ]
+        if SN[SN_ASTEP] > 0.0:
+            m_ddq, ok = _round_to(m_ddq, SN[SN_ASTEP])
+            if not ok:
+                SS[SS_ERR] = m_ddq
+                return 1 + CH_DDQ, q, m_dq, m_ddq, p1, p2, ps
+    if SN[SN_DRAW_P] != 0.0:
+        p1 += draws[CH_P1]
+    if SN[SN_PSTEP] > 0.0:
+        p1, ok = _round_to(p1, SN[SN_PSTEP])
+        if not ok:
+            SS[SS_ERR] = p1
+            return 1 + CH_P1, q, m_dq, m_ddq, p1, p2, ps
+    if SN[SN_DRAW_P] != 0.0:
+        p2 += draws[CH_P2]
+    if SN[SN_PSTEP] > 0.0:
+        p2, ok = _round_to(p2, SN[SN_PSTEP])
+        if not ok:
+            SS[SS_ERR] = p2
+            return 1 + CH_P2, q, m_dq, m_ddq, p1, p2, ps
+    m_ps = nan
+    if SN[SN_HAS_PS] != 0.0:
+        m_ps = ps
+        if SN[SN_DRAW_PS] != 0.0:
+            m_ps += draws[CH_PS]
+        if SN[SN_PSTEP] > 0.0:
+            m_ps, ok = _round_to(m_ps, SN[SN_PSTEP])
+            if not ok:
+                SS[SS_ERR] = m_ps
+                return 1 + CH_PS, q, m_dq, m_ddq, p1, p2, m_ps
+    return 0, q, m_dq, m_ddq, p1, p2, m_ps
+
+
+@compiled
+def _history_append(HB, XS, t, q, dq, p1, p2, xv):
+    cap = HB.shape[0]
+    head = int(XS[XS_HHEAD])
+    n = int(XS[XS_HLEN])
+    if n < cap:
+        pos = (head + n) % cap
+        XS[XS_HLEN] = n + 1
+    else:
+        pos = head
+        XS[XS_HHEAD] = (head + 1) % cap
+    HB[pos, HB_T] = t
+    HB[pos, HB_Q] = q
+    HB[pos, HB_DQ] = dq
+    HB[pos, HB_P1] = p1
+    HB[pos, HB_P2] = p2
+    HB[pos, HB_XV] = xv
+    XS[XS_HCOUNT] += 1.0
+
+
+@compiled
+def plant_advance_extended(t, q, dq, p1, p2, z, u, h, substeps, XP, XS, PQ, HB, PP):
+    """HydraulicArmPlant._advance_extended over one period from grid time ``t`` with ``u``
+    given: the transport delay's queue (``PQ``: (plant time to apply it, u), a ring), the
+    spool's 7-state RK4 or the arm's 5 at x_v = k_i u_applied, the sub-step history. Returns
+    (q, dq, P1, P2, z, clamps of P1, clamps of P2, whether the queue had room)."""
+    half = 0.5 * h
+    qcap = PQ.shape[0]
+    qhead = int(XS[XS_QHEAD])
+    qlen = int(XS[XS_QLEN])
+    if XP[XP_DELAY] > 0.0:
+        last = PQ[(qhead + qlen - 1) % qcap, 1] if qlen > 0 else XS[XS_UA]
+        if u != last:
+            if qlen >= qcap:
+                return q, dq, p1, p2, z, 0, 0, False
+            pos = (qhead + qlen) % qcap
+            PQ[pos, 0] = t + XP[XP_DELAY]
+            PQ[pos, 1] = u
+            qlen += 1
+        ua = XS[XS_UA]
+    else:
+        ua = u
+    ki = XP[XP_KI]
+    spool_on = XP[XP_SPOOL] != 0.0
+    history = XP[XP_HIST] != 0.0
+    wn2 = XP[XP_WN2]
+    c_damp = XP[XP_CDAMP]
+    vmax = XP[XP_VMAX]
+    xv = XS[XS_XV]
+    vv = XS[XS_VV]
+    n1 = 0
+    n2 = 0
+    for _ in range(substeps):
+        while qlen > 0 and PQ[qhead, 0] <= t + half:
+            ua = PQ[qhead, 1]
+            qhead = (qhead + 1) % qcap
+            qlen -= 1
+        xc = ki * ua
+        if spool_on:
+            q, dq, p1, p2, z, xv, vv, c1, c2 = pk.rk4_spool_substep(t, q, dq, p1, p2, z, xv, vv, xc, h,
+                                                                    wn2, c_damp, vmax, PP)
+            t += h
+        else:
+            xv = xc
+            t, q, dq, p1, p2, z, c1, c2 = pk.rk4_substeps(t, q, dq, p1, p2, z, xv, h, 1, PP)
+        n1 += c1
+        n2 += c2
+        if history:
+            _history_append(HB, XS, t, q, dq, p1, p2, xv)
+    XS[XS_QHEAD] = qhead
+    XS[XS_QLEN] = qlen
+    XS[XS_UA] = ua
+    XS[XS_XV] = xv
+    XS[XS_VV] = vv
+    return q, dq, p1, p2, z, n1, n2, True
+
+
+@compiled
+def _spool_position(u_held, XP, XS):
+    """HydraulicArmPlant.spool_position_m: the spool's state, k_i times the applied command
+    (a delay, a history), or k_i u."""
+    if XP[XP_SPOOL] != 0.0:
+        return XS[XS_XV]
+    if XP[XP_EXT] != 0.0:
+        return XP[XP_KI] * XS[XS_UA]
+    return XP[XP_KI] * u_held
+
+
+@compiled
+def rig_loop(n_steps, period, substeps, law, estimate, PP, X, XP, XS, PQ, HB, SN, SS, D,
+             P, S, O, R, SPL, CF, PX, PV, V, LV, G, I, Q,
+             EP, ES, CP, OB, SPE, LS, LX,
+             W, WS, E, C, M, PD, MS, H, WB,
+             out_t, out_e, out_em, out_u, out_sat, out_x):
+    """``n_steps`` periods of the offline loop on any plant, sensor set and estimator of the
+    compiled kinds (the module docstring's steps, with the sensor model's sample, the estimator
+    in front of the law and the valve-aware law).
+
+    ``X`` the plant's (t, q, dq, P1, P2, z, u, k_i, Ps, P1's clamps, -, P2's clamps), ``XP, XS,
+    PQ, HB`` its spool, delay queue and history; ``SN, SS, D`` the sensor model and its noise;
+    ``P, S, O, R`` the ARC's arrays (and ``SPL, CF, PX, PV, V, LV`` the valve-aware law's) or
+    ``G, I, Q, R`` the PID's; ``EP, ES, CP, OB, SPE, LS`` the estimator's (``estimate`` 1) and
+    ``LX`` what the loop carries between periods (the commands each wrapper holds, the failing
+    sample). Returns (STOP_*, the law's or the estimator's code, the step)."""
+    t = X[0]
+    q = X[1]
+    dq = X[2]
+    p1 = X[3]
+    p2 = X[4]
+    z = X[5]
+    u_held = X[6]
+    ki = X[7]
+    ps = X[8]
+    clamps1 = 0
+    clamps2 = 0
+    h = period / substeps
+    guard_on = W[W_ON] != 0.0
+    monitor_on = M[M_ON] != 0.0
+    extended = XP[XP_EXT] != 0.0
+    reported = XP[XP_REPORTED] != 0.0
+    need_acc = SN[SN_IDEAL] != 0.0 or SN[SN_HAS_DDQ] != 0.0
+    stop = STOP_DONE
+    code = 0
+    steps = n_steps
+    for k in range(n_steps):
+        # the sample (InProcessLink.read)
+        x_pos = _spool_position(u_held, XP, XS)
+        acc = 0.0
+        if need_acc:
+            acc = pk.derivatives(t, q, dq, p1, p2, z, x_pos if extended else ki * u_held, PP)[1]
+        sc, mq, mdq, mddq, mp1, mp2, mps = sensor_measure(
+            t, q, dq, acc, p1, p2, ps, D[k], HB, int(XS[XS_HHEAD]), int(XS[XS_HLEN]), XS[XS_HCOUNT], SN, SS)
+        x_v_m = x_pos if reported else math.nan
+        LX[LX_T] = t
+        LX[LX_RAW] = mq
+        LX[LX_RAW + 1] = mdq
+        LX[LX_RAW + 2] = mddq
+        LX[LX_RAW + 3] = mp1
+        LX[LX_RAW + 4] = mp2
+        LX[LX_RAW + 5] = mps
+        LX[LX_RAW + 6] = x_v_m
+        if sc != 0:
+            stop = STOP_SENSOR
+            code = sc
+            steps = k
+            break
+        # the residual monitor, on the sample as measured
+        if monitor_on and MS[MS_ALARM] == ALARM_NONE:
+            monitor_update_at(t, mq, mp1, mp2, mps, x_v_m, LX[LX_UMON], M, PD, MS, H, WB)
+        # the estimator in front of the law
+        lq = mq
+        ldq = mdq
+        lddq = mddq
+        lp1 = mp1
+        lp2 = mp2
+        lps = mps
+        if estimate != 0:
+            ec = ck.estimator_update(t, mq, mdq, mddq, mp1, mp2, mps, x_v_m, LX[LX_UEST], EP, ES, CP, OB,
+                                     SPE, LS)
+            if ec != 0:
+                stop = STOP_ESTIMATOR
+                code = ec
+                steps = k
+                break
+            ldq = ES[ck.ES_OUT_DQ]
+            lddq = ES[ck.ES_OUT_DDQ]
+            lp1 = ES[ck.ES_OUT_P1]
+            lp2 = ES[ck.ES_OUT_P2]
+            lps = ES[ck.ES_OUT_PS]
+        LX[LX_TEST] = t
+        LX[LX_LAW] = lq
+        LX[LX_LAW + 1] = ldq
+        LX[LX_LAW + 2] = lddq
+        LX[LX_LAW + 3] = lp1
+        LX[LX_LAW + 4] = lp2
+        LX[LX_LAW + 5] = lps
+        LX[LX_LAW + 6] = x_v_m
+        # the law
+        saturated = False
+        u = 0.0
+        if law == LAW_ARC:
+            code, u, saturated, _u_unsat = ck.arc_law(t, lq, ldq, lddq, lp1, lp2, 0.0, 0.0, 0.0, 0.0,
+                                                     True, P, S, O, R)
+            q_d = O[ck.O_QD]
+        elif law == LAW_PID:
+            code, u, saturated = ck.pid_step(t, lq, ldq, 0.0, 0.0, G, I, Q, R)
+            q_d = Q[ck.Q_QD]
+        else:                                       # ValveAwareArc.step
+            code = ck.check_measurement(lq, ldq, lddq, lp1, lp2, P)
+            held = False
+            advance = 0
+            if code == 0 and LV[LV_HAS_T] != 0.0:
+                dt = t - LV[LV_T]
+                if dt < 0.0:
+                    code = VA_TIME_BACKWARDS
+                elif dt == 0.0 and LV[LV_HAS_CMD] != 0.0:
+                    held = True
+                    u = LV[LV_U]
+                    saturated = LV[LV_SAT] != 0.0
+                elif dt > 0.0:
+                    advance = ck._round_half_even(dt / LV[LV_PERIOD])
+                    if advance < 1:
+                        advance = 1
+            if code == 0 and not held:
+                LV[LV_HAS_T] = 1.0
+                LV[LV_T] = t
+                d = int(LV[LV_DELAY])
+                t_law = t + d * LV[LV_PERIOD] if d else t
+                LV[LV_TLAW] = t_law
+                code, u, saturated = ck.valve_aware_step(
+                    advance, t, t_law, lq, ldq, lddq, lp1, lp2, x_v_m, 0.0, 0.0, 0.0, 0.0, 0.0,
+                    LV[LV_INVERT] != 0.0, LV[LV_FEEDBACK], LV[LV_CKI], LV[LV_CKQ], LV[LV_CSEPS],
+                    P, S, O, SPL, CF, PX, PV, V, R)
+                if code == 0:
+                    LV[LV_HAS_CMD] = 1.0
+                    LV[LV_U] = u
+                    LV[LV_SAT] = 1.0 if saturated else 0.0
+            q_d = V[ck.V_QD]
+        if code != 0:
+            stop = STOP_LAW
+            steps = k
+            break
+        LX[LX_UEST] = u
+        for j in range(7):
+            LX[LX_LAST + j] = LX[LX_LAW + j]
+        if guard_on and WS[WS_TRIP] == TRIP_NONE:
+            found = watch_update(t, u, saturated, W, WS, E, C, S)
+            if found != TRIP_NONE:
+                WS[WS_TRIP] = found
+                WS[WS_TRIP_T] = t
+                WS[WS_TRIP_SHARE] = WS[WS_SHARE]
+                WS[WS_TRIP_UMEAN] = WS[WS_UMEAN]
+                if LX[LX_STOP_TRIP] != 0.0:     # the fault policy: the guard raises here
+                    stop = STOP_TRIP
+                    steps = k
+                    break
+        LX[LX_UMON] = u
+        out_t[k] = t
+        out_e[k] = q - q_d
+        out_em[k] = mq - q_d
+        out_u[k] = u
+        out_sat[k] = 1.0 if saturated else 0.0
+        out_x[k] = x_pos
+        # the plant over the period (InProcessLink.write)
+        u_held = u
+        if extended:
+            q, dq, p1, p2, z, n1, n2, room = plant_advance_extended(t, q, dq, p1, p2, z, u, h, substeps,
+                                                                   XP, XS, PQ, HB, PP)
+            if not room:
+                stop = STOP_QUEUE
+                steps = k
+                break
+        else:
+            _t, q, dq, p1, p2, z, n1, n2 = pk.rk4_substeps(t, q, dq, p1, p2, z, ki * u, h, substeps, PP)
+        clamps1 += n1
+        clamps2 += n2
+        t = (k + 1) * period            # plant time on the control grid (InProcessLink.write)
+    X[0] = t
+    X[1] = q
+    X[2] = dq
+    X[3] = p1
+    X[4] = p2
+    X[5] = z
+    X[6] = u_held
+    X[9] = clamps1
+    X[11] = clamps2
+    return stop, code, steps
+
+
 # --------------------------------------------------------------------------- Python side
 
 
-def _unwrap(controller: Any) -> tuple[Any, GuardedController | None, MonitoredController | None]:
+def _unwrap(controller: Any):
+    """(the law, its guard, the residual monitor, the estimator's wrapper), None where absent."""
     monitor = controller if isinstance(controller, MonitoredController) else None
     inner = monitor.inner if monitor is not None else controller
     guard = inner if isinstance(inner, GuardedController) else None
-    law = guard.primary if guard is not None else inner
-    return law, guard, monitor
+    primary = guard.primary if guard is not None else inner
+    estimating = primary if isinstance(primary, EstimatingController) else None
+    law = estimating.controller if estimating is not None else primary
+    return law, guard, monitor, estimating
 
 
 def eligible(controller: Any, link: Any, *, telemetry: Any = None, record: bool = False) -> str | None:
@@ -445,9 +980,12 @@ def eligible(controller: Any, link: Any, *, telemetry: Any = None, record: bool 
         return "telemetry is on"
     if record:
         return "a recording is asked for"
-    law, guard, monitor = _unwrap(controller)
-    if type(law) not in (AdaptiveRobustController, PidController):
-        return f"the law is a {type(law).__name__} (an estimator, the valve-aware law)"
+    law, guard, monitor, estimating = _unwrap(controller)
+    if type(law) not in (AdaptiveRobustController, ValveAwareArc, PidController):
+        return f"the law is a {type(law).__name__}"
+    if estimating is not None and type(estimating.estimator) not in (KalmanEstimator, LinearEso):
+        return (f"the estimator is {estimating.estimator.name!r} (compiled: the Kalman filter and "
+                f"the ESO)")
     if guard is not None and guard.policy not in ("watch", "fault"):
         return f"the guard's policy is {guard.policy!r} (a fallback takes over)"
     if monitor is not None and monitor.policy != "watch":
@@ -455,11 +993,13 @@ def eligible(controller: Any, link: Any, *, telemetry: Any = None, record: bool 
     if getattr(link, "injector", None) is not None:
         return "a fault schedule"
     plant = link.plant
-    if plant._extended or plant.history is not None:
-        return "the plant has a spool, a delay or a history"
     sensors = link.sensors
-    if type(sensors).__name__ != "SensorModel" or sensors.params != SensorParams(seed=sensors.params.seed):
-        return "the sensors are not the ideal set"
+    if type(sensors) is not SensorModel:
+        return f"the sensor model is a {type(sensors).__name__}"
+    if sensors._needs_history and (plant.history is None or plant.history_window_s < sensors._history_s):
+        return "the plant keeps less sub-step history than its sensors read"
+    if sensors._lag_plant is not None and sensors._lag_plant is not plant:
+        return "the sensor model follows another plant"
     if plant.t != 0.0 or law._reference is not None:
         return "the run does not start at t = 0"
     q0 = plant.state[0]
@@ -467,6 +1007,13 @@ def eligible(controller: Any, link: Any, *, telemetry: Any = None, record: bool 
     if R[ck.R_KIND] == ck.R_PYTHON:
         return "the reference is not the paper's sine"
     return None
+
+
+def _paper_like(law: Any, estimating: Any, link: Any) -> bool:
+    """Whether :func:`closed_loop` (the paper's: ideal sensors, valve and plant, no estimator)
+    runs it; else :func:`rig_loop`."""
+    return (estimating is None and type(law) is not ValveAwareArc and not link.plant._extended
+            and link.sensors._ideal)
 
 
 def _guard_arrays(guard: GuardedController | None, period_s: float):
@@ -509,6 +1056,7 @@ def _monitor_arrays(monitor: MonitoredController | None, scenario):
     M[M_PS], M[M_PR], M[M_EPS], M[M_KI], M[M_KQ], M[M_CT] = m._ps, m._pr, m._eps, m._ki, m._kq, m._ct
     M[M_INVBETA], M[M_UFLOW], M[M_DINVBETA], M[M_DCT] = m._inv_beta, m._u_flow, m._d_inv_beta, m._d_ct
     M[M_SNOISE], M[M_CNOISE] = m._stroke_noise, m._compress_noise
+    M[M_FLOWOK] = 1.0 if m._flow_usable else 0.0
     # the design's friction shape as the plant's kernels take it (friction_n only reads it)
     PD = pk.pack_parameters(scenario, scenario.supply.supply_pressure_pa)
     return M, PD, MS, np.zeros((2 * m._n_diff + 1, 5)), np.zeros((m._n_window + 1, 5))
@@ -561,18 +1109,29 @@ class CompiledRun:
 
 def run(controller: Any, link: Any, n_steps: int, scenario: Any) -> CompiledRun:
     """``n_steps`` periods of ``controller`` on ``link`` (an :class:`InProcessLink` at t = 0) in
-    one call of :func:`closed_loop` (``scenario``: the controller's, its design model); afterwards the controller, its guard and monitor and the
-    plant are where the Python loop leaves them (the law's state, the trip, the alarm, the
-    plant's state and clamp count).
+    one kernel call (``scenario``: the controller's, its design model): :func:`closed_loop` for
+    the paper's run, :func:`rig_loop` for the rest; afterwards the controller, its estimator,
+    guard and monitor, the sensor model and the plant are where the Python loop leaves them
+    (the law's and the estimator's state, the trip, the alarm, the plant's state, spool, delay
+    queue, history and clamp count, the sensors' lag and their random stream).
 
     Raises:
         ValueError: :func:`eligible` says no.
-        MeasurementError: what the law raises at the step it refuses (as its ``step`` would).
+        MeasurementError: what the estimator or the law raises at the step it refuses (as their
+            ``update`` and ``step`` would); what Python's ``round`` raises on a sensor value that
+            is not finite.
+        ControllerGuardTrip: the guard tripped with the ``fault`` policy.
     """
     why = eligible(controller, link)
     if why is not None:
         raise ValueError(f"the compiled loop cannot run this: {why}")
-    law, guard, monitor = _unwrap(controller)
+    law, guard, monitor, estimating = _unwrap(controller)
+    if _paper_like(law, estimating, link):
+        return _run_paper(law, guard, monitor, link, n_steps, scenario)
+    return _run_rig(law, guard, monitor, estimating, link, n_steps, scenario)
+
+
+def _run_paper(law, guard, monitor, link, n_steps: int, scenario) -> CompiledRun:
     plant = link.plant
     q, dq, p1, p2, z = plant.state
     ps = plant.supply_pressure_pa
@@ -585,7 +1144,6 @@ def run(controller: Any, link: Any, n_steps: int, scenario: Any) -> CompiledRun:
         G = I = Q = np.zeros(1)
     else:
         if not (math.isfinite(first.q_rad) and math.isfinite(first.dq_rad_s)):
-            from controller.errors import MeasurementError
             raise MeasurementError(f"PID: measurement is not finite: {first}")
         law._anchor(0.0, first.q_rad)
         kind, G, I, Q, R = LAW_PID, law._G, law._I, law._Q, law._R
@@ -620,8 +1178,289 @@ def run(controller: Any, link: Any, n_steps: int, scenario: Any) -> CompiledRun:
         m = Measurement(float(X[1]), float(X[2]), float(X[10]), float(X[3]), float(X[4]), ps)
         if kind == LAW_ARC:
             law._raise(int(code), t, m)
-        from controller.errors import MeasurementError
         if code == ck.NOT_FINITE:
             raise MeasurementError(f"PID: measurement is not finite: {m}")
         raise MeasurementError(f"PID: time went backwards ({float(I[ck.I_TPREV])} -> {t})")
     return CompiledRun(*out)
+
+
+def _plant_arrays(plant, link):
+    """The plant beyond the paper's valve: (XP, XS, PQ, HB) of :func:`rig_loop`."""
+    XP = np.zeros(XP_COUNT)
+    XS = np.zeros(XS_COUNT)
+    XP[XP_EXT] = 1.0 if plant._extended else 0.0
+    XP[XP_SPOOL] = 1.0 if plant._spool_on else 0.0
+    XP[XP_WN2], XP[XP_CDAMP], XP[XP_VMAX] = plant._wn2, plant._c_damp, plant._vmax
+    XP[XP_DELAY], XP[XP_KI] = plant._delay_s, plant._ki
+    XP[XP_HIST] = 1.0 if plant.history is not None else 0.0
+    XP[XP_REPORTED] = 1.0 if link._spool_reported else 0.0
+    XS[XS_XV], XS[XS_VV] = plant.spool_state
+    XS[XS_UA] = plant.applied_u_v
+    pending = list(plant._pending)
+    PQ = np.zeros((len(pending) + plant.scenario.spool.transport_delay_periods + 8, 2))
+    for i, entry in enumerate(pending):
+        PQ[i] = entry
+    XS[XS_QLEN] = len(pending)
+    if plant.history is not None:
+        HB = np.zeros((plant.history.maxlen, 6))
+        entries = list(plant.history)
+        if entries:
+            HB[:len(entries)] = entries
+        XS[XS_HLEN] = len(entries)
+        XS[XS_HCOUNT] = plant.history_count
+    else:
+        HB = np.zeros((1, 6))
+    return XP, XS, PQ, HB
+
+
+def _plant_back(plant, XP, XS, PQ, HB) -> None:
+    """The plant's spool, delay queue and history where the kernel left them."""
+    plant.applied_u_v = float(XS[XS_UA])
+    plant.spool_state = [float(XS[XS_XV]), float(XS[XS_VV])]
+    head, n, cap = int(XS[XS_QHEAD]), int(XS[XS_QLEN]), PQ.shape[0]
+    plant._pending = deque((float(PQ[(head + i) % cap, 0]), float(PQ[(head + i) % cap, 1]))
+                           for i in range(n))
+    if plant.history is not None:
+        head, n, cap = int(XS[XS_HHEAD]), int(XS[XS_HLEN]), HB.shape[0]
+        rows = HB[(head + np.arange(n)) % cap].tolist()
+        plant.history = deque((tuple(r) for r in rows), maxlen=plant.history.maxlen)
+        plant.history_count = int(XS[XS_HCOUNT])
+
+
+def _noise_columns(sensors: SensorModel) -> list[tuple[int, float]]:
+    """(channel, standard deviation) of every white-noise draw of a sample, in the order
+    SensorModel.measure draws them (none for the ideal set)."""
+    if sensors._ideal:
+        return []
+    p = sensors.params
+    out = []
+    if p.angle_noise_rad > 0.0:
+        out.append((CH_Q, p.angle_noise_rad))
+    if sensors._has_dq and p.rate_noise_rad_s > 0.0:
+        out.append((CH_DQ, p.rate_noise_rad_s))
+    if sensors._has_ddq and p.accel_noise_rad_s2 > 0.0:
+        out.append((CH_DDQ, p.accel_noise_rad_s2))
+    if p.pressure_noise_pa > 0.0:
+        out += [(CH_P1, p.pressure_noise_pa), (CH_P2, p.pressure_noise_pa)]
+    if sensors._has_ps and p.pressure_noise_pa > 0.0:
+        out.append((CH_PS, p.pressure_noise_pa))
+    return out
+
+
+def _steps_of(sensors: SensorModel) -> tuple[float, ...]:
+    p = sensors.params
+    return (sensors._q_step, p.rate_step_rad_s, p.accel_step_rad_s2, p.pressure_step_pa,
+            p.pressure_step_pa, p.pressure_step_pa)
+
+
+def _sensor_arrays(sensors: SensorModel, plant):
+    """The sensor model's (SN, SS) of :func:`rig_loop`, its state as the Python model holds it."""
+    p = sensors.params
+    SN = np.zeros(SN_COUNT)
+    SN[SN_IDEAL] = 1.0 if sensors._ideal else 0.0
+    SN[SN_HAS_DQ], SN[SN_HAS_DDQ], SN[SN_HAS_PS] = sensors._has_dq, sensors._has_ddq, sensors._has_ps
+    SN[SN_QSTEP], SN[SN_QLAT], SN[SN_QPER] = sensors._q_step, sensors._q_latency, sensors._q_period
+    SN[SN_QNOW], SN[SN_DQLAT], SN[SN_TAU] = sensors._q_now, sensors._dq_latency, sensors._tau
+    SN[SN_HISTORY], SN[SN_CAL] = sensors._needs_history, sensors._calibrated
+    SN[SN_OFF1], SN[SN_OFF2], SN[SN_OFFS] = sensors.pressure_offsets_pa
+    SN[SN_GAIN1], SN[SN_GAIN2], SN[SN_GAINS] = sensors.pressure_gain_errors
+    SN[SN_BIAS] = sensors.gyro_bias_rad_s
+    SN[SN_RSTEP], SN[SN_ASTEP], SN[SN_PSTEP] = p.rate_step_rad_s, p.accel_step_rad_s2, p.pressure_step_pa
+    for ch, _sigma in _noise_columns(sensors):
+        SN[SN_DRAW_Q + (ch if ch <= CH_DDQ else (3 if ch in (CH_P1, CH_P2) else 4))] = 1.0
+    SS = np.zeros(SS_COUNT)
+    if sensors._lag_plant is plant and sensors._lag_epoch == plant.history_epoch:
+        SS[SS_STARTED] = 1.0
+        SS[SS_SEEN] = sensors._lag_seen
+        SS[SS_T0], SS[SS_U1], SS[SS_U2] = sensors._lag_prev
+        SS[SS_Y1], SS[SS_Y2] = sensors._lag_y
+    SS[SS_DT], SS[SS_A], SS[SS_C] = sensors._lag_dt, sensors._lag_a, sensors._lag_c
+    SS[SS_GAPS] = sensors.history_gaps
+    return SN, SS
+
+
+def _sensors_back(sensors: SensorModel, plant, SS) -> None:
+    if SS[SS_STARTED] != 0.0:
+        sensors._lag_plant, sensors._lag_epoch = plant, plant.history_epoch
+        sensors._lag_seen = int(SS[SS_SEEN])
+        sensors._lag_prev = (float(SS[SS_T0]), float(SS[SS_U1]), float(SS[SS_U2]))
+        sensors._lag_y = (float(SS[SS_Y1]), float(SS[SS_Y2]))
+    sensors._lag_dt, sensors._lag_a, sensors._lag_c = float(SS[SS_DT]), float(SS[SS_A]), float(SS[SS_C])
+    sensors.history_gaps = int(SS[SS_GAPS])
+
+
+def _draw_noise(sensors: SensorModel, n_steps: int):
+    """Every sample's white noise, drawn now from the sensor model's own ``random.Random`` in
+    the order :meth:`SensorModel.measure` draws it (``rng.gauss(0.0, sigma)``, the same calls,
+    so the same numbers): an (n_steps, 6) array (zero where a channel draws none), the stream's
+    state before, and the columns."""
+    columns = _noise_columns(sensors)
+    D = np.zeros((max(1, n_steps), 6))
+    rng = sensors._rng
+    state = rng.getstate()
+    if columns and n_steps > 0:
+        gauss = rng.gauss
+        sigmas = [sigma for _ch, sigma in columns]
+        draws = [gauss(0.0, sigma) for _ in range(n_steps) for sigma in sigmas]
+        D[:n_steps, [ch for ch, _sigma in columns]] = np.array(draws).reshape(n_steps, len(columns))
+    return D, state, columns
+
+
+def _law_arrays(law):
+    """(kind, P, S, O, R, SPL, CF, PX, PV, V, LV, G, I, Q) of :func:`rig_loop` for ``law``
+    (already anchored)."""
+    none = np.zeros(1)
+    LV = np.zeros(LV_COUNT)
+    if isinstance(law, PidController):
+        P = S = O = np.zeros(ck.S_COUNT)
+        return (LAW_PID, P, S, O, law._R, none, none, none, none, np.zeros(ck.V_COUNT), LV,
+                law._G, law._I, law._Q)
+    G = I = Q = none
+    if type(law) is AdaptiveRobustController:
+        return (LAW_ARC, law._P, law._S, law._O, law._R, none, none, none, none, np.zeros(ck.V_COUNT), LV,
+                G, I, Q)
+    LV[LV_INVERT] = 1.0 if law._invert else 0.0
+    LV[LV_FEEDBACK] = law.valve_model.spool_feedback
+    LV[LV_CKI], LV[LV_CKQ], LV[LV_CSEPS] = law._chamber
+    LV[LV_DELAY], LV[LV_PERIOD] = law.delay_periods, law.period_s
+    if law._t_sample is not None:
+        LV[LV_HAS_T], LV[LV_T] = 1.0, law._t_sample
+    if law._command is not None:
+        LV[LV_HAS_CMD], LV[LV_U], LV[LV_SAT] = 1.0, law._command.u_v, law._command.saturated
+    return (LAW_VALVE_AWARE, law._P, law._S, law._O, law._R, law.spool._SP, law.command_filter._CF,
+            law._path_x, law._path_v, law._V, LV, G, I, Q)
+
+
+def _measurement(values) -> Measurement:
+    v = [float(x) for x in values]
+    return Measurement(v[0], v[1], v[2], v[3], v[4], v[5], v[6])
+
+
+def _run_rig(law, guard, monitor, estimating, link, n_steps: int, scenario) -> CompiledRun:
+    plant, sensors = link.plant, link.sensors
+    period = link.period_s
+    n_steps = int(n_steps)
+    XP, XS, PQ, HB = _plant_arrays(plant, link)
+    SN, SS = _sensor_arrays(sensors, plant)
+    D, rng_state, columns = _draw_noise(sensors, n_steps)
+    q, dq, p1, p2, z = plant.state
+    ps = plant.supply_pressure_pa
+    u_held = plant.u
+    X = np.array([plant.t, q, dq, p1, p2, z, u_held, plant._ki, ps, 0.0, math.nan, 0.0])
+    # the law anchors its reference at the first sample's angle (the sensors' q): measured here
+    # on copies, as the kernel will measure it
+    x_pos = float(_spool_position(u_held, XP, XS))
+    acc = pk.derivatives(plant.t, q, dq, p1, p2, z, x_pos if plant._extended else plant._ki * u_held,
+                         plant._params)[1]
+    first = sensor_measure(plant.t, q, dq, acc, p1, p2, ps, D[0].copy(), HB, int(XS[XS_HHEAD]),
+                           int(XS[XS_HLEN]), XS[XS_HCOUNT], SN, SS.copy())
+    law._anchor(0.0, float(first[1]))
+    (kind, P, S, O, R, SPL, CF, PX, PV, V, LV, G, I, Q) = _law_arrays(law)
+    if estimating is not None:
+        est = estimating.estimator
+        po, spool = est.pressure_observer, est._spool_model
+        EP, ES, CP = est._EP, est._ES, est._CP
+        OB = po._OB if po is not None else ck.new_array(ck.OB_COUNT, 0.0)
+        SPE = spool._SP if spool is not None else ck.new_array(ck.SP_QUEUE + 1, 0.0)
+        LS = est._law_state()
+    else:
+        est = None
+        EP = ES = CP = OB = SPE = LS = np.zeros(1)
+    LX = np.zeros(LX_COUNT)
+    LX[LX_UEST] = estimating._u_prev if estimating is not None else 0.0
+    LX[LX_UMON] = monitor._u_prev if monitor is not None else 0.0
+    LX[LX_STOP_TRIP] = 1.0 if guard is not None and guard.policy == "fault" else 0.0
+    W, WS, E, C = _guard_arrays(guard, period)
+    M, PD, MS, H, WB = _monitor_arrays(monitor, scenario)
+    out = [np.empty(n_steps) for _ in range(6)]
+    stop, code, k = rig_loop(n_steps, float(period), int(link.substeps), kind, 1 if est is not None else 0,
+                             plant._params, X, XP, XS, PQ, HB, SN, SS, D,
+                             P, S, O, R, SPL, CF, PX, PV, V, LV, G, I, Q,
+                             EP, ES, CP, OB, SPE, LS, LX,
+                             W, WS, E, C, M, PD, MS, H, WB, *out)
+    stop, code, k = int(stop), int(code), int(k)
+    if stop == STOP_QUEUE:                                 # pragma: no cover - the ring has room
+        raise RuntimeError("the compiled loop's transport-delay queue overflowed")
+    # the plant, the sensors and their random stream where the Python loop leaves them
+    plant.state = [float(v) for v in X[1:6]]
+    plant.t, plant.u = float(X[0]), float(X[6])
+    link._steps = k
+    n1, n2 = int(X[9]), int(X[11])
+    if n1 or n2:
+        plant._count_clamps(n1, n2)
+    _plant_back(plant, XP, XS, PQ, HB)
+    _sensors_back(sensors, plant, SS)
+    if stop != STOP_DONE and columns:
+        drawn = k * len(columns)
+        if stop == STOP_SENSOR:                            # the channels up to the one refused
+            drawn += sum(1 for ch, _sigma in columns if ch <= code - 1)
+        else:
+            drawn += len(columns)
+        rng = sensors._rng
+        rng.setstate(rng_state)
+        gauss = rng.gauss
+        for i in range(drawn):
+            gauss(0.0, columns[i % len(columns)][1])
+    # how many steps the law took (a trip's step included) and what it stepped with last
+    stepped = k + 1 if stop == STOP_TRIP else (k if stop != STOP_DONE else n_steps)
+    last = _measurement(LX[LX_LAST:LX_LAST + 7]) if stepped else None
+    if stepped == 0 and stop != STOP_DONE:                 # refused before the law anchored
+        law._reference = None
+        law._R = ck.reference_parameters(None)
+        law._python_reference = True
+    law._stepped = law._stepped or stepped > 0
+    law._signals = None
+    if kind == LAW_VALVE_AWARE:
+        law._t_sample = float(LV[LV_T]) if LV[LV_HAS_T] != 0.0 else None
+        if LV[LV_HAS_CMD] != 0.0:
+            law._command = ValveCommand(float(LV[LV_U]), bool(LV[LV_SAT] != 0.0))
+        law._va_stepped = law._va_stepped or stepped > 0
+        law._prediction = None
+        if last is not None:
+            law._measurement = last
+    if estimating is not None:
+        estimating._u_prev = float(LX[LX_UEST])
+        if last is not None:
+            estimating._last = last
+        if stepped or stop in (STOP_LAW, STOP_TRIP):
+            est._signals = None
+            est._signal_values = float(LX[LX_TEST])
+    if monitor is not None:
+        monitor._u_prev = float(LX[LX_UMON])
+        if MS[MS_ALARM] != ALARM_NONE:
+            _monitor_alarm(monitor, MS, WB)
+    if guard is not None:
+        guard._last_u = float(LX[LX_UEST])
+        if WS[WS_TRIP] != TRIP_NONE:
+            reason, message = _guard_message(guard, int(WS[WS_TRIP]), WS, E)
+            trip_t = float(WS[WS_TRIP_T])
+            guard.trip = GuardTrip(trip_t, reason, message, float(WS[WS_TRIP_UMEAN]), guard.policy)
+            text = f"{guard.name} guard ({reason}): {message}"
+            if guard.policy == "fault":
+                guard._last_u = guard.trip.u_in_force_v
+                guard._notify(trip_t, reason, text)
+                raise ControllerGuardTrip(text)
+            guard._notify(trip_t, reason, f"{text}; watched only")
+    if stop == STOP_SENSOR:
+        value, step = float(SS[SS_ERR]), _steps_of(sensors)[code - 1]
+        round(value / step)                                # raises as SensorModel.measure does
+        raise AssertionError("a sensor value the kernel could not round was rounded")  # pragma: no cover
+    if stop == STOP_ESTIMATOR:
+        est._raise(code, float(LX[LX_T]), _measurement(LX[LX_RAW:LX_RAW + 7]))
+    if stop == STOP_LAW:
+        t = float(LX[LX_T])
+        m = _measurement(LX[LX_LAW:LX_LAW + 7])
+        if kind == LAW_PID:
+            if code == ck.NOT_FINITE:
+                raise MeasurementError(f"PID: measurement is not finite: {m}")
+            raise MeasurementError(f"PID: time went backwards ({float(I[ck.I_TPREV])} -> {t})")
+        if kind == LAW_VALVE_AWARE:
+            if code == VA_TIME_BACKWARDS:
+                raise MeasurementError(f"{law.name}: time went backwards ({law._t_sample} -> {t})")
+            if code == ck.QUEUE_FULL:
+                raise ArcHilError(f"{law.name}: the spool observer's command queue is full")
+            law._raise(code, float(LV[LV_TLAW]), m)
+        law._raise(code, t, m)
+    t_s, e_true, e_meas, u_v, saturated, x_v = out
+    e_rad = e_true if len(e_true) and np.isfinite(e_true).all() else e_meas
+    return CompiledRun(t_s, e_rad, u_v, saturated, x_v)

@@ -24,7 +24,8 @@ def test_benchmark_times_the_law_behind_its_estimator_and_the_campaign_loop(pape
     loop = measure_offline_loop(paper, "ARCBF", 0.05)
     assert loop["rtf_recording_off"] > 0.0 and loop["rtf_recording_on"] > 0.0
     assert loop["rtf_compiled"] > 0.0
-    assert math.isnan(measure_offline_loop(rig, "PID", 0.02)["rtf_compiled"])   # the Python loop's
+    rig_loop = measure_offline_loop(rig, "PID", 0.02)           # estimator, spool, sensors: compiled too
+    assert rig_loop["rtf_compiled"] > 0.0 and rig_loop["rtf_recording_off"] > 0.0
 
 
 def test_benchmark_times_a_campaigns_runs_by_both_loops():

@@ -13,11 +13,19 @@ import pytest
 
 from controller.errors import ConfigError, MeasurementError
 from controller.jit import COMPILED
+from controller.registry import make_controller
+from controller.trajectory import start_from
 from controller.types import Measurement
 from hil.loops import compiled as cl
-from hil.loops.guard import ControllerGuardTrip, ControllerWatch, GuardParams
+from hil.loops.guard import ControllerGuardTrip, ControllerWatch, GuardParams, guarded
+from hil.loops.inprocess import InProcessLink
+from hil.loops.lockstep import run_lockstep
+from hil.loops.motion_files import case_reference
 from hil.loops.offline import run_offline
-from hil.loops.residuals import ResidualMonitor
+from hil.loops.recording import TrackingRecorder
+from hil.loops.residuals import ResidualMonitor, monitored
+from plant_emulator.plant import HydraulicArmPlant
+from plant_emulator.sensors import SensorModel
 
 pytestmark = pytest.mark.skipif(not COMPILED, reason="NUMBA_DISABLE_JIT: the compiled loop is off")
 
@@ -104,17 +112,215 @@ def test_a_run_the_law_refuses_raises_what_the_python_loop_raises(paper, factor,
 
 
 def test_runs_the_compiled_loop_cannot_do_go_to_the_python_loop(paper, rig):
-    """The rig (an estimator, a spool, transducers), telemetry, a recording: ``auto`` runs the
-    Python loop, ``compiled`` says why not."""
-    with pytest.raises(ConfigError, match="compiled loop cannot run this"):
-        run_offline(rig, rig.case("case1"), "ARCBF", 0.02, record=False, loop="compiled")
+    """An estimator not compiled (Levant's), a guard that hands over, telemetry, a recording:
+    ``auto`` runs the Python loop, ``compiled`` says why not."""
+    levant = dataclasses.replace(rig, estimation=dataclasses.replace(rig.estimation, method="levant"))
+    with pytest.raises(ConfigError, match="compiled loop cannot run this: the estimator is 'levant'"):
+        run_offline(levant, levant.case("case1"), "ARCBF", 0.02, record=False, loop="compiled")
+    with pytest.raises(ConfigError, match="a fallback takes over"):
+        run_offline(rig, rig.case("case1"), "ARCBF", 0.02, record=False, loop="compiled", fallback="pid")
     with pytest.raises(ConfigError, match="recording"):
         run_offline(paper, paper.case("case1"), "ARCBF", 0.02, record=True, loop="compiled")
-    auto = run_offline(rig, rig.case("case1"), "PID", 0.05, record=False)
-    python = run_offline(rig, rig.case("case1"), "PID", 0.05, record=False, loop="python")
+    auto = run_offline(levant, levant.case("case1"), "PID", 0.05, record=False)
+    python = run_offline(levant, levant.case("case1"), "PID", 0.05, record=False, loop="python")
     _same(auto, python)
     with pytest.raises(ConfigError, match="loop"):
         run_offline(paper, paper.case("case1"), "ARCBF", 0.02, loop="fast")
+
+
+# ------------------------------------------------------------------ the rig: estimator, spool, sensors
+
+
+def _slower_valve(rig):
+    """A truth valve slower and later than the law's design (25 Hz against 50, two periods of
+    delay against one, half the stroke rate)."""
+    return dataclasses.replace(rig, spool=dataclasses.replace(rig.spool, natural_frequency_hz=25.0,
+                                                              transport_delay_periods=2,
+                                                              max_rate_m_s=0.077))
+
+
+def _noisier_sensors(rig):
+    """The rig's transducers with a noisy encoder latched at its own 0.25 ms, a gyro (bias,
+    latency, noise, a step) and an accelerometer on the arm, another seed."""
+    s = rig.sensors
+    return dataclasses.replace(rig, sensors=dataclasses.replace(
+        s, seed=7, channels=("q", "dq", "ddq", "p1", "p2", "ps"), angle_noise_rad=2e-6,
+        rate_noise_rad_s=1e-4, rate_step_rad_s=1e-5, accel_noise_rad_s2=1e-3, accel_step_rad_s2=1e-4,
+        encoder=dataclasses.replace(s.encoder, sample_period_s=2.5e-4, latency_s=3e-4),
+        gyro=dataclasses.replace(s.gyro, bias_sigma_rad_s=1e-4, latency_s=2e-4)))
+
+
+@pytest.mark.parametrize("controller", ["ARCBF", "ARCF", "ARCB", "PID"])
+def test_the_rig_runs_compiled_to_the_last_digit(rig, controller):
+    """rig.toml as it ships: the Kalman filter and its pressure observer in front of the
+    valve-aware law (or the PID), the spool and its delay, the encoder's latency, the
+    transducers' lag, calibration, noise and steps; the same metrics, clamps and saturated share
+    as the Python loop, bit for bit."""
+    _same(*_both(rig, rig.case("case1"), controller, 0.5, residuals="watch"))
+
+
+@pytest.mark.parametrize("variation", ["slower_valve", "noisier_sensors", "eso", "case2_displaced",
+                                       "static_law", "ideal_sensors_spool"])
+@pytest.mark.parametrize("controller", ["ARCBF", "PID"])
+def test_variations_of_the_rig_no_other_test_names(rig, variation, controller):
+    """A slower, later valve than designed for; every sensor channel with latency, bias, noise and
+    steps; the ESO; Case 2 from a displaced start with a truth apart (mass, supply); the paper's
+    static law behind the estimator; the ideal sensors on a plant with a spool: the same run."""
+    scenario, truth, case = rig, None, "case1"
+    if variation == "slower_valve":
+        truth = _slower_valve(rig)
+    elif variation == "noisier_sensors":
+        scenario = _noisier_sensors(rig)
+    elif variation == "eso":
+        scenario = dataclasses.replace(rig, estimation=dataclasses.replace(rig.estimation, method="eso"))
+    elif variation == "case2_displaced":
+        scenario = dataclasses.replace(rig, initial=dataclasses.replace(rig.initial, q_rad=0.01))
+        truth = dataclasses.replace(scenario, arm=dataclasses.replace(scenario.arm, mass_kg=1.1 * rig.arm.mass_kg),
+                                    supply=dataclasses.replace(scenario.supply, supply_pressure_pa=0.95
+                                                               * rig.supply.supply_pressure_pa))
+        case = "case2"
+    elif variation == "static_law":
+        scenario = dataclasses.replace(rig, arc=dataclasses.replace(
+            rig.arc, valve=dataclasses.replace(rig.arc.valve, model="static")))
+    else:
+        from controller.params import SensorParams
+
+        scenario = dataclasses.replace(rig, sensors=SensorParams(seed=3))
+    _same(*_both(scenario, scenario.case(case), controller, 0.4, truth=truth, residuals="watch"))
+
+
+def _eq(a, b) -> bool:
+    """Equal values, NaN equal to NaN, tuples (signals, measurements) field by field."""
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(_eq(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    return a == b
+
+
+def _built(scenario, case, controller, *, fallback="watch", residuals="watch"):
+    """The controller stack and the link as run_offline builds them (for a look inside)."""
+    trajectory = case_reference(scenario.case(case), scenario)
+    stack = monitored(guarded(make_controller(controller, scenario, trajectory), scenario, fallback),
+                      scenario, residuals)
+    plant = HydraulicArmPlant(scenario)
+    link = InProcessLink(plant, SensorModel(scenario.sensors), scenario.timing.control_period_s,
+                         scenario.timing.plant_substeps)
+    return stack, link
+
+
+@pytest.mark.parametrize("controller", ["ARCBF", "PID"])
+def test_the_rig_leaves_every_state_where_the_python_loop_does(rig, controller):
+    """Every period's (t, e, u, saturated, x_v) and, after the run, the plant (state, spool, delay
+    queue, sub-step history, clamps), the sensor model (its lag and its random stream: the same
+    state, the next draw the same), the estimator's and the law's arrays: the same numbers."""
+    n = 400
+    py_stack, py_link = _built(_noisier_sensors(rig), "case1", controller)
+    recorder = TrackingRecorder()
+    run_lockstep(py_stack, py_link, n, recorder)
+    c_stack, c_link = _built(_noisier_sensors(rig), "case1", controller)
+    arrays = cl.run(c_stack, c_link, n, _noisier_sensors(rig))
+    assert np.array_equal(arrays.t_s, recorder["t_s"])
+    assert np.array_equal(arrays.e_rad, recorder.tracking_error_rad())
+    assert np.array_equal(arrays.u_v, recorder["u_v"])
+    assert np.array_equal(arrays.saturated, recorder["saturated"])
+    assert np.array_equal(arrays.spool_position_m, recorder["spool_position_m"])
+    a, b = py_link.plant, c_link.plant
+    assert a.state == b.state and a.t == b.t and a.u == b.u and a.applied_u_v == b.applied_u_v
+    assert a.spool_state == b.spool_state and list(a._pending) == list(b._pending)
+    assert list(a.history) == list(b.history) and a.history_count == b.history_count
+    assert a.counters == b.counters
+    sa, sb = py_link.sensors, c_link.sensors
+    assert (sa._lag_seen, sa._lag_prev, sa._lag_y, sa._lag_dt) == (sb._lag_seen, sb._lag_prev, sb._lag_y, sb._lag_dt)
+    assert sa._rng.getstate() == sb._rng.getstate() and sa.history_gaps == sb.history_gaps
+    assert _eq(sa.measure(a), sb.measure(b))             # the next sample: the same draws
+    ea, eb = py_stack.inner.primary if controller != "PID" else py_stack.inner, (
+        c_stack.inner.primary if controller != "PID" else c_stack.inner)
+    assert np.array_equal(ea.estimator._ES, eb.estimator._ES)
+    assert _eq(ea.estimator.signals, eb.estimator.signals)
+    assert ea._u_prev == eb._u_prev and _eq(ea.estimated_measurement, eb.estimated_measurement)
+    la, lb = ea.controller, eb.controller
+    assert _eq(la.signals, lb.signals)
+    if controller == "PID":
+        assert np.array_equal(la._I, lb._I)
+    else:
+        for name in ("_S", "_O", "_V", "_path_x", "_path_v"):
+            assert np.array_equal(getattr(la, name), getattr(lb, name), equal_nan=True), name
+        assert np.array_equal(la.spool._SP, lb.spool._SP) and np.array_equal(la.command_filter._CF,
+                                                                              lb.command_filter._CF)
+        assert la._t_sample == lb._t_sample and la._command == lb._command
+        assert _eq(la.prediction, lb.prediction)
+    assert py_stack._u_prev == c_stack._u_prev
+
+
+def test_the_rigs_guard_trip_and_monitor_alarm_are_the_python_loops(rig):
+    """A truth the rig's model cannot explain (1.5 times the mass, half the supply): the guard's
+    trip (saturation) and the residual monitor's alarm (the flow balance) at the same instant
+    with the same message; with the fault policy the same ControllerGuardTrip."""
+    truth = dataclasses.replace(rig, arm=dataclasses.replace(rig.arm, mass_kg=1.5 * rig.arm.mass_kg),
+                                supply=dataclasses.replace(rig.supply,
+                                                           supply_pressure_pa=0.5 * rig.supply.supply_pressure_pa))
+    python, fast = _both(rig, rig.case("case2"), "ARCBF", 1.0, truth=truth, residuals="watch")
+    assert python.guard is not None and python.residual is not None
+    _same(python, fast)
+    messages = []
+    for loop in ("python", "compiled"):
+        with pytest.raises(ControllerGuardTrip) as err:
+            run_offline(rig, rig.case("case2"), "ARCBF", 1.0, record=False, loop=loop, truth=truth,
+                        fallback="fault")
+        messages.append(str(err.value))
+    assert messages[0] == messages[1]
+
+
+def _refusal(scenario, controller, seconds, truth=None):
+    out = []
+    for loop in ("python", "compiled"):
+        try:
+            run_offline(scenario, scenario.case("case1"), controller, seconds, record=False, loop=loop,
+                        truth=truth, residuals="watch")
+        except (MeasurementError, ControllerGuardTrip) as exc:
+            out.append((type(exc).__name__, str(exc)))
+        else:
+            out.append(None)
+    return out
+
+
+@pytest.mark.parametrize("controller", ["ARCBF", "PID"])
+def test_the_estimators_refusals_are_the_python_loops(rig, controller):
+    """The estimator's own checks: a P1 beyond the physical range at the first sample (an arm six
+    times as heavy), a jump of q beyond what the valve's flow allows (a 12-bit encoder's count,
+    1.5 mrad in a period, against the estimator's 20-bit design), the law's workspace (three
+    times as heavy): the same MeasurementError, the same message, at the same step, from either
+    loop."""
+    heavy = dataclasses.replace(rig, arm=dataclasses.replace(rig.arm, mass_kg=6.0 * rig.arm.mass_kg))
+    first = _refusal(rig, controller, 0.3, truth=heavy)
+    assert first[0] == first[1] and "estimator kalman: P1" in first[0][1]
+    coarse = dataclasses.replace(
+        rig, sensors=dataclasses.replace(rig.sensors, encoder=dataclasses.replace(rig.sensors.encoder,
+                                                                                  resolution_bits=12)),
+        estimation=dataclasses.replace(rig.estimation, rate_margin=1.0))
+    jump = _refusal(coarse, controller, 2.0)
+    assert jump[0] == jump[1] and "estimator kalman: q jumped" in jump[0][1]
+    falls = _refusal(rig, controller, 3.0,
+                     truth=dataclasses.replace(rig, arm=dataclasses.replace(rig.arm, mass_kg=3.0 * rig.arm.mass_kg)))
+    assert falls[0] == falls[1]
+
+
+def test_a_sensor_value_python_cannot_round_raises_what_python_raises():
+    """round(value / step) * step as the kernel computes it: Python's round for halves, signs,
+    neighbours of halves and large values; NaN and infinity refused (Python's round raises)."""
+    rng = random.Random(5)
+    values = [0.5, 1.5, 2.5, -0.5, -1.5, -2.5, 0.49999999999999994, -0.49999999999999994, 1e16 + 1.0,
+              -0.3, 0.0, -0.0, 4503599627370497.0]
+    values += [rng.uniform(-1e3, 1e3) for _ in range(2000)] + [rng.randrange(-100, 100) + 0.5 for _ in range(200)]
+    for step in (1.0, 40e3, 2 * math.pi / 2 ** 20, 1e-5):
+        for v in values:
+            x = v * step
+            got, ok = cl._round_to(x, step)
+            want = round(x / step) * step
+            assert ok and got == want and math.copysign(1.0, got) == math.copysign(1.0, want), (x, step)
+    for bad in (math.nan, math.inf, -math.inf):
+        assert not cl._round_to(bad, 1.0)[1]
 
 
 # ------------------------------------------------------------------ the watches, one step at a time
