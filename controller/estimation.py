@@ -381,29 +381,35 @@ class Estimator:
 
     def _check(self, t: float, q: float, p1: float, p2: float) -> float | None:
         """Validate a sample; returns the elapsed time (None at the first sample)."""
-        if not math.isfinite(q):
-            raise MeasurementError(f"estimator {self.name}: arm angle q is not finite ({q})")
-        if not (math.isfinite(p1) and math.isfinite(p2)):
-            raise MeasurementError(f"estimator {self.name}: a chamber pressure is not finite "
-                                   f"(P1 = {p1}, P2 = {p2})")
-        lo, hi = self._p_lo, self._p_hi
-        if not (lo <= p1 <= hi and lo <= p2 <= hi):
-            raise MeasurementError(f"estimator {self.name}: P1 = {p1:.0f} Pa or P2 = {p2:.0f} Pa "
-                                   f"is outside the physical range {lo:.0f} .. {hi:.0f} Pa")
         t_prev = self._t_prev
+        problem = self._sample_problem(t, t_prev, q, p1, p2)
+        if problem is not None:
+            raise MeasurementError(problem)
         if t_prev is None:
-            if not math.isfinite(t):
-                raise MeasurementError(f"estimator {self.name}: time is not finite ({t})")
             return None
         dt = t - t_prev
-        if not dt >= 0.0:                                # NaN fails too
-            raise MeasurementError(f"estimator {self.name}: time went backwards or is not finite "
-                                   f"({t_prev} -> {t} s)")
         jump = abs(q - self._q_raw_prev)
         limit = self.max_rate_rad_s * dt + self._jump_limit_rad()
         if jump > limit:
             raise MeasurementError(self._jump_message(jump, dt, limit))
         return dt
+
+    def _sample_problem(self, t: float, t_prev: float | None, q: float, p1: float, p2: float) -> str | None:
+        """What is wrong with a sample before the jump check (None: nothing): the messages of
+        every estimator, the compiled ones' error codes included."""
+        if not math.isfinite(q):
+            return f"estimator {self.name}: arm angle q is not finite ({q})"
+        if not (math.isfinite(p1) and math.isfinite(p2)):
+            return f"estimator {self.name}: a chamber pressure is not finite (P1 = {p1}, P2 = {p2})"
+        lo, hi = self._p_lo, self._p_hi
+        if not (lo <= p1 <= hi and lo <= p2 <= hi):
+            return (f"estimator {self.name}: P1 = {p1:.0f} Pa or P2 = {p2:.0f} Pa "
+                    f"is outside the physical range {lo:.0f} .. {hi:.0f} Pa")
+        if t_prev is None:
+            return None if math.isfinite(t) else f"estimator {self.name}: time is not finite ({t})"
+        if not t - t_prev >= 0.0:                        # NaN fails too
+            return f"estimator {self.name}: time went backwards or is not finite ({t_prev} -> {t} s)"
+        return None
 
     def allow_sample_age(self, age_s: float) -> None:
         """Let the jump check allow for samples up to ``age_s`` old when they arrive.
@@ -694,21 +700,12 @@ class KalmanEstimator(Estimator):
                            x_v_m=raw.x_v_m)
 
     def _raise(self, code: int, t: float, raw: Measurement) -> None:
-        K, ES, name = kernels, self._ES, self.name
-        if code == K.EST_Q_NOT_FINITE:
-            raise MeasurementError(f"estimator {name}: arm angle q is not finite ({raw.q_rad})")
-        if code == K.EST_P_NOT_FINITE:
-            raise MeasurementError(f"estimator {name}: a chamber pressure is not finite "
-                                   f"(P1 = {raw.p1_pa}, P2 = {raw.p2_pa})")
-        if code == K.EST_P_OUT:
-            lo, hi = self._p_lo, self._p_hi
-            raise MeasurementError(f"estimator {name}: P1 = {raw.p1_pa:.0f} Pa or P2 = {raw.p2_pa:.0f} Pa "
-                                   f"is outside the physical range {lo:.0f} .. {hi:.0f} Pa")
-        if code == K.EST_T_NOT_FINITE:
-            raise MeasurementError(f"estimator {name}: time is not finite ({t})")
-        if code == K.EST_T_BACKWARDS:
-            raise MeasurementError(f"estimator {name}: time went backwards or is not finite "
-                                   f"({float(ES[K.ES_TPREV])} -> {t} s)")
+        K, ES = kernels, self._ES
+        if code in (K.EST_Q_NOT_FINITE, K.EST_P_NOT_FINITE, K.EST_P_OUT, K.EST_T_NOT_FINITE,
+                    K.EST_T_BACKWARDS):
+            t_prev = float(ES[K.ES_TPREV]) if code == K.EST_T_BACKWARDS else None
+            problem = self._sample_problem(t, t_prev, raw.q_rad, raw.p1_pa, raw.p2_pa)
+            raise MeasurementError(problem or f"estimator {self.name}: sample rejected (code {code})")
         if code == K.EST_JUMP:
             jump, dt, limit = float(ES[K.ES_ERR_A]), float(ES[K.ES_ERR_B]), float(ES[K.ES_ERR_C])
             raise MeasurementError(self._jump_message(jump, dt, limit))

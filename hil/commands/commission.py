@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     for check in result.checks:
         print(check.line())
     problems = [c.name for c in result.checks if not c.ok]
-    unjudged = [c.name for c in result.checks if c.skipped and c.finding.startswith("not judged")]
+    unjudged = result.not_judged
     verdict = "no problem" if not problems else f"{len(problems)} PROBLEM(s): {', '.join(problems)}"
     if unjudged:
         verdict += f" ({', '.join(unjudged)} not judged: the host's timing)"

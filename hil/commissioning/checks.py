@@ -93,6 +93,10 @@ class Tolerances:
     the host, not the rig, and are left unjudged (:func:`host_timing_problem`)."""
 
 
+HOST_TIMING_CHECKS = ("latency", "spool")
+"""The checks a starved real-time run leaves unjudged (:func:`host_timing_problem`)."""
+
+
 def host_timing_problem(metrics: dict[str, Any], tolerances: Tolerances | None = None) -> str | None:
     """Why a real-time run's timing cannot judge the rig's, from the controller node's
     metrics (its ``timing``; an emulated rig's ``emulator``), or None where it can."""
@@ -540,14 +544,14 @@ def judge(log: dict[str, np.ndarray], scenario: Scenario, plan: PulsePlan,
 
     # -- latency: the angle against the pressures' acceleration; the pressures' onsets
     if host_timing is not None and pulsed:
-        checks.append(Check("latency", True, f"not judged: {host_timing}", skipped=True))
+        checks.append(Check(HOST_TIMING_CHECKS[0], True, f"not judged: {host_timing}", skipped=True))
     else:
         checks.append(_latency(log, twin, t, w, scenario, tol, rest, dyn, pulsed))
 
     # -- spool
     x_v = log["x_v_m"]
     if host_timing is not None and pulsed:
-        checks.append(Check("spool", True, f"not judged: {host_timing}", skipped=True))
+        checks.append(Check(HOST_TIMING_CHECKS[1], True, f"not judged: {host_timing}", skipped=True))
     elif scenario.spool.enabled and np.isfinite(x_v).mean() > 0.9 and pulsed:
         fit = fit_spool(u_sent, x_v, scenario.valve.spool_gain_m_per_v, period)
         sp = scenario.spool

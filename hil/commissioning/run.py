@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.params import Scenario
-from hil.commissioning.checks import Check, Tolerances, host_timing_problem, judge
+from hil.commissioning.checks import HOST_TIMING_CHECKS, Check, Tolerances, host_timing_problem, judge
 from hil.commissioning.fixes import Fix, propose_fixes, write_fix
 from hil.commissioning.program import PulsePlan, PulseProgram
 from hil.commissioning.report import write_report
@@ -47,6 +47,16 @@ class CommissionResult:
     fixes: list[Fix]
     fix_paths: list[Path] = dataclasses.field(default_factory=list)
     """The corrected files ``--fix`` wrote (none: nothing unambiguous to fix)."""
+    host_timing: str | None = None
+    """Why a real-time run's timing was the host's, not the rig's (None: it was the rig's)."""
+
+    @property
+    def not_judged(self) -> list[str]:
+        """The checks left unjudged because of the host's timing (:attr:`host_timing`)."""
+        if self.host_timing is None:
+            return []
+        return [c.name for c in self.checks if c.skipped and c.name in HOST_TIMING_CHECKS
+                and c.finding == f"not judged: {self.host_timing}"]
 
     @property
     def ok(self) -> bool:
@@ -115,4 +125,4 @@ def run_commission(options: NodeOptions, *, emulate: bool = False, bus_config: d
                                       "emulated": emulate, "faults": faults.source if faults else None,
                                       "outcome": node.metrics.get("outcome"), "run_directory": str(rundir)})
     return CommissionResult(checks=checks, node=node, report_path=rundir / REPORT_NAME,
-                            figure_path=figure, fixes=fixes, fix_paths=written)
+                            figure_path=figure, fixes=fixes, fix_paths=written, host_timing=host_timing)

@@ -69,3 +69,18 @@ def test_the_shipped_rig_passes_natively_in_real_time(tmp_path, capsys):
     for check in ("latency", "spool"):
         line = next(x for x in out.splitlines() if x.startswith(check))
         assert " OK " in line or ("SKIP" in line and "not judged" in line and "the host" in line), line
+
+
+def test_the_checks_left_unjudged_are_named_from_the_host_timing_not_from_wording():
+    from hil.commissioning.checks import Check
+    from hil.commissioning.run import CommissionResult
+
+    why = "the loop missed 40 % of its deadlines"
+    checks = [Check("latency", True, f"not judged: {why}", skipped=True),
+              Check("spool", True, "the valve does not report its spool (0x6301)", skipped=True),
+              Check("wiring", True, "P1 rises with a positive command")]
+    starved = CommissionResult(checks=checks, node=None, report_path=Path("r"), figure_path=None, fixes=[],
+                               host_timing=why)
+    assert starved.not_judged == ["latency"]          # the spool's SKIP is the valve's, not the host's
+    calm = CommissionResult(checks=checks, node=None, report_path=Path("r"), figure_path=None, fixes=[])
+    assert calm.not_judged == []
