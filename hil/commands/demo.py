@@ -10,6 +10,11 @@ run. The run directory (``can.blf``, ``metrics.json``, ``summary.txt``) is writt
 devices (default ``hil/rigs/emulated.toml``), the controller as their master (NMT boot,
 identity, PDO mapping, the valve walked to ACTIVE, one SYNC per period); the run
 directory holds the same ``metrics.json``, ``can.blf`` and telemetry.
+
+``-i/--interface`` and ``-c/--channel`` put both nodes on that bus instead of the private
+virtual channel, each on its own connection: ``hil demo -i socketcan -c vcan0`` sends every
+frame through the kernel's CAN stack (where vcan0 exists). Without them, no CAN_* variable
+or python-can config file is read: the demo needs no setup.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import argparse
 import threading
 from pathlib import Path
 
+from controller.errors import ConfigError
 from hil.can.canopen.rig import shipped_rig_path
 from hil.node.demo import run_demo
 from plant_emulator.faults import load_fault_schedule
@@ -42,6 +48,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="the emulator injects this fault schedule (plant_emulator/faults.py)")
     parser.add_argument("--scenario", type=Path, default=None,
                         help="scenario TOML file (default: the shipped paper scenario)")
+    parser.add_argument("-i", "--interface", default=None,
+                        help="both nodes on this python-can interface (e.g. socketcan) instead of a "
+                             "private virtual channel")
+    parser.add_argument("-c", "--channel", default=None, help="its channel (e.g. vcan0); with -i")
     add_telemetry_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -51,8 +61,12 @@ def run(args: argparse.Namespace) -> int:
                           rt_priority=None, startup_timeout_s=5.0, no_rrd=args.no_rrd,
                           viewer=args.viewer, connect=args.connect, serve_grpc=args.serve_grpc,
                           telemetry_every=args.telemetry_every, rig=args.rig, scenario=args.scenario)
+    if args.channel is not None and args.interface is None:
+        raise ConfigError("hil demo: -c/--channel needs -i/--interface (e.g. -i socketcan -c vcan0)")
+    bus_config = None if args.interface is None else {"interface": args.interface, "channel": args.channel}
     stop = threading.Event()
     with stop_on_signals(stop):
         result = run_demo(options, stop_event=stop, emit=lambda text: print(text, flush=True),
-                          faults=load_fault_schedule(args.faults) if args.faults else None)
+                          faults=load_fault_schedule(args.faults) if args.faults else None,
+                          bus_config=bus_config)
     return result.exit_status

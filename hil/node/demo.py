@@ -1,7 +1,9 @@
 """The whole HIL loop in one process (``hil demo``): the emulator node beside the controller node.
 
 The plant-emulator node runs in a thread and the controller node in the calling thread,
-over python-can's ``virtual`` interface (a private channel). Lockstep by default: the
+over python-can's ``virtual`` interface (a private channel), or over a bus given by its
+python-can settings (``bus_config``: e.g. vcan0, each node on its own socket, the frames
+through the kernel). Lockstep by default: the
 result reproduces the offline run. The run directory (``can.blf``, ``metrics.json``,
 ``summary.txt``) is written under ``options.out``, with the emulator's statistics added to
 ``metrics.json``.
@@ -16,7 +18,7 @@ from typing import Any
 
 import can
 
-from hil.can.busconfig import DEAD_PEER_S, safe_shutdown
+from hil.can.busconfig import DEAD_PEER_S, open_bus, safe_shutdown
 from hil.can.canopen.links import rig_can_filters
 from hil.can.canopen.rig import load_rig
 from hil.can.native.links import controller_can_filters
@@ -36,8 +38,13 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
              scenario: Scenario | None = None,
              wrap_controller_bus: Callable[[can.BusABC], can.BusABC] | None = None,
              on_emulator: Callable[[object], None] | None = None,
-             emulator_scenario: Scenario | None = None, controller: Any | None = None) -> NodeResult:
+             emulator_scenario: Scenario | None = None, controller: Any | None = None,
+             bus_config: dict[str, Any] | None = None) -> NodeResult:
     """Emulator thread + controller over a private ``virtual`` channel; returns the NodeResult.
+
+    ``bus_config`` (python-can settings, :func:`hil.can.busconfig.open_bus`) puts both nodes
+    on that bus instead, each with its own connection and filters (``hil demo -i socketcan
+    -c vcan0``). The bus must carry nothing else of the two nodes' IDs.
 
     ``command_timeout_s`` is the emulator's valve watchdog (wall time); by default the
     dead-peer :data:`~hil.can.busconfig.DEAD_PEER_S` in lockstep (a busy or stopped host
@@ -63,19 +70,33 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
     truth = scenario if emulator_scenario is None else emulator_scenario.with_valve(options.eps_m,
                                                                                  options.valve_mode)
     channel = f"hil-demo-{uuid.uuid4().hex[:8]}"
+
+    def bus(filters: list[dict] | None) -> can.BusABC:
+        if bus_config is None:
+            return can.Bus(interface="virtual", channel=channel, can_filters=filters)
+        return open_bus(bus_config, can_filters=filters)
+
     period_s = options.period_s if options.mode == "lockstep" else None
     if options.rig is not None:
         from plant_emulator.rig import RigEmulatorNode
 
         rig = load_rig(options.rig)
-        emulator_bus = can.Bus(interface="virtual", channel=channel)
-        controller_bus = can.Bus(interface="virtual", channel=channel, can_filters=rig_can_filters(rig))
+        emulator_bus = bus(None)
+        try:
+            controller_bus = bus(rig_can_filters(rig))
+        except BaseException:
+            safe_shutdown(emulator_bus)
+            raise
         node = RigEmulatorNode(emulator_bus, truth, rig, mode=options.mode,
                                period_s=period_s if options.mode == "lockstep" else 1.0 / options.rate_hz,
                                rpdo_timeout_s=command_timeout_s, faults=faults)
     else:
-        emulator_bus = can.Bus(interface="virtual", channel=channel, can_filters=receive_filters())
-        controller_bus = can.Bus(interface="virtual", channel=channel, can_filters=controller_can_filters())
+        emulator_bus = bus(receive_filters())
+        try:
+            controller_bus = bus(controller_can_filters())
+        except BaseException:
+            safe_shutdown(emulator_bus)
+            raise
         node = EmulatorNode(emulator_bus, truth, mode=options.mode, period_s=period_s,
                             sensor_rate_hz=options.rate_hz, command_timeout_s=command_timeout_s,
                             faults=faults)
@@ -103,7 +124,9 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
     thread.start()
     try:
         result = run_controller_node(controller_bus, options, stop_event=stop, emit=emit,
-                                     extra_metrics={"demo": {"channel": channel}}, prepared=prepared)
+                                     extra_metrics={"demo": {"channel": channel if bus_config is None
+                                                             else str(bus_config.get("channel"))}},
+                                     prepared=prepared)
     finally:
         if prepared.telemetry is not None:
             prepared.telemetry.close()           # closed by the run; here if it never ran

@@ -364,3 +364,28 @@ def test_the_estimator_allows_for_a_late_frame_in_real_time_only(tmp_path, mode,
     assert node.estimator.sample_age_allowance_s == allowed
     if prepared.telemetry is not None:
         prepared.telemetry.close()
+
+
+@pytest.mark.parametrize("rig", [False, True], ids=["native", "canopen"])
+def test_demo_on_a_given_bus_gives_the_private_channels_run(tmp_path, rig):
+    """``hil demo -i INTERFACE -c CHANNEL`` (the vcan tier's way onto vcan0): both nodes on
+    their own connection to that bus; in lockstep the run is the private channel's, digit for
+    digit."""
+    from hil.can.canopen.rig import shipped_rig_path
+
+    def demo(out, **kw):
+        return run_demo(NodeOptions(mode="lockstep", duration_s=0.3, out=tmp_path / out, rt_priority=None,
+                                    no_rrd=True, rig=shipped_rig_path() if rig else None),
+                        emit=lambda text: None, **kw)
+
+    channel = f"given-{uuid.uuid4().hex[:8]}"
+    private, given = demo("private"), demo("given", bus_config={"interface": "virtual", "channel": channel})
+    assert given.metrics["outcome"] == private.metrics["outcome"] == "completed"
+    assert given.metrics["demo"]["channel"] == channel
+    for key in FOUNDATION_KEYS:
+        assert given.metrics[key] == private.metrics[key]
+
+
+def test_demo_refuses_a_channel_without_an_interface(capsys):
+    assert cli.main(["demo", "-c", "vcan0", "--duration-s", "0.1"]) != 0
+    assert "-c/--channel needs -i/--interface" in capsys.readouterr().err
