@@ -31,10 +31,12 @@ and with the same kernels the Python loop calls:
    put back on the control grid.
 
 The sensors' white noise comes from the model's own ``random.Random``: every sample's draws are
-made before the run by the same calls in the same order (``rng.gauss(0.0, sigma)``, channel by
-channel as :meth:`~plant_emulator.sensors.SensorModel.measure` draws them), so they are the
-same numbers, and the stream is left where the Python loop leaves it (redrawn from its saved
-state up to the sample a run stopped at). Python's ``round`` of the steps is np.rint (both round
+made before the run in the order :meth:`~plant_emulator.sensors.SensorModel.measure` makes
+them (``rng.gauss(0.0, sigma)`` channel by channel; its uniforms by the same ``rng.random()``
+calls, the normals from them by random.Random.gauss's own arithmetic, compiled:
+:func:`gauss_draws`), so they are the same numbers, and the stream is left where the Python
+loop leaves it (its cached normal included; redrawn from its saved state up to the sample a run
+stopped at). Python's ``round`` of the steps is np.rint (both round
 half to even, exactly). The metrics are then computed from the arrays by the same functions as
 the Python loop's (:func:`hil.loops.metrics.tracking_metrics`,
 :func:`~hil.loops.metrics.command_metrics`), and a watch's first trip or alarm and a refusal of
@@ -61,6 +63,7 @@ per core, both loops in one run): see docs/measurements.md (issue 22's aim is 15
 from __future__ import annotations
 
 import math
+import random
 from collections import deque
 from typing import Any
 
@@ -522,6 +525,40 @@ def _round_to(value, step):
     if not math.isfinite(x):
         return value, False
     return (np.rint(x) + 0.0) * step, True
+
+
+#: random.Random.gauss's 2 pi (random.TWOPI).
+TWOPI = random.TWOPI
+
+
+@compiled
+def gauss_draws(U, pending, sigmas, out):
+    """``out[i] = rng.gauss(0.0, sigmas[i % len(sigmas)])`` for a ``random.Random`` whose next
+    uniforms ``rng.random()`` are ``U`` and whose cached normal (``gauss_next``) is ``pending``
+    (NaN: none), as random.Random.gauss computes it: a pair of normals from each pair of
+    uniforms, cos(2 pi x) sqrt(-2 log(1 - y)) first, the sin one kept for the next call (the
+    same libm functions). Returns the normal left cached at the end (NaN: none)."""
+    total = out.shape[0]
+    m = sigmas.shape[0]
+    i = 0
+    if pending == pending and total > 0:
+        out[0] = 0.0 + pending * sigmas[0]
+        i = 1
+    j = 0
+    left = math.nan
+    while i < total:
+        x2pi = U[j] * TWOPI
+        g2rad = math.sqrt(-2.0 * math.log(1.0 - U[j + 1]))
+        j += 2
+        out[i] = 0.0 + (math.cos(x2pi) * g2rad) * sigmas[i % m]
+        i += 1
+        second = math.sin(x2pi) * g2rad
+        if i < total:
+            out[i] = 0.0 + second * sigmas[i % m]
+            i += 1
+        else:
+            left = second
+    return left
 
 
 @compiled
@@ -1291,18 +1328,31 @@ def _sensors_back(sensors: SensorModel, plant, SS) -> None:
 
 def _draw_noise(sensors: SensorModel, n_steps: int):
     """Every sample's white noise, drawn now from the sensor model's own ``random.Random`` in
-    the order :meth:`SensorModel.measure` draws it (``rng.gauss(0.0, sigma)``, the same calls,
-    so the same numbers): an (n_steps, 6) array (zero where a channel draws none), the stream's
-    state before, and the columns."""
+    the order :meth:`SensorModel.measure` draws it (``rng.gauss(0.0, sigma)``: its uniforms by
+    the same ``rng.random()`` calls, the normals from them by :func:`gauss_draws`, gauss's own
+    arithmetic, so the same numbers and the stream left in the same state): an (n_steps, 6)
+    array (zero where a channel draws none), the stream's state before, and the columns."""
     columns = _noise_columns(sensors)
     D = np.zeros((max(1, n_steps), 6))
     rng = sensors._rng
     state = rng.getstate()
     if columns and n_steps > 0:
-        gauss = rng.gauss
         sigmas = [sigma for _ch, sigma in columns]
-        draws = [gauss(0.0, sigma) for _ in range(n_steps) for sigma in sigmas]
-        D[:n_steps, [ch for ch, _sigma in columns]] = np.array(draws).reshape(n_steps, len(columns))
+        total = n_steps * len(columns)
+        if COMPILED and type(rng) is random.Random:
+            # the uniforms from the stream itself, the normals from them as gauss computes them
+            pending = rng.gauss_next
+            need = total - (pending is not None)
+            uniform = rng.random
+            count = 2 * ((need + 1) // 2)
+            U = np.fromiter((uniform() for _ in range(count)), float, count)
+            draws = np.empty(total)
+            left = gauss_draws(U, math.nan if pending is None else pending, np.array(sigmas), draws)
+            rng.gauss_next = None if left != left else float(left)
+        else:
+            gauss = rng.gauss
+            draws = np.array([gauss(0.0, sigma) for _ in range(n_steps) for sigma in sigmas])
+        D[:n_steps, [ch for ch, _sigma in columns]] = draws.reshape(n_steps, len(columns))
     return D, state, columns
 
 

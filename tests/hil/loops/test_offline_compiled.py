@@ -306,6 +306,30 @@ def test_the_estimators_refusals_are_the_python_loops(rig, controller):
     assert falls[0] == falls[1]
 
 
+@pytest.mark.parametrize("pending", [False, True])
+def test_the_noise_is_random_gauss_bit_for_bit(pending):
+    """gauss_draws on the stream's own uniforms against rng.gauss itself: 200,001 draws of three
+    channels' sigmas, with and without a normal cached, the same numbers and the same state after
+    (the next draw the same too)."""
+    from plant_emulator.sensors import SensorModel
+    from controller.params import SensorParams
+
+    sensors = SensorModel(SensorParams(seed=11, pressure_noise_pa=6.7e3, angle_noise_rad=2e-6))
+    reference = random.Random(11)
+    sensors._rng = random.Random(11)
+    if pending:
+        reference.gauss(0.0, 1.0)
+        sensors._rng.gauss(0.0, 1.0)
+    n = 66667
+    D, _state, columns = cl._draw_noise(sensors, n)
+    sigmas = [sigma for _ch, sigma in columns]
+    expected = np.array([reference.gauss(0.0, sigma) for _ in range(n) for sigma in sigmas]).reshape(n, -1)
+    got = D[:, [ch for ch, _sigma in columns]]
+    assert np.array_equal(got, expected) and (np.signbit(got) == np.signbit(expected)).all()
+    assert sensors._rng.getstate() == reference.getstate()
+    assert sensors._rng.gauss(0.0, 1.0) == reference.gauss(0.0, 1.0)
+
+
 def test_a_sensor_value_python_cannot_round_raises_what_python_raises():
     """round(value / step) * step as the kernel computes it: Python's round for halves, signs,
     neighbours of halves and large values; NaN and infinity refused (Python's round raises)."""
