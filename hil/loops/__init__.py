@@ -10,12 +10,14 @@ machine (inactive, active, fault) that decides whether commands go out;
 :mod:`.plausibility` refuses samples that cannot be physical;
 :mod:`.recording` keeps one row per period and :mod:`.metrics` turns it into the
 tracking metrics; :mod:`.motion_files` reads motion tables (CSV) and sequences (TOML); :mod:`.compiled` is the
-offline loop compiled whole (issue 22). Telemetry is reached through the :class:`~.telemetry_sink.TelemetrySink`
+offline loop compiled whole (issue 22; it knows the estimator's and the valve-aware law's arrays,
+hence their modules). Telemetry is reached through the :class:`~.telemetry_sink.TelemetrySink`
 seam only: a loop never imports Rerun or a bus.
 
 Imports allowed: controller.errors, controller.types, controller.params, controller.registry,
     controller.trajectory, controller.motion, controller.model, controller.arc, controller.pid,
-    controller.kernels, controller.jit, hil.errors, plant_emulator.plant,
+    controller.estimation, controller.valve_aware, controller.kernels, controller.jit, hil.errors,
+    plant_emulator.plant,
     plant_emulator.sensors, plant_emulator.faults, plant_emulator.kernels
 Imports forbidden: can, cantools, canopen, rerun
 """
