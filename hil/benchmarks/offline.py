@@ -12,7 +12,8 @@ the real-time loop over the bus.
 Every controller of the registry is timed, the law alone beside the whole step where an
 estimator is in front (``[estimation]``); the closed loop is also timed as campaigns run it
 (:func:`hil.loops.offline.run_offline`: the compiled loop of :mod:`hil.loops.compiled` beside
-the Python loop, recording off, and the Python loop recording on) and a campaign's runs per
+the Python loop, recording off, and the Python loop recording on; on the scenario given and on
+the shipped rig scenario, whose closed loop issue 22 aims at 150x real time) and a campaign's runs per
 minute (the shipped robustness campaign's first runs, whole, in this process, by either loop).
 Since issue 22 the laws' and the Kalman filter's arithmetic is compiled
 (:mod:`controller.kernels`); the plain-Python laws they replaced live in tests/ only (which

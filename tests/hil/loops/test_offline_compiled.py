@@ -306,6 +306,31 @@ def test_the_estimators_refusals_are_the_python_loops(rig, controller):
     assert falls[0] == falls[1]
 
 
+def test_a_refused_run_leaves_the_states_where_the_python_loop_does(rig):
+    """The estimator's jump check refusing a 12-bit encoder's count mid-run: the same message,
+    and the plant, the sensors' random stream (drawn up to the refused sample only), the
+    estimator and the law where the Python loop leaves them."""
+    coarse = dataclasses.replace(
+        rig, sensors=dataclasses.replace(rig.sensors, encoder=dataclasses.replace(rig.sensors.encoder,
+                                                                                  resolution_bits=12)),
+        estimation=dataclasses.replace(rig.estimation, rate_margin=1.0))
+    n = 3000
+    py_stack, py_link = _built(coarse, "case1", "ARCBF")
+    with pytest.raises(MeasurementError) as py_err:
+        run_lockstep(py_stack, py_link, n, TrackingRecorder())
+    c_stack, c_link = _built(coarse, "case1", "ARCBF")
+    with pytest.raises(MeasurementError) as c_err:
+        cl.run(c_stack, c_link, n, coarse)
+    assert str(py_err.value) == str(c_err.value) and "q jumped" in str(c_err.value)
+    a, b = py_link.plant, c_link.plant
+    assert a.state == b.state and a.t == b.t and list(a.history) == list(b.history)
+    assert py_link.sensors._rng.getstate() == c_link.sensors._rng.getstate()
+    ea, eb = py_stack.inner.primary, c_stack.inner.primary
+    assert np.array_equal(ea.estimator._ES, eb.estimator._ES)
+    assert np.array_equal(ea.controller._S, eb.controller._S)
+    assert ea._u_prev == eb._u_prev and py_stack._u_prev == c_stack._u_prev
+
+
 @pytest.mark.parametrize("pending", [False, True])
 def test_the_noise_is_random_gauss_bit_for_bit(pending):
     """gauss_draws on the stream's own uniforms against rng.gauss itself: 200,001 draws of three
