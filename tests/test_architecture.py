@@ -217,3 +217,19 @@ def test_a_package_without_rules_is_refused(tree: Path):
     init.write_text('"""The loops."""\n')
     with pytest.raises(AssertionError, match="Imports allowed"):
         violations(tree)
+
+
+@pytest.mark.parametrize("module", ["hil.commands.run", "hil.commands.demo", "hil.commands.soak",
+                                    "hil.node.run", "plant_emulator.node.cli", "hil.can.hub_server"])
+def test_a_run_without_telemetry_does_not_load_rerun(module: str):
+    """Rerun is imported where a recording or a blueprint is made, not at a node's start: it was
+    0.8 of the 1.4 s a `hil run` took to import here, and about a minute of each process's start
+    in the vcan tier's VM."""
+    import subprocess
+    import sys
+
+    code = f"import sys, {module}; print(sorted(m for m in sys.modules if m.split('.')[0] == 'rerun'))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout

@@ -42,8 +42,10 @@ each case in one tab.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
-import rerun.blueprint as rrb
+if TYPE_CHECKING:           # rerun is imported where a blueprint is built: a run without
+    import rerun.blueprint as rrb   # telemetry never loads it (0.8 s of a process's start)
 
 #: Rerun application id of every recording this project writes.
 APPLICATION_ID = "arcbf-hil"
@@ -68,11 +70,13 @@ THETA_NAMES = ("sigma0", "sigma1", "sigma1 + sigma2", "kt beta", "beta (Pa)", "C
 
 
 def _theta_views(prefix: str = "") -> list[rrb.TimeSeriesView]:
+    import rerun.blueprint as rrb
     return [rrb.TimeSeriesView(origin=f"{prefix}{path}", name=f"theta{i} = {THETA_NAMES[i - 1]}")
             for i, path in enumerate(THETA, start=1)]
 
 
 def run_blueprint() -> rrb.Blueprint:
+    import rerun.blueprint as rrb
     """The default layout of one run: tracking and error on top, arm and events on the right."""
     series = rrb.Vertical(
         rrb.Horizontal(
@@ -134,6 +138,7 @@ def eps_label(eps_m: float) -> str:
 
 
 def study_blueprint(groups: Sequence[tuple[str, str]], controllers: Sequence[str]) -> rrb.Blueprint:
+    import rerun.blueprint as rrb
     """One tab per (case, eps label) overlaying ``controllers``: error, angle, control, P_L, z_hat."""
     tabs = []
     for case, eps in groups:

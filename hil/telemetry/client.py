@@ -48,9 +48,7 @@ import uuid
 from collections.abc import Mapping
 from operator import itemgetter
 from pathlib import Path
-from typing import Any
-
-import rerun.blueprint as rrb
+from typing import TYPE_CHECKING, Any
 
 from controller.arc import ArcSignals
 from controller.pid import PidSignals
@@ -63,6 +61,9 @@ from hil.telemetry.ring import RING_HEADER, RING_INDEX, RING_ROW, open_ring
 from hil.telemetry.rrd import optimize_rrd
 from hil.telemetry.table import MAX_TIMING_KEYS, NAN_ARC_TERMS
 from hil.telemetry.viewer import ViewerProcess, free_port, start_viewer
+
+if TYPE_CHECKING:
+    import rerun.blueprint as rrb
 
 _LEVELS = {"trace": "TRACE", "debug": "DEBUG", "info": "INFO", "warn": "WARN", "warning": "WARN",
            "error": "ERROR", "critical": "CRITICAL"}

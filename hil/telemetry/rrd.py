@@ -14,14 +14,16 @@ import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import rerun as rr
-import rerun.blueprint as rrb
 
 from hil.errors import TelemetryError
 from hil.telemetry import blueprint as layout
+
+
+if TYPE_CHECKING:          # rerun is imported by the functions that need it: a run without
+    import rerun.blueprint as rrb  # telemetry never loads it
 
 
 def _reader(path: Path):
@@ -40,6 +42,7 @@ def optimize_rrd(path: Path, blueprint: rrb.Blueprint | None = None) -> None:
     The recording keeps its application and recording id; ``blueprint`` is sent with it
     (the file's own blueprint store is not carried over).
     """
+    import rerun as rr
     import rerun.chunk as rc
     path = Path(path)
     reader = _reader(path)

@@ -8,10 +8,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import rerun as rr
 
 from hil.telemetry import blueprint as layout
-from hil.telemetry.entities import CONTROLLER_COLORS, EntityWriter
 from hil.telemetry.table import COL_T, COL_TICK, RECORDING_COLUMNS
 
 
@@ -37,6 +35,10 @@ def write_study_rrd(path: Path, outcomes: Iterable[Any], scenario: Any, *,
     ``every``-th (10 ms), and saturation is found on every row: the 12 runs of 20 s take
     about 30 MB. Written with a footer; ``.rbl`` beside it.
     """
+    import rerun as rr
+
+    from hil.telemetry.entities import CONTROLLER_COLORS, EntityWriter
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     runs = [o for o in outcomes if o.recording is not None and len(o.recording)]
