@@ -159,16 +159,23 @@ def test_the_rig_runs_compiled_to_the_last_digit(rig, controller):
     _same(*_both(rig, rig.case("case1"), controller, 0.5, residuals="watch"))
 
 
-@pytest.mark.parametrize("variation", ["slower_valve", "noisier_sensors", "eso", "case2_displaced",
-                                       "static_law", "ideal_sensors_spool"])
+@pytest.mark.parametrize("variation", ["slower_valve", "delay_only_valve", "unlimited_rate", "noisier_sensors",
+                                       "eso", "case2_displaced", "static_law", "ideal_sensors_spool"])
 @pytest.mark.parametrize("controller", ["ARCBF", "PID"])
 def test_variations_of_the_rig_no_other_test_names(rig, variation, controller):
-    """A slower, later valve than designed for; every sensor channel with latency, bias, noise and
-    steps; the ESO; Case 2 from a displaced start with a truth apart (mass, supply); the paper's
+    """A slower, later valve than designed for; a valve with the delay only (no spool dynamics,
+    no spool report) and one with no rate limit and no delay; every sensor channel with latency,
+    bias, noise and steps; the ESO; Case 2 from a displaced start with a truth apart (mass, supply); the paper's
     static law behind the estimator; the ideal sensors on a plant with a spool: the same run."""
     scenario, truth, case = rig, None, "case1"
     if variation == "slower_valve":
         truth = _slower_valve(rig)
+    elif variation == "delay_only_valve":            # no spool dynamics (none reported), 2 periods late
+        truth = dataclasses.replace(rig, spool=dataclasses.replace(rig.spool, enabled=False,
+                                                                   transport_delay_periods=2))
+    elif variation == "unlimited_rate":               # no stroke-rate limit, no delay
+        truth = dataclasses.replace(rig, spool=dataclasses.replace(rig.spool, max_rate_m_s=0.0,
+                                                                   transport_delay_periods=0))
     elif variation == "noisier_sensors":
         scenario = _noisier_sensors(rig)
     elif variation == "eso":
