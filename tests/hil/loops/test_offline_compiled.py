@@ -160,13 +160,15 @@ def test_the_rig_runs_compiled_to_the_last_digit(rig, controller):
 
 
 @pytest.mark.parametrize("variation", ["slower_valve", "delay_only_valve", "unlimited_rate", "noisier_sensors",
-                                       "eso", "case2_displaced", "static_law", "ideal_sensors_spool"])
+                                       "eso", "adaptive_model", "case2_displaced", "static_law",
+                                       "ideal_sensors_spool"])
 @pytest.mark.parametrize("controller", ["ARCBF", "PID"])
 def test_variations_of_the_rig_no_other_test_names(rig, variation, controller):
     """A slower, later valve than designed for; a valve with the delay only (no spool dynamics,
     no spool report) and one with no rate limit and no delay; every sensor channel with latency,
-    bias, noise and steps; the ESO; Case 2 from a displaced start with a truth apart (mass, supply); the paper's
-    static law behind the estimator; the ideal sensors on a plant with a spool: the same run."""
+    bias, noise and steps; the ESO; the estimator's model on the law's theta_hat (adaptive);
+    Case 2 from a displaced start with a truth apart (mass, supply); the paper's static law
+    behind the estimator; the ideal sensors on a plant with a spool: the same run."""
     scenario, truth, case = rig, None, "case1"
     if variation == "slower_valve":
         truth = _slower_valve(rig)
@@ -180,6 +182,9 @@ def test_variations_of_the_rig_no_other_test_names(rig, variation, controller):
         scenario = _noisier_sensors(rig)
     elif variation == "eso":
         scenario = dataclasses.replace(rig, estimation=dataclasses.replace(rig.estimation, method="eso"))
+    elif variation == "adaptive_model":              # the estimator's eq. (5) with the law's theta_hat
+        scenario = dataclasses.replace(rig, estimation=dataclasses.replace(rig.estimation,
+                                                                           acceleration_model="adaptive"))
     elif variation == "case2_displaced":
         scenario = dataclasses.replace(rig, initial=dataclasses.replace(rig.initial, q_rad=0.01))
         truth = dataclasses.replace(scenario, arm=dataclasses.replace(scenario.arm, mass_kg=1.1 * rig.arm.mass_kg),
