@@ -57,11 +57,11 @@ fallback that takes over (``pid``, ``hold``), the residual monitor's ``fault`` p
 estimators (difference, savgol, levant), the motion references (hold, move, table, sequence).
 
 Speed (rig.toml at 1 kHz, 20 s of Case 1, the residual monitor watching, real time per core,
-both loops one after the other in each of six rounds on a shared 2-core host; docs/measurements.md):
-ARCBF 91-164x compiled against 7.5-10.2x by the Python loop, PID 84-170x against 9.7-12.8x.
-Issue 22's aim, 150x, is met in the quietest rounds only (two of six for each law). About half of a period's work is the
-plant's 7-state RK4 (8 sub-steps, 32 evaluations of eqs. 5-9), most of the rest the valve-aware
-law and the estimator. The first run after an install compiles :func:`rig_loop` in about 10 s.
+both loops one after the other in each of nine rounds on a shared 2-core host; docs/measurements.md):
+ARCBF 91-164x compiled against 7.5-10.2x by the Python loop, PID 84-184x against 9.7-14.5x.
+Issue 22's aim, 150x, is met in the quietest rounds only (ARCBF two of nine, PID three). About half of a period's work is the
+plant's 7-state RK4 (8 sub-steps, 32 evaluations of eqs. 5-9: 4.9 of ARCBF's 8.3 us, loaded),
+most of the rest the estimator, the sensors and the law. The first run after an install compiles :func:`rig_loop` in about 10 s.
 """
 
 from __future__ import annotations
