@@ -78,7 +78,7 @@ def test_vcan_tier_in_vm(tmp_path: Path) -> None:
     expected = _collect_tier()
     results = tmp_path / "vm-results"
     junit = results / "junit.xml"
-    command = [sys.executable, "-m", "pytest", *INNER_ARGS, "-v", "-rA", "-s",
+    command = [sys.executable, "-m", "pytest", *INNER_ARGS, "-v", "-rA", "-s", "--durations=0",
                f"--junitxml={junit}"]
     def stream(chunk: bytes) -> None:   # live with -s, else in the report of a failure
         sys.stdout.write(chunk.decode(errors="replace"))

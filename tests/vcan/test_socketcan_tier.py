@@ -4,7 +4,8 @@ Run where vcan0 exists (natively, or inside the VM of ``tools/vcan_vm.py`` throu
 ``test_in_vm.py``; see ``conftest.py``):
 
 * the controller node (``hil run``) and the plant emulator (``python -m plant_emulator``)
-  as two processes in lockstep over vcan0, against the offline run of the same case;
+  as two processes in lockstep over vcan0, against the offline run of the same case; the
+  CANopen pair (``hil demo --rig -i socketcan -c vcan0``) likewise, in one process;
 * kernel-side CAN filters (``CAN_RAW_FILTER``) on the receivers;
 * heartbeats from the kernel's broadcast manager (``send_periodic`` on socketcan);
 * CAN error frames, which vcan carries, counted and never returned by the receivers.
@@ -407,41 +408,34 @@ def _slow_machine_rig(tmp_path: Path) -> Path:
     return path
 
 
-def test_canopen_lockstep_pair_on_vcan0_matches_the_offline_run(tmp_path: Path) -> None:
-    """``plant-emulator --rig`` and ``hil run --rig`` as two processes on vcan0 in lockstep
-    (one SYNC per period): bring-up over socketcan, then 0.25 s of Case 1 within 1 % of the
-    offline run, and the stop (valve DISABLED, NMT stop)."""
+def test_canopen_lockstep_on_vcan0_matches_the_offline_run(tmp_path: Path) -> None:
+    """``hil demo --rig -i socketcan -c vcan0``: the emulated devices and their master, each on
+    its own socket, every frame through the kernel in lockstep (one SYNC per period):
+    bring-up over socketcan, then 0.25 s of Case 1 within 1 % of the offline run, and the
+    stop (valve DISABLED, NMT stop). One process, not two: under the VM's emulation a Python
+    process takes about a minute to start, the native pair above already shows two processes
+    on vcan0, and the CANopen pair as two processes runs over the hub on every host
+    (tests/hil/node/test_crossprocess.py)."""
+    from hil.node.demo import run_demo
+    from hil.node.options import NodeOptions
+
     out = results_root(tmp_path, "canopen-lockstep")
     rig = _slow_machine_rig(out)
     duration = 0.25
     scenario = load_paper_scenario().with_valve(1e-5, "backlash")
-    emulator = Child(python_module(
-        "plant_emulator", "--rig", str(rig), "--mode", "lockstep", "-i", "socketcan", "-c", CHANNEL,
-        "--eps", "1e-5", "--valve-mode", "backlash", "--log", str(out / "emu.blf"),
-        "--command-timeout-s", "30"))
-    controller = None
-    try:
-        emulator.wait_for_line("plant-emulator: CANopen rig", timeout_s=300)
-        controller = Child(python_module(
-            "hil.cli", "run", "--rig", str(rig), "--mode", "lockstep", "-i", "socketcan", "-c", CHANNEL,
-            "--duration-s", f"{duration:g}", "--out", str(out / "run"), "--lockstep-timeout-s", "30",
-            "--no-rrd"))
-        status = controller.wait(timeout_s=1200)
-        print(controller.output)
-        assert status == 0, controller.output
-    finally:
-        if controller is not None:
-            controller.kill()
-        emulator.terminate()
+    options = NodeOptions(mode="lockstep", duration_s=duration, out=out / "run", rt_priority=None,
+                          no_rrd=True, rig=rig, lockstep_timeout_s=30.0, startup_timeout_s=120.0)
+    result = run_demo(options, emit=print, command_timeout_s=30.0, bus_config=SOCKETCAN)
+    metrics = result.metrics
     offline = run_offline(scenario, scenario.case("case1"), "ARCBF", duration)
-    (metrics_path,) = glob.glob(str(out / "run" / "*" / "metrics.json"))
-    metrics = json.loads(Path(metrics_path).read_text())
     print(f"CANopen lockstep on {CHANNEL}: {metrics['timing']['ticks_per_wall_s']:.1f} ticks/s, RMS "
           f"{metrics['rms_deg']:.6g} deg vs offline {offline.metrics['rms_deg']:.6g} deg")
-    assert metrics["outcome"] == "completed"
+    assert metrics["outcome"] == "completed", metrics["supervisor"]
+    assert metrics["demo"]["channel"] == CHANNEL
     assert metrics["rig"]["booted"] == ["valve", "encoder", "p1", "p2", "ps"]
     assert metrics["rig"]["stop"] == "valve DISABLED, nodes STOPPED"
     assert metrics["rms_deg"] == pytest.approx(offline.metrics["rms_deg"], rel=0.01)
+    assert metrics["link"]["total_rejected"] == 0
 
 
 def test_canopen_sync_from_the_kernels_broadcast_manager_is_answered_by_the_devices(tmp_path: Path) -> None:
