@@ -34,6 +34,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--no-rrd", action="store_true", help="no telemetry file per row (faster)")
     parser.add_argument("--rrd-every", type=int, default=1, metavar="N",
                         help="telemetry (and its completeness check) on every N-th row only (default 1: all)")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="run the rows in N worker processes (default 1; every row is a lockstep "
+                             "run, its outcome the same either way)")
     parser.add_argument("--hub", action="store_true",
                         help="also the subset over the loopback hub: the emulator a second process "
                              "(killed for real in one row), the hub dying in another")
@@ -46,8 +49,11 @@ def run(args: argparse.Namespace) -> int:
     if args.rrd_every < 1:
         print(f"hil faults: --rrd-every must be >= 1, got {args.rrd_every}", file=sys.stderr)
         return 2
+    if args.jobs < 1:
+        print(f"hil faults: --jobs must be >= 1, got {args.jobs}", file=sys.stderr)
+        return 2
     results = run_matrix(args.out, rows=rows, telemetry=not args.no_rrd, telemetry_every=args.rrd_every,
-                         emit=lambda line: print(line, flush=True))
+                         emit=lambda line: print(line, flush=True), jobs=args.jobs)
     print(format_table(results), flush=True)
     print(f"written: {args.out / 'faults.json'}, {args.out / 'faults.txt'}", flush=True)
     return 0 if all(r.ok for r in results) else 1

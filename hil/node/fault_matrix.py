@@ -453,26 +453,60 @@ def format_table(results: Sequence[RowResult]) -> str:
     return "\n".join(lines)
 
 
+def _row_directory(out: Path, i: int, row: Row) -> Path:
+    name = row.name.replace(' ', '-').replace(',', '').replace(':', '').replace('(', '').replace(')', '')
+    return out / f"{i:02d}-{name}"
+
+
+def _run_one(row: Row, where: Path, with_telemetry: bool, scenario: Scenario | None = None) -> RowResult:
+    """One row (a hub row over the hub); in a worker process of ``jobs > 1`` too."""
+    if row.protocol == "hub":
+        return run_hub_row(row, where, telemetry=with_telemetry)
+    return run_row(row, where, scenario if scenario is not None else matrix_scenario(),
+                   telemetry=with_telemetry)
+
+
 def run_matrix(out: Path, *, rows: Sequence[Row] = ROWS, telemetry: bool = True, telemetry_every: int = 1,
-               emit: Callable[[str], None] = print) -> list[RowResult]:
+               emit: Callable[[str], None] = print, jobs: int = 1) -> list[RowResult]:
     """Every row in ``out`` (hub rows with :func:`run_hub_row`); writes ``faults.json`` and
-    ``faults.txt``; returns the results. ``telemetry_every``: telemetry on every N-th row only
-    (the Rerun worker's start is most of a short row's time)."""
+    ``faults.txt``; returns the results in the rows' order. ``telemetry_every``: telemetry on
+    every N-th row only (the Rerun worker's start is most of a short row's time).
+
+    ``jobs > 1`` runs the rows in that many worker processes (spawned: each imports the
+    project once), a row a process at a time. Every row is a lockstep run, whose outcome
+    does not depend on the host's load, so the rows give what they give one by one; the
+    lines are emitted as rows finish.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    scenario = matrix_scenario()
-    results = []
-    for i, row in enumerate(rows):
-        where = out / f"{i:02d}-{row.name.replace(' ', '-').replace(',', '').replace(':', '').replace('(', '').replace(')', '')}"
-        with_telemetry = telemetry and i % telemetry_every == 0
-        if row.protocol == "hub":
-            r = run_hub_row(row, where, telemetry=with_telemetry)
-        else:
-            r = run_row(row, where, scenario, telemetry=with_telemetry)
-        results.append(r)
-        emit(f"hil faults: {row.name}: {'ok' if r.ok else 'FAILS: ' + '; '.join(r.problems)} "
-             f"({r.wall_s:.1f} s)")
-    (out / "faults.json").write_text(json.dumps([r.as_dict() for r in results], indent=2) + "\n")
-    table = format_table(results)
+    tasks = [(row, _row_directory(out, i, row), telemetry and i % telemetry_every == 0)
+             for i, row in enumerate(rows)]
+
+    def line(row: Row, r: RowResult) -> str:
+        return (f"hil faults: {row.name}: {'ok' if r.ok else 'FAILS: ' + '; '.join(r.problems)} "
+                f"({r.wall_s:.1f} s)")
+
+    results: list[RowResult | None] = [None] * len(tasks)
+    if jobs <= 1 or len(tasks) <= 1:
+        scenario = matrix_scenario()
+        for i, (row, where, with_telemetry) in enumerate(tasks):
+            results[i] = _run_one(row, where, with_telemetry, scenario)
+            emit(line(row, results[i]))
+    else:
+        import concurrent.futures
+        import multiprocessing
+
+        context = multiprocessing.get_context("spawn")     # no fork of a process with threads
+        with concurrent.futures.ProcessPoolExecutor(max_workers=min(jobs, len(tasks)),
+                                                    mp_context=context) as pool:
+            futures = {pool.submit(_run_one, row, where, with_telemetry): i
+                       for i, (row, where, with_telemetry) in enumerate(tasks)}
+            for future in concurrent.futures.as_completed(futures):
+                i = futures[future]
+                results[i] = future.result()
+                emit(line(tasks[i][0], results[i]))
+    done = [r for r in results if r is not None]
+    (out / "faults.json").write_text(json.dumps([r.as_dict() for r in done], indent=2) + "\n")
+    table = format_table(done)
     (out / "faults.txt").write_text(table + "\n")
-    return results
+    return done

@@ -1,6 +1,7 @@
 """``hil faults``: the whole fault-injection matrix (hil/node/fault_matrix.py), on every CI run.
 
-Each row is a short lockstep run in this process (about a minute in all, telemetry on):
+Each row is a short lockstep run, in two worker processes (``--jobs 2``: about half a minute
+in all here, against 57 s one by one; telemetry on a sixth):
 every fault kind is detected by its reason with the safe command in the same period, or
 ridden through and counted, and every row's CAN log and telemetry file are complete.
 """
@@ -17,7 +18,7 @@ from hil.node.fault_matrix import ROWS
 
 @pytest.mark.slow
 def test_every_row_of_the_fault_matrix_is_as_it_should_be(tmp_path, capsys):
-    status = cli.main(["faults", "--out", str(tmp_path), "--rrd-every", "6"])   # telemetry on a sixth
+    status = cli.main(["faults", "--out", str(tmp_path), "--rrd-every", "6", "--jobs", "2"])
     out = capsys.readouterr().out
     print(out)
     rows = json.loads((tmp_path / "faults.json").read_text())
@@ -49,6 +50,11 @@ def test_hil_faults_exits_1_when_a_row_falls_short(tmp_path, monkeypatch, capsys
                                 reasons=("sensor_timeout",))
     monkeypatch.setattr(fault_matrix, "ROWS", (wrong,))
     monkeypatch.setattr("hil.commands.faults.ROWS", (wrong,))
-    status = cli.main(["faults", "--out", str(tmp_path), "--no-rrd"])
+    status = cli.main(["faults", "--out", str(tmp_path), "--no-rrd"])     # one by one, in this process
     assert status == 1
     assert "FAILS: not detected" in capsys.readouterr().out
+
+
+def test_hil_faults_refuses_no_jobs(tmp_path, capsys):
+    assert cli.main(["faults", "--out", str(tmp_path), "--jobs", "0"]) == 2
+    assert "--jobs must be >= 1" in capsys.readouterr().err
