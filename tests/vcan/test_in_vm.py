@@ -34,7 +34,9 @@ from tools import vcan_vm
 VM_TIMEOUT_S = 1800.0
 """Boot plus the tier in the VM; measured about 1-2 min on an idle 2-core host."""
 
-INNER_ARGS = ["-m", "vcan", "tests/vcan", "-p", "no:cacheprovider"]
+INNER_ARGS = ["-m", "vcan", "tests/vcan", "-p", "no:cacheprovider", "-p", "no:hypothesispytest"]
+"""The tier's selection, here and in the VM. Hypothesis's pytest plugin is left out: the tier
+does not use it, and importing it took 1.8 s here, over a minute under the VM's emulation."""
 
 
 def _collect_tier() -> list[str]:
