@@ -77,26 +77,24 @@ def run_demo(options: NodeOptions, *, stop_event: threading.Event | None = None,
         return open_bus(bus_config, can_filters=filters)
 
     period_s = options.period_s if options.mode == "lockstep" else None
-    if options.rig is not None:
+    rig = load_rig(options.rig) if options.rig is not None else None
+    if rig is not None:
+        emulator_filters, controller_filters = None, rig_can_filters(rig)
+    else:
+        emulator_filters, controller_filters = receive_filters(), controller_can_filters()
+    emulator_bus = bus(emulator_filters)
+    try:
+        controller_bus = bus(controller_filters)
+    except BaseException:
+        safe_shutdown(emulator_bus)
+        raise
+    if rig is not None:
         from plant_emulator.rig import RigEmulatorNode
 
-        rig = load_rig(options.rig)
-        emulator_bus = bus(None)
-        try:
-            controller_bus = bus(rig_can_filters(rig))
-        except BaseException:
-            safe_shutdown(emulator_bus)
-            raise
         node = RigEmulatorNode(emulator_bus, truth, rig, mode=options.mode,
                                period_s=period_s if options.mode == "lockstep" else 1.0 / options.rate_hz,
                                rpdo_timeout_s=command_timeout_s, faults=faults)
     else:
-        emulator_bus = bus(receive_filters())
-        try:
-            controller_bus = bus(controller_can_filters())
-        except BaseException:
-            safe_shutdown(emulator_bus)
-            raise
         node = EmulatorNode(emulator_bus, truth, mode=options.mode, period_s=period_s,
                             sensor_rate_hz=options.rate_hz, command_timeout_s=command_timeout_s,
                             faults=faults)
