@@ -371,6 +371,20 @@ class EmulatorNode(ServedNode):
         except TRANSPORT_ERRORS as exc:
             raise TransportError(f"EMULATOR node: receiving from the bus failed: {exc}") from exc
 
+    def _take_waiting_frames(self) -> None:
+        """Handle every frame already waiting, before the watchdog judges: after a stall of
+        this process the commands sent meanwhile are queued behind other frames, and a
+        valve's watchdog counts a command the moment it is on the wire (a soak faulted so:
+        the emulator stalled 108 ms, the controller's commands were 66 ms apart at most)."""
+        while True:
+            try:
+                msg = self.bus.recv(0.0)
+            except TRANSPORT_ERRORS as exc:
+                raise TransportError(f"EMULATOR node: receiving from the bus failed: {exc}") from exc
+            if msg is None:
+                return
+            self._on_frame(msg)
+
     def _on_frame(self, msg: can.Message) -> None:
         self._counters["frames_received"] += 1
         if self._log is not None:
@@ -407,6 +421,8 @@ class EmulatorNode(ServedNode):
                 self.send_status()
             if injector.killed(self.plant.t):
                 return                          # a dead process: no watchdog, no heartbeat
+        if now >= self._watchdog_deadline():
+            self._take_waiting_frames()
         if now >= self._watchdog_deadline():
             self._counters["command_timeouts"] += 1
             self._timing.hold_until(now)  # the old input held until the timeout

@@ -407,10 +407,14 @@ class EmulatedValve(EmulatedDevice):
     def after_sync(self) -> None:
         self.valve.settle()          # FAULT_REACTION went out once: on to FAULT_HOLD
 
+    def overdue(self, now: float, timeout_s: float) -> bool:
+        """ACTIVE without a receive PDO for ``timeout_s``: what :meth:`watchdog` trips on."""
+        return (self.valve.state == "ACTIVE" and self.last_rpdo_s is not None
+                and now - self.last_rpdo_s > timeout_s)
+
     def watchdog(self, now: float, timeout_s: float) -> None:
         """RPDO timeout: ACTIVE without a receive PDO for ``timeout_s`` -> FAULT_REACTION, EMCY 0x8250."""
-        if (self.valve.state == "ACTIVE" and self.last_rpdo_s is not None
-                and now - self.last_rpdo_s > timeout_s):
+        if self.overdue(now, timeout_s):
             if self.valve.trip(EMCY_RPDO_TIMEOUT):
                 self.rpdo_timeouts += 1
                 self.send_emcy(EMCY_RPDO_TIMEOUT, ERROR_REGISTER_GENERIC | ERROR_REGISTER_COMMUNICATION)

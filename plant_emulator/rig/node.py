@@ -165,28 +165,42 @@ class RigEmulatorNode(ServedNode):
             raise TransportError(f"rig emulator: receiving from the bus failed: {exc}") from exc
         now = self._clock()
         if msg is not None:
-            self.counts["frames_received"] += 1
-            if self._log is not None:
-                self._log(msg)
-            if self.mode == "realtime":
-                self._hold_until(now)
-            if not msg.is_error_frame and not msg.is_remote_frame:
-                try:
-                    self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
-                except TransportError:
-                    raise
-                except Exception:        # a malformed request python-canopen's dispatch chokes on:
-                    self.counts["malformed_frames"] += 1     # a device ignores it, it does not die
+            self._handle(msg, now)
         if self.mode == "realtime":
             self._hold_until(now)
         if self.injector:
             self._device_faults()
         if self.valve is not None:
+            if self.valve.overdue(now, self.rpdo_timeout_s):
+                # after a stall of this process the RPDOs sent meanwhile wait behind other
+                # frames: a valve's watchdog counts them from the wire, so take them first
+                while (waiting := self._recv_now()) is not None:
+                    self._handle(waiting, now)
             self.valve.watchdog(now, self.rpdo_timeout_s)
         beat_now = self._sync0_wall + self.plant.t if self.mode == "lockstep" and self._synced else now
         for device in self.devices.values():
             device.poll(beat_now)
         return msg is not None
+
+    def _recv_now(self) -> can.Message | None:
+        try:
+            return self.bus.recv(0.0)
+        except TRANSPORT_ERRORS as exc:
+            raise TransportError(f"rig emulator: receiving from the bus failed: {exc}") from exc
+
+    def _handle(self, msg: can.Message, now: float) -> None:
+        self.counts["frames_received"] += 1
+        if self._log is not None:
+            self._log(msg)
+        if self.mode == "realtime":
+            self._hold_until(now)
+        if not msg.is_error_frame and not msg.is_remote_frame:
+            try:
+                self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+            except TransportError:
+                raise
+            except Exception:        # a malformed request python-canopen's dispatch chokes on:
+                self.counts["malformed_frames"] += 1     # a device ignores it, it does not die
 
     #: The longest single wait of :meth:`run`'s passes.
     max_wait_s = 0.01

@@ -315,6 +315,30 @@ def test_watchdog_is_not_armed_once_the_controller_disabled_the_valve(paper, bus
         assert node.valve_state == "fault" and node.stats["command_timeouts"] == 1
 
 
+def test_a_stall_of_the_emulator_itself_does_not_trip_the_watchdog_on_waiting_commands(paper, buses):
+    """After a stall of the emulator's own process, a command that arrived meanwhile counts,
+    though other frames wait before it; with none waiting the watchdog still trips."""
+    emu_bus, ctl_bus = buses
+    ctl = Controller(ctl_bus)
+    now = [0.0]
+    hb = protocol.AliveCounter()
+    with EmulatorNode(emu_bus, paper, mode="realtime", sensor_rate_hz=1000.0, command_timeout_s=0.1,
+                      republish_s=1e6, heartbeat_period_s=1e6, clock=lambda: now[0]) as node:
+        node.start()
+        ctl.command(1.0, 0)
+        node.step_once(0.0)
+        assert node.valve_state == "active"
+        ctl_bus.send(protocol.encode_heartbeat("CONTROLLER", "active", 1, hb.next()))
+        ctl.command(1.5, 1)                       # sent while the emulator was stalled
+        now[0] = 0.108                            # the emulator wakes 108 ms later
+        node.step_once(0.0)                       # reads the heartbeat; the command waits
+        assert node.valve_state == "active" and node.stats["command_timeouts"] == 0
+        assert node.u_v == 1.5
+        now[0] = 0.25                             # then nothing for longer than the timeout
+        node.step_once(0.0)
+        assert node.valve_state == "fault" and node.stats["command_timeouts"] == 1
+
+
 def test_realtime_applies_the_freshest_command_and_ignores_its_tick(paper, buses):
     emu_bus, ctl_bus = buses
     ctl = Controller(ctl_bus)
