@@ -23,6 +23,11 @@ import threading
 from typing import Any
 
 
+#: The most waiting frames a node's valve watchdog reads before it judges (the frames queued
+#: during a stall of the node's own process; a babbling node cannot keep it reading).
+MAX_WAITING_FRAMES = 4096
+
+
 class ServedNode:
     """``run`` and ``close`` over a node's ``start``, ``step_once``, ``_finished`` and ``_release``."""
 

@@ -115,7 +115,7 @@ from plant_emulator.node.frames import EmulatorFrames
 from plant_emulator.node.timing import TIMING_MODES
 from plant_emulator.node.valve import EmulatedValve
 from plant_emulator.plant import HydraulicArmPlant
-from plant_emulator.serving import ServedNode
+from plant_emulator.serving import MAX_WAITING_FRAMES, ServedNode
 from plant_emulator.sensors import SensorModel
 
 HEARTBEAT_PERIOD_S = 0.1
@@ -375,8 +375,9 @@ class EmulatorNode(ServedNode):
         """Handle every frame already waiting, before the watchdog judges: after a stall of
         this process the commands sent meanwhile are queued behind other frames, and a
         valve's watchdog counts a command the moment it is on the wire (a soak faulted so:
-        the emulator stalled 108 ms, the controller's commands were 66 ms apart at most)."""
-        while True:
+        the emulator stalled 108 ms, the controller's commands were 66 ms apart at most).
+        At most :data:`MAX_WAITING_FRAMES`: a babbling node cannot keep it here."""
+        for _ in range(MAX_WAITING_FRAMES):
             try:
                 msg = self.bus.recv(0.0)
             except TRANSPORT_ERRORS as exc:

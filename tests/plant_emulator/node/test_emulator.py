@@ -339,6 +339,28 @@ def test_a_stall_of_the_emulator_itself_does_not_trip_the_watchdog_on_waiting_co
         assert node.valve_state == "fault" and node.stats["command_timeouts"] == 1
 
 
+def test_the_watchdogs_read_of_waiting_frames_is_bounded(paper, buses, monkeypatch):
+    """A babbling node cannot keep the watchdog reading: past MAX_WAITING_FRAMES it judges."""
+    from plant_emulator.node import emulator as emulator_module
+
+    monkeypatch.setattr(emulator_module, "MAX_WAITING_FRAMES", 3)
+    emu_bus, ctl_bus = buses
+    ctl = Controller(ctl_bus)
+    now = [0.0]
+    hb = protocol.AliveCounter()
+    with EmulatorNode(emu_bus, paper, mode="realtime", sensor_rate_hz=1000.0, command_timeout_s=0.1,
+                      republish_s=1e6, heartbeat_period_s=1e6, clock=lambda: now[0]) as node:
+        node.start()
+        ctl.command(1.0, 0)
+        node.step_once(0.0)
+        for _ in range(6):
+            ctl_bus.send(protocol.encode_heartbeat("CONTROLLER", "active", 1, hb.next()))
+        ctl.command(1.5, 1)                       # behind more frames than the bound
+        now[0] = 0.108
+        node.step_once(0.0)
+        assert node.valve_state == "fault" and node.stats["command_timeouts"] == 1
+
+
 def test_realtime_applies_the_freshest_command_and_ignores_its_tick(paper, buses):
     emu_bus, ctl_bus = buses
     ctl = Controller(ctl_bus)
