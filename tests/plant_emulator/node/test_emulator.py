@@ -315,23 +315,33 @@ def test_watchdog_is_not_armed_once_the_controller_disabled_the_valve(paper, bus
         assert node.valve_state == "fault" and node.stats["command_timeouts"] == 1
 
 
-def test_a_stall_of_the_emulator_itself_does_not_trip_the_watchdog_on_waiting_commands(paper, buses):
-    """After a stall of the emulator's own process, a command that arrived meanwhile counts,
-    though other frames wait before it; with none waiting the watchdog still trips."""
+def _wake_after_a_stall(paper, buses, heartbeats: int):
+    """An active real-time emulator (0.1 s watchdog) that stalls 108 ms while ``heartbeats``
+    controller heartbeats and then a command (1.5 V) arrive; returns the node and its clock
+    after its first pass on waking (the node still open)."""
     emu_bus, ctl_bus = buses
     ctl = Controller(ctl_bus)
     now = [0.0]
     hb = protocol.AliveCounter()
-    with EmulatorNode(emu_bus, paper, mode="realtime", sensor_rate_hz=1000.0, command_timeout_s=0.1,
-                      republish_s=1e6, heartbeat_period_s=1e6, clock=lambda: now[0]) as node:
-        node.start()
-        ctl.command(1.0, 0)
-        node.step_once(0.0)
-        assert node.valve_state == "active"
+    node = EmulatorNode(emu_bus, paper, mode="realtime", sensor_rate_hz=1000.0, command_timeout_s=0.1,
+                        republish_s=1e6, heartbeat_period_s=1e6, clock=lambda: now[0])
+    node.start()
+    ctl.command(1.0, 0)
+    node.step_once(0.0)
+    assert node.valve_state == "active"
+    for _ in range(heartbeats):
         ctl_bus.send(protocol.encode_heartbeat("CONTROLLER", "active", 1, hb.next()))
-        ctl.command(1.5, 1)                       # sent while the emulator was stalled
-        now[0] = 0.108                            # the emulator wakes 108 ms later
-        node.step_once(0.0)                       # reads the heartbeat; the command waits
+    ctl.command(1.5, 1)                           # sent while the emulator was stalled
+    now[0] = 0.108                                # the emulator wakes 108 ms later
+    node.step_once(0.0)                           # reads one frame; the rest waits
+    return node, now
+
+
+def test_a_stall_of_the_emulator_itself_does_not_trip_the_watchdog_on_waiting_commands(paper, buses):
+    """After a stall of the emulator's own process, a command that arrived meanwhile counts,
+    though other frames wait before it; with none waiting the watchdog still trips."""
+    node, now = _wake_after_a_stall(paper, buses, heartbeats=1)
+    with node:
         assert node.valve_state == "active" and node.stats["command_timeouts"] == 0
         assert node.u_v == 1.5
         now[0] = 0.25                             # then nothing for longer than the timeout
@@ -344,20 +354,8 @@ def test_the_watchdogs_read_of_waiting_frames_is_bounded(paper, buses, monkeypat
     from plant_emulator.node import emulator as emulator_module
 
     monkeypatch.setattr(emulator_module, "MAX_WAITING_FRAMES", 3)
-    emu_bus, ctl_bus = buses
-    ctl = Controller(ctl_bus)
-    now = [0.0]
-    hb = protocol.AliveCounter()
-    with EmulatorNode(emu_bus, paper, mode="realtime", sensor_rate_hz=1000.0, command_timeout_s=0.1,
-                      republish_s=1e6, heartbeat_period_s=1e6, clock=lambda: now[0]) as node:
-        node.start()
-        ctl.command(1.0, 0)
-        node.step_once(0.0)
-        for _ in range(6):
-            ctl_bus.send(protocol.encode_heartbeat("CONTROLLER", "active", 1, hb.next()))
-        ctl.command(1.5, 1)                       # behind more frames than the bound
-        now[0] = 0.108
-        node.step_once(0.0)
+    node, _now = _wake_after_a_stall(paper, buses, heartbeats=6)   # the command behind the bound
+    with node:
         assert node.valve_state == "fault" and node.stats["command_timeouts"] == 1
 
 
