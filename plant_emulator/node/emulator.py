@@ -378,10 +378,7 @@ class EmulatorNode(ServedNode):
         the emulator stalled 108 ms, the controller's commands were 66 ms apart at most).
         At most :data:`MAX_WAITING_FRAMES`: a babbling node cannot keep it here."""
         for _ in range(MAX_WAITING_FRAMES):
-            try:
-                msg = self.bus.recv(0.0)
-            except TRANSPORT_ERRORS as exc:
-                raise TransportError(f"EMULATOR node: receiving from the bus failed: {exc}") from exc
+            msg = self._recv(0.0)
             if msg is None:
                 return
             self._on_frame(msg)

@@ -159,10 +159,7 @@ class RigEmulatorNode(ServedNode):
             TransportError: the bus failed.
         """
         self.start()
-        try:
-            msg = self.bus.recv(timeout_s)
-        except TRANSPORT_ERRORS as exc:
-            raise TransportError(f"rig emulator: receiving from the bus failed: {exc}") from exc
+        msg = self._recv(timeout_s)
         now = self._clock()
         if msg is not None:
             self._handle(msg, now)
@@ -175,7 +172,7 @@ class RigEmulatorNode(ServedNode):
                 # after a stall of this process the RPDOs sent meanwhile wait behind other
                 # frames: a valve's watchdog counts them from the wire, so take them first
                 for _ in range(MAX_WAITING_FRAMES):      # a babbling node cannot keep it here
-                    if (waiting := self._recv_now()) is None:
+                    if (waiting := self._recv(0.0)) is None:
                         break
                     self._handle(waiting, now)
             self.valve.watchdog(now, self.rpdo_timeout_s)
@@ -184,9 +181,9 @@ class RigEmulatorNode(ServedNode):
             device.poll(beat_now)
         return msg is not None
 
-    def _recv_now(self) -> can.Message | None:
+    def _recv(self, timeout_s: float) -> can.Message | None:
         try:
-            return self.bus.recv(0.0)
+            return self.bus.recv(timeout_s)
         except TRANSPORT_ERRORS as exc:
             raise TransportError(f"rig emulator: receiving from the bus failed: {exc}") from exc
 
