@@ -7,13 +7,16 @@ way: :meth:`ServedNode.run` loops over the node's ``step_once`` until a stop eve
 thread, twice if need be) stops the loop, waits for its pass to end, then lets the node
 release what it holds (its last heartbeat, its log). The bus belongs to the caller.
 
-In real time the heap is collected and frozen once the node has started (``gc.collect();
+In real time the heap is collected and frozen before the node starts (``gc.collect();
 gc.freeze()``, unfrozen after the run): a full collection walks every object the process
 holds (numba, scipy, cantools, canopen: 126 000 tracked objects, 70 ms a collection on an
 idle host here), and the emulator's frames allocate enough to set one off every few
 seconds: a stall of the emulated rig's sensor frames of tens of milliseconds (a 30-minute
 soak faulted on a 128 ms one). Frozen objects are never scanned again; what the run
-allocates is still collected (0.003 ms a collection after the freeze).
+allocates is still collected (0.003 ms a collection after the freeze). The collection comes
+before the node's first frames: a controller that goes active on them saw the collection
+as a 54-68 ms gap in its sensors and FAULTed on its 50 ms sensor timeout (``hil bench-hil``,
+native, in most runs).
 """
 
 from __future__ import annotations
@@ -79,11 +82,13 @@ class ServedNode:
         with self._running:
             if self._closed:
                 return self.stats
-            self.start()
             frozen = getattr(self, "mode", None) == "realtime"
+            if frozen:                    # before the first frames: a peer that starts on
+                gc.collect()              # them must not see the collection's 50-70 ms
+                gc.freeze()               # as a gap in its sensors
+            self.start()
             if frozen:
-                gc.collect()
-                gc.freeze()
+                gc.freeze()               # what start made too (no collection: instant)
             try:
                 while not (stop.is_set() or self._stop.is_set()):
                     if duration_s is not None and self._finished(duration_s):

@@ -481,3 +481,30 @@ def test_a_real_time_run_freezes_the_heap_and_a_lockstep_one_does_not(paper, bus
         node.close()
         assert gc.get_freeze_count() == 0
     assert seen["realtime"] > 0 and seen["lockstep"] == 0
+
+
+def test_a_real_time_run_collects_before_its_first_frames(paper, buses, monkeypatch):
+    """The collection before the freeze takes 50-70 ms with everything loaded: made after
+    the first sensor frames, it was a gap that a controller gone active on them took for
+    dead sensors (FAULT sensor_timeout at 50 ms in most ``hil bench-hil`` runs). It comes
+    before the node sends anything."""
+    import gc
+
+    emu_bus, _ = buses
+    events = []
+    real_collect = gc.collect
+    monkeypatch.setattr(gc, "collect", lambda *a: events.append("collect") or real_collect(*a))
+    node = EmulatorNode(emu_bus, paper, mode="realtime", **QUIET)
+    real_start = node.start
+    monkeypatch.setattr(node, "start", lambda: (events.append("start"), real_start())[1])
+    stop = threading.Event()
+    thread = threading.Thread(target=node.run, args=(stop,), daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and "start" not in events:
+        time.sleep(0.01)
+    stop.set()
+    thread.join(5.0)
+    node.close()
+    assert events[:2] == ["collect", "start"]
+    assert gc.get_freeze_count() == 0
