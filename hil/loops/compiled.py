@@ -1,6 +1,6 @@
 """The compiled offline loop (issue 22): sensors, estimator, law, watches and plant of a whole
-run in one kernel call, for the runs that need no telemetry and no recording rows (campaigns,
-``hil margins``, ``hil tune``, the study's sweep).
+run in one kernel call, for the runs that need no telemetry (campaigns, ``hil margins``,
+``hil tune``, the study's sweep, and with their recordings the study's runs).
 
 :func:`closed_loop` (the paper's run) and :func:`rig_loop` (everything else it runs: the rig's)
 are :func:`hil.loops.lockstep.run_lockstep` over the in-process link
@@ -24,7 +24,9 @@ and with the same kernels the Python loop calls:
    :func:`controller.kernels.pid_step`;
 4. the guard's watch (``watch``; :class:`hil.loops.guard.ControllerWatch` line by line);
 5. what the metrics need (t, e = q - q_d on the true and on the measured angle, u, saturated,
-   x_v), kept in arrays;
+   x_v), kept in arrays, and with a recording the period's row
+   (:meth:`hil.loops.recording.Recorder.record`'s 40 columns, :func:`record_period`, into one
+   (periods, columns) float64 array allocated before the run);
 6. the plant over the period: the paper's RK4 (:func:`plant_emulator.kernels.rk4_substeps`) or,
    with a spool, a transport delay or a sub-step history, :func:`plant_advance_extended`
    (:meth:`~plant_emulator.plant.HydraulicArmPlant._advance_extended` line by line); its time
@@ -41,9 +43,10 @@ half to even, exactly). The metrics are then computed from the arrays by the sam
 the Python loop's (:func:`hil.loops.metrics.tracking_metrics`,
 :func:`~hil.loops.metrics.command_metrics`), and a watch's first trip or alarm and a refusal of
 the estimator or the law get their message from the Python classes' own code; so a run gives
-its metrics, its guard trip, its residual alarm and its MeasurementError to the last digit
-either way (tests/hil/loops/test_offline_compiled.py holds them equal, and the states the run
-leaves: plant, history, sensors' lag and random stream, estimator, law). numba compiles
+its metrics, its recording (every column, bit for bit), its guard trip, its residual alarm and
+its MeasurementError to the last digit either way (tests/hil/loops/test_offline_compiled.py holds
+them equal, and the states the run leaves: plant, history, sensors' lag and random stream,
+estimator, law). With a recording the metrics come from its columns, as the Python loop's do. numba compiles
 without ``fastmath`` (:mod:`controller.jit`).
 
 What it runs (:func:`eligible` says why not, and :func:`hil.loops.offline.run_offline` then
@@ -52,7 +55,7 @@ with the Kalman filter or the ESO in front or no estimator, the paper's sine as 
 (blended or not), any :class:`~plant_emulator.sensors.SensorModel` set, the ideal valve or the
 spool with its rate limit and transport delay, no fault schedule, the guard ``watch``,
 ``fault`` (the run stops at the trip, and its ControllerGuardTrip is raised) or ``off``, the
-residual monitor ``watch`` or ``off``. Not: telemetry, a recording, a fault schedule, a
+residual monitor ``watch`` or ``off``, with a recording or without. Not: telemetry, a fault schedule, a
 fallback that takes over (``pid``, ``hold``), the residual monitor's ``fault`` policy, the other
 estimators (difference, savgol, levant), the motion references (hold, move, table, sequence).
 
@@ -89,6 +92,7 @@ from hil.loops.guard import (
     GuardedController,
     GuardTrip,
 )
+from hil.loops.recording import ARC_COLUMNS, BASE_COLUMNS, COLUMNS, RIG_COLUMNS, Recording
 from hil.loops.residuals import MAX_GAP_PERIODS, MonitoredController
 from plant_emulator import kernels as pk
 from plant_emulator import sensors as sensor_models
@@ -403,16 +407,85 @@ def watch_update(t, u, saturated, W, WS, E, C, S):
     return TRIP_NONE
 
 
+#: The law's kind in :func:`rig_loop` besides LAW_ARC and LAW_PID: the valve-aware law.
+LAW_VALVE_AWARE = 2
+#: Where each block of the recording's row starts (:data:`hil.loops.recording.COLUMNS`: its
+#: BASE_COLUMNS, ARC_COLUMNS, RIG_COLUMNS, in their order; :func:`record_period` writes them).
+REC_ARC, REC_RIG, REC_COUNT = len(BASE_COLUMNS), len(BASE_COLUMNS) + len(ARC_COLUMNS), len(COLUMNS)
+if (len(BASE_COLUMNS), len(ARC_COLUMNS), len(RIG_COLUMNS)) != (12, 21, 7):   # pragma: no cover
+    raise ImportError("hil.loops.recording's columns changed: record_period writes 12 + 21 + 7")
+
+
+@compiled
+def record_period(row, t, q, dq, ddq, p1, p2, u, saturated, z, law_dq, law_ddq, q_true, dq_true,
+                  ddq_true, x_v, law, O, V, Q):
+    """One period's row of the recording (``row``: one row of the (periods, columns) array), as
+    :meth:`hil.loops.recording.Recorder.record` makes it from the sample (t, the measured q..P2,
+    the truth z, q, dq, ddq and the spool position ``x_v``), the command (u, saturated), the law's
+    input (its dq, ddq: the estimator's where one is in front) and the law's signals (the ARC's
+    ``O``, the valve-aware law's ``V`` beside it, the PID's ``Q``: ArcSignals and PidSignals read
+    from the same arrays; NaN where a law has no such term)."""
+    nan = math.nan
+    if law == LAW_PID:
+        q_d = Q[ck.Q_QD]
+        u_unsat = Q[ck.Q_UUNSAT]
+    elif law == LAW_VALVE_AWARE:
+        q_d = V[ck.V_QD]
+        u_unsat = V[ck.V_UUNSAT]
+    else:
+        q_d = O[ck.O_QD]
+        u_unsat = O[ck.O_UUNSAT]
+    row[0] = t                                 # BASE_COLUMNS
+    row[1] = q
+    row[2] = q_d
+    row[3] = q - q_d
+    row[4] = dq
+    row[5] = ddq
+    row[6] = p1
+    row[7] = p2
+    row[8] = u
+    row[9] = u_unsat
+    row[10] = 1.0 if saturated else 0.0
+    row[11] = z
+    a = REC_ARC                                # ARC_COLUMNS: e1 .. z_hat2, u_a, u_s; region; D1n, D2n; x_vd, x_c, x_v_hat
+    if law == LAW_PID:
+        for j in range(REC_RIG - REC_ARC):
+            row[a + j] = nan
+    else:
+        for j in range(ck.O_UUNSAT - ck.O_E1):
+            row[a + j] = O[ck.O_E1 + j]
+        row[a + 15] = float(int(O[ck.O_REGION]))
+        row[a + 16] = O[ck.O_D1N]
+        row[a + 17] = O[ck.O_D2N]
+        if law == LAW_VALVE_AWARE:
+            row[a + 18] = V[ck.V_XVD]
+            row[a + 19] = V[ck.V_XC]
+            row[a + 20] = V[ck.V_XVHAT]
+        else:
+            row[a + 18] = nan
+            row[a + 19] = nan
+            row[a + 20] = nan
+    r = REC_RIG                                # RIG_COLUMNS
+    row[r] = law_dq
+    row[r + 1] = law_ddq
+    row[r + 2] = q_true
+    row[r + 3] = q_true - q_d
+    row[r + 4] = dq_true
+    row[r + 5] = ddq_true
+    row[r + 6] = x_v
+
+
 @compiled
 def closed_loop(n_steps, period, substeps, law, PP, X, P, S, O, R, G, I, Q,
-                W, WS, E, C, M, PD, MS, H, WB, out_t, out_e, out_u, out_sat, out_x):
+                W, WS, E, C, M, PD, MS, H, WB, out_t, out_e, out_u, out_sat, out_x, REC):
     """``n_steps`` periods of the offline loop (the module docstring's six steps).
 
     ``X`` is the plant's (t, q, dq, P1, P2, z, u, k_i, Ps, P1's clamps, ddq, P2's clamps), updated
     in place;
     ``P, S, O, R`` the ARC's arrays (``law`` LAW_ARC) or ``G, I, Q, R`` the PID's (LAW_PID);
     ``W, WS, E, C`` the guard's watch, ``M, PD, MS, H, WB`` the residual monitor's (each off
-    where its ``*_ON`` is 0). Returns (0, n_steps) for a finished run, or the law's code and
+    where its ``*_ON`` is 0); ``REC`` the recording, a row a period (:func:`record_period`), or
+    none (0 rows). Returns (0, n_steps) for a finished run, or the law's code and
     the step it refused (the sample of that step left in ``X``)."""
     t = X[0]
     q = X[1]
@@ -428,6 +501,7 @@ def closed_loop(n_steps, period, substeps, law, PP, X, P, S, O, R, G, I, Q,
     h = period / substeps
     guard_on = W[W_ON] != 0.0
     monitor_on = M[M_ON] != 0.0
+    recording = REC.shape[0] > 0
     u_prev = 0.0
     for k in range(n_steps):
         acc = pk.derivatives(t, q, dq, p1, p2, z, ki * u_held, PP)[1]
@@ -464,6 +538,9 @@ def closed_loop(n_steps, period, substeps, law, PP, X, P, S, O, R, G, I, Q,
         out_u[k] = u
         out_sat[k] = 1.0 if saturated else 0.0
         out_x[k] = ki * u_held
+        if recording:                   # the ideal sensors: the sample is the truth
+            record_period(REC[k], t, q, dq, acc, p1, p2, u, saturated, z, dq, acc, q, dq, acc,
+                          ki * u_held, law, O, O, Q)
         u_prev = u
         u_held = u
         _t, q, dq, p1, p2, z, n1, n2 = pk.rk4_substeps(t, q, dq, p1, p2, z, ki * u, h, substeps, PP)
@@ -484,8 +561,6 @@ def closed_loop(n_steps, period, substeps, law, PP, X, P, S, O, R, G, I, Q,
 
 # --------------------------------------------------------------------------- the rig's loop
 
-#: The law's kind in :func:`rig_loop` besides LAW_ARC and LAW_PID: the valve-aware law.
-LAW_VALVE_AWARE = 2
 #: Where :func:`rig_loop` stopped (its first return value): the run finished, a sensor's value
 #: could not be rounded (Python's round raises), the estimator refused the sample, the law
 #: refused it, the guard tripped with the ``fault`` policy, the valve's command queue overflowed.
@@ -825,7 +900,7 @@ def rig_loop(n_steps, period, substeps, law, estimate, PP, X, XP, XS, PQ, HB, SN
              P, S, O, R, SPL, CF, PX, PV, V, LV, G, I, Q,
              EP, ES, CP, OB, SPE, LS, LX,
              W, WS, E, C, M, PD, MS, H, WB,
-             out_t, out_e, out_em, out_u, out_sat, out_x):
+             out_t, out_e, out_em, out_u, out_sat, out_x, REC):
     """``n_steps`` periods of the offline loop on any plant, sensor set and estimator of the
     compiled kinds (the module docstring's steps, with the sensor model's sample, the estimator
     in front of the law and the valve-aware law).
@@ -835,7 +910,8 @@ def rig_loop(n_steps, period, substeps, law, estimate, PP, X, XP, XS, PQ, HB, SN
     ``P, S, O, R`` the ARC's arrays (and ``SPL, CF, PX, PV, V, LV`` the valve-aware law's) or
     ``G, I, Q, R`` the PID's; ``EP, ES, CP, OB, SPE, LS`` the estimator's (``estimate`` 1) and
     ``LX`` what the loop carries between periods (the commands each wrapper holds, the failing
-    sample). Returns (STOP_*, the law's or the estimator's code, the step)."""
+    sample); ``REC`` the recording, a row a period (:func:`record_period`), or none (0 rows).
+    Returns (STOP_*, the law's or the estimator's code, the step)."""
     t = X[0]
     q = X[1]
     dq = X[2]
@@ -852,7 +928,9 @@ def rig_loop(n_steps, period, substeps, law, estimate, PP, X, XP, XS, PQ, HB, SN
     monitor_on = M[M_ON] != 0.0
     extended = XP[XP_EXT] != 0.0
     reported = XP[XP_REPORTED] != 0.0
-    need_acc = SN[SN_IDEAL] != 0.0 or SN[SN_HAS_DDQ] != 0.0
+    recording = REC.shape[0] > 0
+    # the acceleration: the ideal set's and an accelerometer's sample, a recording's truth
+    need_acc = SN[SN_IDEAL] != 0.0 or SN[SN_HAS_DDQ] != 0.0 or recording
     stop = STOP_DONE
     code = 0
     steps = n_steps
@@ -975,6 +1053,9 @@ def rig_loop(n_steps, period, substeps, law, estimate, PP, X, XP, XS, PQ, HB, SN
         out_u[k] = u
         out_sat[k] = 1.0 if saturated else 0.0
         out_x[k] = x_pos
+        if recording:
+            record_period(REC[k], t, mq, mdq, mddq, mp1, mp2, u, saturated, z, ldq, lddq, q, dq, acc,
+                          x_pos, law, O, V, Q)
         # the plant over the period (InProcessLink.write)
         u_held = u
         if extended:
@@ -1015,12 +1096,10 @@ def _unwrap(controller: Any):
     return law, guard, monitor, estimating
 
 
-def eligible(controller: Any, link: Any, *, telemetry: Any = None, record: bool = False) -> str | None:
+def eligible(controller: Any, link: Any, *, telemetry: Any = None) -> str | None:
     """None when :func:`run` can run this controller on this link, else why not (a sentence)."""
     if telemetry is not None:
         return "telemetry is on"
-    if record:
-        return "a recording is asked for"
     law, guard, monitor, estimating = _unwrap(controller)
     if type(law) not in (AdaptiveRobustController, ValveAwareArc, PidController):
         return f"the law is a {type(law).__name__}"
@@ -1141,20 +1220,31 @@ def _monitor_alarm(monitor: MonitoredController, MS: np.ndarray, WB: np.ndarray)
 
 
 class CompiledRun:
-    """What :func:`run` leaves: the arrays the metrics are computed from."""
+    """What :func:`run` leaves: the arrays the metrics are computed from and, when asked for,
+    the recording (the Python loop's :class:`~hil.loops.recording.Recording`, every column)."""
 
-    def __init__(self, t_s, e_rad, u_v, saturated, spool_position_m):
+    def __init__(self, t_s, e_rad, u_v, saturated, spool_position_m, recording=None):
         self.t_s, self.e_rad, self.u_v = t_s, e_rad, u_v
         self.saturated, self.spool_position_m = saturated, spool_position_m
+        self.recording: Recording | None = recording
 
 
-def run(controller: Any, link: Any, n_steps: int, scenario: Any) -> CompiledRun:
+def _recording_array(n_steps: int, record: bool) -> np.ndarray:
+    """The kernels' ``REC``: (periods, columns) float64 allocated once, as the Python loop's
+    Recording holds it (40 columns x 8 B a period: 12.8 MB for 20 s at 2 kHz); no rows without
+    a recording."""
+    return np.empty((int(n_steps) if record else 0, REC_COUNT))
+
+
+def run(controller: Any, link: Any, n_steps: int, scenario: Any, *, record: bool = False) -> CompiledRun:
     """``n_steps`` periods of ``controller`` on ``link`` (an :class:`InProcessLink` at t = 0) in
     one kernel call (``scenario``: the controller's, its design model): :func:`closed_loop` for
     the paper's run, :func:`rig_loop` for the rest; afterwards the controller, its estimator,
     guard and monitor, the sensor model and the plant are where the Python loop leaves them
     (the law's and the estimator's state, the trip, the alarm, the plant's state, spool, delay
-    queue, history and clamp count, the sensors' lag and their random stream).
+    queue, history and clamp count, the sensors' lag and their random stream). ``record``: the
+    run's :class:`~hil.loops.recording.Recording` too, every row the Python loop's
+    :class:`~hil.loops.recording.Recorder` records (:func:`record_period`).
 
     Raises:
         ValueError: :func:`eligible` says no.
@@ -1167,12 +1257,17 @@ def run(controller: Any, link: Any, n_steps: int, scenario: Any) -> CompiledRun:
     if why is not None:
         raise ValueError(f"the compiled loop cannot run this: {why}")
     law, guard, monitor, estimating = _unwrap(controller)
+    REC = _recording_array(n_steps, record)
     if _paper_like(law, estimating, link):
-        return _run_paper(law, guard, monitor, link, n_steps, scenario)
-    return _run_rig(law, guard, monitor, estimating, link, n_steps, scenario)
+        out = _run_paper(law, guard, monitor, link, n_steps, scenario, REC)
+    else:
+        out = _run_rig(law, guard, monitor, estimating, link, n_steps, scenario, REC)
+    if record:
+        out.recording = Recording(REC)
+    return out
 
 
-def _run_paper(law, guard, monitor, link, n_steps: int, scenario) -> CompiledRun:
+def _run_paper(law, guard, monitor, link, n_steps: int, scenario, REC) -> CompiledRun:
     plant = link.plant
     q, dq, p1, p2, z = plant.state
     ps = plant.supply_pressure_pa
@@ -1195,7 +1290,7 @@ def _run_paper(law, guard, monitor, link, n_steps: int, scenario) -> CompiledRun
     X = np.array([plant.t, q, dq, p1, p2, z, plant.u, plant._ki, ps, 0.0, math.nan, 0.0])
     out = [np.empty(n_steps) for _ in range(5)]
     code, k = closed_loop(int(n_steps), float(period), int(link.substeps), kind, plant._params, X,
-                          P, S, O, R, G, I, Q, W, WS, E, C, M, PD, MS, H, WB, *out)
+                          P, S, O, R, G, I, Q, W, WS, E, C, M, PD, MS, H, WB, *out, REC)
     plant.state = [float(v) for v in X[1:6]]
     plant.t, plant.u = float(X[0]), float(X[6])
     link._steps = int(k)
@@ -1390,7 +1485,7 @@ def _measurement(values) -> Measurement:
     return Measurement(v[0], v[1], v[2], v[3], v[4], v[5], v[6])
 
 
-def _run_rig(law, guard, monitor, estimating, link, n_steps: int, scenario) -> CompiledRun:
+def _run_rig(law, guard, monitor, estimating, link, n_steps: int, scenario, REC) -> CompiledRun:
     plant, sensors = link.plant, link.sensors
     period = link.period_s
     n_steps = int(n_steps)
@@ -1431,7 +1526,7 @@ def _run_rig(law, guard, monitor, estimating, link, n_steps: int, scenario) -> C
                              plant._params, X, XP, XS, PQ, HB, SN, SS, D,
                              P, S, O, R, SPL, CF, PX, PV, V, LV, G, I, Q,
                              EP, ES, CP, OB, SPE, LS, LX,
-                             W, WS, E, C, M, PD, MS, H, WB, *out)
+                             W, WS, E, C, M, PD, MS, H, WB, *out, REC)
     stop, code, k = int(stop), int(code), int(k)
     if stop == STOP_QUEUE:                                 # pragma: no cover - the ring has room
         raise RuntimeError("the compiled loop's transport-delay queue overflowed")

@@ -68,9 +68,9 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     is the residual monitor's (:data:`hil.loops.residuals.RESIDUAL_POLICIES`; ``off``, the
     default, costs nothing; ``watch``: its first alarm in the result's ``residual``; campaigns
     watch). ``loop``: ``auto`` runs the compiled loop (:mod:`hil.loops.compiled`: the whole run
-    in one kernel call, the same metrics, trip and alarm to the last digit) where it can run the
-    run (no telemetry, ``record=False``, :func:`hil.loops.compiled.eligible`) and numba is on,
-    else the Python loop (:func:`hil.loops.lockstep.run_lockstep`); ``python`` always the latter;
+    in one kernel call, the same recording, metrics, trip and alarm to the last digit) where it
+    can run the run (no telemetry, :func:`hil.loops.compiled.eligible`) and numba is on, else
+    the Python loop (:func:`hil.loops.lockstep.run_lockstep`); ``python`` always the latter;
     ``compiled`` the former or ConfigError.
 
     Raises:
@@ -105,7 +105,7 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
     n_steps = int(round(duration_s / period)) + 1
     use_compiled = False
     if loop != "python":
-        why = compiled_loop.eligible(controller, link, telemetry=telemetry, record=record)
+        why = compiled_loop.eligible(controller, link, telemetry=telemetry)
         if why is None and not compiled_loop.COMPILED and loop == "auto":
             why = "numba is off (NUMBA_DISABLE_JIT)"
         if why is not None and loop == "compiled":
@@ -113,29 +113,32 @@ def run_offline(scenario: Scenario, case: StudyCase, controller_name: str,
         use_compiled = why is None
     if use_compiled:
         start = time.perf_counter()
-        arrays = compiled_loop.run(controller, link, n_steps, scenario)
+        arrays = compiled_loop.run(controller, link, n_steps, scenario, record=record)
         wall = time.perf_counter() - start
-        metrics = tracking_metrics(arrays.t_s, arrays.e_rad)
-        metrics.update(command_metrics(arrays.u_v, period, arrays.spool_position_m))
-        saturated = arrays.saturated
-        return OfflineResult(recording=None, metrics=metrics, wall_s=wall,
-                             pressure_clamps=plant.counters.pressure_clamps,
-                             saturated_fraction=float(saturated.mean()) if len(saturated) else math.nan,
-                             guard=getattr(controller, "trip", None),
-                             residual=getattr(controller, "residual_alarm", None))
-    recorder = Recorder() if record else TrackingRecorder()
-    if telemetry is not None:
-        telemetry.event(0.0, f"start: {controller_name} on {case.name}, valve {scenario.valve.mode} "
-                             f"eps = {scenario.valve.eps_m:g} m, {duration_s:g} s offline")
-    start = time.perf_counter()
-    try:
-        run_lockstep(controller, link, n_steps, recorder, telemetry=telemetry)
-    except Exception as exc:
+        if not record:
+            metrics = tracking_metrics(arrays.t_s, arrays.e_rad)
+            metrics.update(command_metrics(arrays.u_v, period, arrays.spool_position_m))
+            saturated = arrays.saturated
+            return OfflineResult(recording=None, metrics=metrics, wall_s=wall,
+                                 pressure_clamps=plant.counters.pressure_clamps,
+                                 saturated_fraction=float(saturated.mean()) if len(saturated) else math.nan,
+                                 guard=getattr(controller, "trip", None),
+                                 residual=getattr(controller, "residual_alarm", None))
+        rec = arrays.recording            # the Python loop's Recording: its metrics as below
+    else:
+        recorder = Recorder() if record else TrackingRecorder()
         if telemetry is not None:
-            telemetry.event(plant.t, f"run failed: {type(exc).__name__}: {exc}", "error")
-        raise
-    wall = time.perf_counter() - start
-    rec = recorder.finish()
+            telemetry.event(0.0, f"start: {controller_name} on {case.name}, valve {scenario.valve.mode} "
+                                 f"eps = {scenario.valve.eps_m:g} m, {duration_s:g} s offline")
+        start = time.perf_counter()
+        try:
+            run_lockstep(controller, link, n_steps, recorder, telemetry=telemetry)
+        except Exception as exc:
+            if telemetry is not None:
+                telemetry.event(plant.t, f"run failed: {type(exc).__name__}: {exc}", "error")
+            raise
+        wall = time.perf_counter() - start
+        rec = recorder.finish()
     t_s, saturated = rec["t_s"], rec["saturated"]
     metrics = tracking_metrics(t_s, rec.tracking_error_rad())
     metrics.update(command_metrics(rec["u_v"], period, rec["spool_position_m"]))

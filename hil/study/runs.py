@@ -96,7 +96,7 @@ def execute(scenario: Scenario, spec: RunSpec) -> RunOutcome:
     try:
         # a law the controller guard finds gone wrong is a result of the study, not handed to
         # the PID (which would hide it): the fault policy
-        # (a sweep run keeps no recording: the compiled loop, hil.loops.compiled)
+        # (both run in the compiled loop, hil.loops.compiled; a sweep run keeps no recording)
         result = run_offline(run_scenario, run_scenario.case(spec.case), spec.controller,
                              spec.duration_s, fallback="fault", record=spec.kind == "study")
     except (ArithmeticError, MeasurementError, TrajectoryError, ControllerGuardTrip) as exc:

@@ -1,6 +1,7 @@
 """Tests for hil/loops/compiled.py: the compiled offline loop gives the Python loop's run to the
-last digit (metrics, clamps, saturated share, the guard's trip, the residual monitor's alarm),
-its watches step as the Python classes do, and a run it cannot do goes to the Python loop."""
+last digit (metrics, clamps, saturated share, the guard's trip, the residual monitor's alarm and,
+recording on, every column of every row), its watches step as the Python classes do, and a run
+it cannot do goes to the Python loop."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import pytest
 
 from controller.errors import ConfigError, MeasurementError
 from controller.jit import COMPILED
+from controller.motion import Hold
 from controller.registry import make_controller
 from controller.trajectory import start_from
 from controller.types import Measurement
@@ -22,7 +24,7 @@ from hil.loops.inprocess import InProcessLink
 from hil.loops.lockstep import run_lockstep
 from hil.loops.motion_files import case_reference
 from hil.loops.offline import run_offline
-from hil.loops.recording import TrackingRecorder
+from hil.loops.recording import COLUMNS, TrackingRecorder
 from hil.loops.residuals import ResidualMonitor, monitored
 from plant_emulator.plant import HydraulicArmPlant
 from plant_emulator.sensors import SensorModel
@@ -39,23 +41,36 @@ def _same(a, b) -> None:
     assert a.saturated_fraction == b.saturated_fraction
     assert a.guard == b.guard
     assert a.residual == b.residual
+    assert (a.recording is None) == (b.recording is None)
+    if a.recording is not None:                 # every column of every row, NaN equal to NaN
+        x, y = a.recording.data, b.recording.data
+        assert x.shape == y.shape == (len(x), len(COLUMNS)) and x.dtype == y.dtype == np.float64
+        for name in COLUMNS:
+            np.testing.assert_array_equal(b.recording[name], a.recording[name], err_msg=name)
+        assert np.array_equal(x.view(np.uint64), y.view(np.uint64))     # and the bits (-0.0, NaN's)
 
 
-def _both(scenario, case, controller, seconds, **kw):
-    python = run_offline(scenario, case, controller, seconds, record=False, loop="python", **kw)
-    fast = run_offline(scenario, case, controller, seconds, record=False, loop="compiled", **kw)
+def _both(scenario, case, controller, seconds, record=False, **kw):
+    python = run_offline(scenario, case, controller, seconds, record=record, loop="python", **kw)
+    fast = run_offline(scenario, case, controller, seconds, record=record, loop="compiled", **kw)
     return python, fast
 
 
+#: Each equality test with the recording off (what campaigns run) and on (the study's figures).
+recorded = pytest.mark.parametrize("record", [False, True], ids=["metrics", "recording"])
+
+
+@recorded
 @pytest.mark.parametrize("controller", ["ARCBF", "ARCF", "ARCB", "PID"])
 @pytest.mark.parametrize("case", ["case1", "case2"])
-def test_the_compiled_loop_gives_the_python_loops_metrics_exactly(paper, controller, case):
-    python, fast = _both(paper, paper.case(case), controller, 0.3, residuals="watch")
+def test_the_compiled_loop_gives_the_python_loops_metrics_exactly(paper, controller, case, record):
+    python, fast = _both(paper, paper.case(case), controller, 0.3, record, residuals="watch")
     _same(python, fast)
 
 
+@recorded
 @pytest.mark.parametrize("mode", ["backlash", "deadzone"])
-def test_exactly_the_same_with_a_truth_apart_from_the_design_and_a_displaced_start(paper, mode):
+def test_exactly_the_same_with_a_truth_apart_from_the_design_and_a_displaced_start(paper, mode, record):
     """A campaign's run: the truth's valve, mass, supply and friction drawn apart from the
     controller's model, the arm started off the trajectory (the blended reference)."""
     design = paper.with_valve(4e-5, mode)
@@ -65,17 +80,19 @@ def test_exactly_the_same_with_a_truth_apart_from_the_design_and_a_displaced_sta
         truth=dataclasses.replace(design.truth, bulk_modulus_pa=1.6e9, leakage_m3_per_s_pa=4e-12))
     displaced = dataclasses.replace(design, initial=dataclasses.replace(design.initial, q_rad=0.01))
     for controller in ("ARCBF", "PID"):
-        _same(*_both(displaced, displaced.case("case1"), controller, 0.3, truth=truth, residuals="watch"))
+        _same(*_both(displaced, displaced.case("case1"), controller, 0.3, record, truth=truth,
+                     residuals="watch"))
 
 
-def test_the_guards_trip_and_the_monitors_alarm_are_the_python_loops(paper):
+@recorded
+def test_the_guards_trip_and_the_monitors_alarm_are_the_python_loops(paper, record):
     """A truth the model cannot explain (twice the mass, a third of the supply): the residual
     monitor alarms and the guard trips (saturation) within the run, at the same instant, for
     the same reason, with the same message."""
     truth = dataclasses.replace(paper, arm=dataclasses.replace(paper.arm, mass_kg=2.0 * paper.arm.mass_kg),
                                 supply=dataclasses.replace(paper.supply,
                                                            supply_pressure_pa=0.35 * paper.supply.supply_pressure_pa))
-    python, fast = _both(paper, paper.case("case2"), "ARCBF", 0.4, truth=truth, residuals="watch")
+    python, fast = _both(paper, paper.case("case2"), "ARCBF", 0.4, record, truth=truth, residuals="watch")
     assert python.guard is not None and python.residual is not None
     _same(python, fast)
 
@@ -112,18 +129,20 @@ def test_a_run_the_law_refuses_raises_what_the_python_loop_raises(paper, factor,
 
 
 def test_runs_the_compiled_loop_cannot_do_go_to_the_python_loop(paper, rig):
-    """An estimator not compiled (Levant's), a guard that hands over, telemetry, a recording:
-    ``auto`` runs the Python loop, ``compiled`` says why not."""
+    """An estimator not compiled (Levant's), a guard that hands over, a motion reference, with a
+    recording or without: ``auto`` runs the Python loop, ``compiled`` says why not."""
     levant = dataclasses.replace(rig, estimation=dataclasses.replace(rig.estimation, method="levant"))
     with pytest.raises(ConfigError, match="compiled loop cannot run this: the estimator is 'levant'"):
         run_offline(levant, levant.case("case1"), "ARCBF", 0.02, record=False, loop="compiled")
     with pytest.raises(ConfigError, match="a fallback takes over"):
         run_offline(rig, rig.case("case1"), "ARCBF", 0.02, record=False, loop="compiled", fallback="pid")
-    with pytest.raises(ConfigError, match="recording"):
-        run_offline(paper, paper.case("case1"), "ARCBF", 0.02, record=True, loop="compiled")
-    auto = run_offline(levant, levant.case("case1"), "PID", 0.05, record=False)
-    python = run_offline(levant, levant.case("case1"), "PID", 0.05, record=False, loop="python")
-    _same(auto, python)
+    hold = Hold()
+    with pytest.raises(ConfigError, match="not the paper's sine"):
+        run_offline(paper, paper.case("case1"), "ARCBF", 0.02, record=True, loop="compiled", trajectory=hold)
+    for record in (False, True):
+        auto = run_offline(levant, levant.case("case1"), "PID", 0.05, record=record)
+        python = run_offline(levant, levant.case("case1"), "PID", 0.05, record=record, loop="python")
+        _same(auto, python)
     with pytest.raises(ConfigError, match="loop"):
         run_offline(paper, paper.case("case1"), "ARCBF", 0.02, loop="fast")
 
@@ -150,20 +169,22 @@ def _noisier_sensors(rig):
         gyro=dataclasses.replace(s.gyro, bias_sigma_rad_s=1e-4, latency_s=2e-4)))
 
 
+@recorded
 @pytest.mark.parametrize("controller", ["ARCBF", "ARCF", "ARCB", "PID"])
-def test_the_rig_runs_compiled_to_the_last_digit(rig, controller):
+def test_the_rig_runs_compiled_to_the_last_digit(rig, controller, record):
     """rig.toml as it ships: the Kalman filter and its pressure observer in front of the
     valve-aware law (or the PID), the spool and its delay, the encoder's latency, the
     transducers' lag, calibration, noise and steps; the same metrics, clamps and saturated share
-    as the Python loop, bit for bit."""
-    _same(*_both(rig, rig.case("case1"), controller, 0.5, residuals="watch"))
+    (and recording) as the Python loop, bit for bit."""
+    _same(*_both(rig, rig.case("case1"), controller, 0.5, record, residuals="watch"))
 
 
 @pytest.mark.parametrize("variation", ["slower_valve", "delay_only_valve", "unlimited_rate", "noisier_sensors",
                                        "eso", "adaptive_model", "case2_displaced", "static_law",
                                        "ideal_sensors_spool"])
 @pytest.mark.parametrize("controller", ["ARCBF", "PID"])
-def test_variations_of_the_rig_no_other_test_names(rig, variation, controller):
+@recorded
+def test_variations_of_the_rig_no_other_test_names(rig, variation, controller, record):
     """A slower, later valve than designed for; a valve with the delay only (no spool dynamics,
     no spool report) and one with no rate limit and no delay; every sensor channel with latency,
     bias, noise and steps; the ESO; the estimator's model on the law's theta_hat (adaptive);
@@ -198,7 +219,7 @@ def test_variations_of_the_rig_no_other_test_names(rig, variation, controller):
         from controller.params import SensorParams
 
         scenario = dataclasses.replace(rig, sensors=SensorParams(seed=3))
-    _same(*_both(scenario, scenario.case(case), controller, 0.4, truth=truth, residuals="watch"))
+    _same(*_both(scenario, scenario.case(case), controller, 0.4, record, truth=truth, residuals="watch"))
 
 
 def _eq(a, b) -> bool:
@@ -265,20 +286,22 @@ def test_the_rig_leaves_every_state_where_the_python_loop_does(rig, controller):
     assert py_stack._u_prev == c_stack._u_prev
 
 
-def test_the_rigs_guard_trip_and_monitor_alarm_are_the_python_loops(rig):
+@recorded
+def test_the_rigs_guard_trip_and_monitor_alarm_are_the_python_loops(rig, record):
     """A truth the rig's model cannot explain (1.5 times the mass, half the supply): the guard's
     trip (saturation) and the residual monitor's alarm (the flow balance) at the same instant
-    with the same message; with the fault policy the same ControllerGuardTrip."""
+    with the same message (and the same recording through and after them); with the fault
+    policy the same ControllerGuardTrip."""
     truth = dataclasses.replace(rig, arm=dataclasses.replace(rig.arm, mass_kg=1.5 * rig.arm.mass_kg),
                                 supply=dataclasses.replace(rig.supply,
                                                            supply_pressure_pa=0.5 * rig.supply.supply_pressure_pa))
-    python, fast = _both(rig, rig.case("case2"), "ARCBF", 1.0, truth=truth, residuals="watch")
+    python, fast = _both(rig, rig.case("case2"), "ARCBF", 1.0, record, truth=truth, residuals="watch")
     assert python.guard is not None and python.residual is not None
     _same(python, fast)
     messages = []
     for loop in ("python", "compiled"):
         with pytest.raises(ControllerGuardTrip) as err:
-            run_offline(rig, rig.case("case2"), "ARCBF", 1.0, record=False, loop=loop, truth=truth,
+            run_offline(rig, rig.case("case2"), "ARCBF", 1.0, record=record, loop=loop, truth=truth,
                         fallback="fault")
         messages.append(str(err.value))
     assert messages[0] == messages[1]
