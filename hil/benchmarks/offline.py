@@ -12,8 +12,8 @@ the real-time loop over the bus.
 Every controller of the registry is timed, the law alone beside the whole step where an
 estimator is in front (``[estimation]``); the closed loop is also timed as campaigns run it
 (:func:`hil.loops.offline.run_offline`: the compiled loop of :mod:`hil.loops.compiled` beside
-the Python loop, recording off, and the Python loop recording on; on the scenario given and on
-the shipped rig scenario, whose closed loop issue 22 aims at 150x real time) and a campaign's runs per
+the Python loop, recording off and recording on; on the scenario given and on the shipped rig
+scenario, whose closed loop issue 22 aims at 150x real time, 40x recording on) and a campaign's runs per
 minute (the shipped robustness campaign's first runs, whole, in this process, by either loop).
 Since issue 22 the laws' and the Kalman filter's arithmetic is compiled
 (:mod:`controller.kernels`); the plain-Python laws they replaced live in tests/ only (which
@@ -130,21 +130,26 @@ def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
 
 def measure_offline_loop(scenario, controller_name: str, seconds: float) -> dict[str, float]:
     """:func:`hil.loops.offline.run_offline` on Case 1 as campaigns run it (the residual monitor
-    watching): simulated seconds per wall second of its loop, recording off by the compiled loop
-    (NaN where it cannot run the scenario) and by the Python loop, and recording on."""
+    watching): simulated seconds per wall second of its loop by the compiled loop (NaN where it
+    cannot run the scenario) and by the Python loop, recording off (``rtf_compiled``,
+    ``rtf_recording_off``) and recording on, every row a Recording (``rtf_recording_on_compiled``,
+    ``rtf_recording_on``: the study's runs, which keep theirs for the figures), one after the
+    other."""
     case = scenario.cases[0]
-    kw = dict(record=False, residuals="watch")
-    run_offline(scenario, case, controller_name, 0.05, **kw)              # imports, kernels
-    try:
-        fast = run_offline(scenario, case, controller_name, seconds, loop="compiled", **kw)
-        compiled_rtf = seconds / fast.wall_s
-    except ConfigError:
-        compiled_rtf = math.nan
-    off = run_offline(scenario, case, controller_name, seconds, loop="python", **kw)
-    on = run_offline(scenario, case, controller_name, seconds, record=True, residuals="watch")
+    kw = dict(residuals="watch")
+    run_offline(scenario, case, controller_name, 0.05, record=False, **kw)    # imports, kernels
+    rtf = {}
+    for record in (False, True):
+        try:
+            fast = run_offline(scenario, case, controller_name, seconds, record=record, loop="compiled", **kw)
+            rtf[record] = seconds / fast.wall_s
+        except ConfigError:
+            rtf[record] = math.nan
+    off = run_offline(scenario, case, controller_name, seconds, record=False, loop="python", **kw)
+    on = run_offline(scenario, case, controller_name, seconds, record=True, loop="python", **kw)
     return {"controller": controller_name, "seconds": seconds,
-            "rtf_compiled": compiled_rtf, "rtf_recording_off": seconds / off.wall_s,
-            "rtf_recording_on": seconds / on.wall_s}
+            "rtf_compiled": rtf[False], "rtf_recording_off": seconds / off.wall_s,
+            "rtf_recording_on_compiled": rtf[True], "rtf_recording_on": seconds / on.wall_s}
 
 
 def measure_campaign(runs: int = 4) -> dict[str, float]:
@@ -293,10 +298,13 @@ def run_benchmark(scenario, seconds: float, *, telemetry: bool = True, campaign_
             compiled_text = (f"{loop['rtf_compiled']:.0f}x compiled (hil.loops.compiled), "
                              if math.isfinite(loop["rtf_compiled"]) else
                              "the compiled loop cannot run this scenario (hil.loops.compiled.eligible), ")
+            on_text = (f"{loop['rtf_recording_on_compiled']:.0f}x compiled, "
+                       if math.isfinite(loop["rtf_recording_on_compiled"]) else "")
             emit(f"{where or ''}closed loop as campaigns run it (run_offline, {name}, Case 1"
                  + (f", {sc.timing.control_period_s * 1e3:g} ms period" if where else "")
                  + f", real time per core): {compiled_text}{loop['rtf_recording_off']:.1f}x by the Python "
-                   f"loop recording off, {loop['rtf_recording_on']:.1f}x recording on")
+                   f"loop recording off; recording on {on_text}{loop['rtf_recording_on']:.1f}x by the "
+                   f"Python loop")
             results.append({"rig_offline_loop" if where else "offline_loop": loop})
     if campaign_runs:
         c = measure_campaign(campaign_runs)

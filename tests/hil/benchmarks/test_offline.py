@@ -23,7 +23,7 @@ def test_benchmark_times_the_law_behind_its_estimator_and_the_campaign_loop(pape
     assert math.isnan(measure(paper, "PID", 0.01)["law_median_us"])      # no estimator there
     loop = measure_offline_loop(paper, "ARCBF", 0.05)
     assert loop["rtf_recording_off"] > 0.0 and loop["rtf_recording_on"] > 0.0
-    assert loop["rtf_compiled"] > 0.0
+    assert loop["rtf_compiled"] > 0.0 and loop["rtf_recording_on_compiled"] > 0.0
     rig_loop = measure_offline_loop(rig, "PID", 0.02)           # estimator, spool, sensors: compiled too
     assert rig_loop["rtf_compiled"] > 0.0 and rig_loop["rtf_recording_off"] > 0.0
 
