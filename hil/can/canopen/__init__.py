@@ -19,6 +19,7 @@
   period's PDOs cost through python-canopen's ``PdoMap`` and through the codec.
 
 Imports allowed: controller.types, controller.errors, hil.errors, hil.can.busconfig,
-    hil.can.frame_timing, hil.can.queued_log, hil.can.native.busload, hil.loops.link
+    hil.can.frame_timing, hil.can.queued_log, hil.can.timestamps, hil.can.native.busload,
+    hil.loops.link
 Imports forbidden: cantools, rerun
 """

@@ -15,7 +15,9 @@ supervisor, telemetry and recordings do not know which protocol runs. After
   :class:`~hil.errors.SensorTimeoutError`.
 * :class:`CanopenRealtimeLink`: SYNC from python-canopen's producer (or from the loop,
   right after each RPDO: ``[master] sync_source = "loop"``); ``read`` returns the freshest value of every
-  channel, and raises SensorTimeoutError when one is older than ``sensor_timeout_s``.
+  channel, and raises SensorTimeoutError when one is older than ``sensor_timeout_s``. The
+  sample's time is its encoder TPDO's receive stamp (:mod:`hil.can.timestamps`), not the
+  time the read took it off the queue.
 * Supervision, which python-canopen leaves to the application (it stores heartbeats and
   EMCYs, it watches nothing): every read checks each node's last heartbeat against its
   consumer time, and an EMCY from any node or a heartbeat in a state other than
@@ -49,6 +51,7 @@ from controller.types import Measurement, ValveCommand
 from hil.can.busconfig import DEAD_PEER_S
 from hil.can.queued_log import BUS_ERRORS, QueuedLogLink
 from hil.can.canopen.codec import PdoCodec, PdoLengthError
+from hil.can.timestamps import receive_time
 from hil.can.canopen.network import LoggedNetwork
 from hil.can.canopen.profiles import (
     CONTROL_WORDS,
@@ -206,7 +209,7 @@ class CanopenLinkBase(QueuedLogLink):
                     values[channel] = (r - offset) * scale
             tpdo.rx_s = self._monotonic()
             if "q" in values and tpdo.node.role == "encoder":
-                self.encoder_rx_s = self.clock()
+                self.encoder_rx_s = receive_time(msg.timestamp, self.clock())
                 gap = msg.timestamp - tpdo.sent_s      # every encoder TPDO, read or not
                 if gap > self.longest_sender_gap_s:    # False while NaN
                     self.longest_sender_gap_s = gap

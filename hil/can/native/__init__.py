@@ -12,6 +12,6 @@ plant emulator's node speaks the same protocol from the other side.
 It knows frames and the seam's data types, no control law, loop, telemetry or rig file.
 
 Imports allowed: controller.types, controller.errors, hil.errors, hil.can.busconfig,
-    hil.can.frame_timing, hil.can.queued_log, hil.loops.link
+    hil.can.frame_timing, hil.can.queued_log, hil.can.timestamps, hil.loops.link
 Imports forbidden: canopen, rerun
 """

@@ -47,6 +47,7 @@ from hil.can.native.protocol import AliveCounter
 from hil.can.native.receiver import Decoded, FrameReceiver, ReceiverCounts
 from hil.can.native.sensor_set import MESSAGE_CHANNELS, SensorSet
 from hil.can.queued_log import BUS_ERRORS, LogWriter, QueuedLogLink
+from hil.can.timestamps import receive_time
 from hil.errors import ProtocolError, TransportError
 
 #: The sensor frames of the paper's ideal sensor set (a link's default :class:`SensorSet`).
@@ -168,10 +169,7 @@ class CanLinkBase(QueuedLogLink):
 
     def _rx_time(self, timestamp_s: float) -> float:
         """The bus's receive timestamp if plausible (time.time() domain), else now."""
-        now = self.clock()
-        if now - 10.0 < timestamp_s <= now + 0.01:
-            return timestamp_s
-        return now
+        return receive_time(timestamp_s, self.clock())
 
     def _on_accepted(self, decoded: Decoded) -> None:
         """Hook for a subclass: an accepted frame (after ValveStatus/heartbeat handling)."""

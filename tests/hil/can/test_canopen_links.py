@@ -139,3 +139,28 @@ def test_sync_from_the_loop_follows_each_rpdo(pair):
     producer.read()
     producer.write(ValveCommand(u_v=1.0))
     assert sent() == [rpdo]                         # a producer's SYNC: none from the link
+
+
+def test_a_sample_is_timed_by_its_encoder_frame_not_by_the_read(pair):
+    """A TPDO that waited in the queue while the loop computed carries the time it reached
+    the bus, not the time the read took it: the wait (up to a period, a burst after a stall)
+    would otherwise enter the estimator's every derivative (over the hub: the valve-aware
+    ARCBF chattered into its guard's limit-cycle trip in runs with 10-30 % repeated samples)."""
+    ctl, devices = pair
+    link = CanopenRealtimeLink(ctl, RIG, LoggedNetwork(ctl), CHANNELS, 1.0)
+    _answer_sync(devices)
+    sent = time.time()
+    time.sleep(0.02)                                 # the loop busy: the frames queue
+    sample = link.read()
+    assert sent - 0.005 <= sample.t_s <= sent + 0.005
+    assert time.time() - sample.t_s >= 0.02
+
+
+def test_receive_time_takes_a_plausible_stamp_else_the_local_clock():
+    from hil.can.timestamps import receive_time
+    assert receive_time(99.5, 100.0) == 99.5
+    assert receive_time(100.005, 100.0) == 100.005           # two clocks read microseconds apart
+    assert receive_time(0.0, 100.0) == 100.0                 # no stamp
+    assert receive_time(50.0, 100.0) == 100.0                # another clock
+    assert receive_time(float("nan"), 100.0) == 100.0
+    assert receive_time(101.0, 100.0) == 100.0
