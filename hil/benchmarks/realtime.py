@@ -34,6 +34,7 @@ ratios are the figures to compare. The run directory holds the usual files plus
 
 from __future__ import annotations
 
+import math
 import shutil
 import subprocess
 import sys
@@ -50,7 +51,8 @@ from hil.can.busconfig import open_bus, safe_shutdown
 from hil.can.hub import child_env, remote_hub, set_fifo, stop_process
 from hil.can.canopen.links import rig_can_filters
 from hil.can.native.links import controller_can_filters
-from hil.node.options import NodeOptions
+from hil.loops.offline import run_offline
+from hil.node.options import NodeOptions, node_scenario
 from hil.node.run import prepare_controller_node, run_controller_node
 
 #: ``--telemetry`` choices.
@@ -156,6 +158,8 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
         "latency_p50_frac": t["latency_p50_frac"], "latency_p99_frac": t["latency_p99_frac"],
         "repeated_sample_fraction": (t["repeated_samples"] / t["samples"]) if t["samples"] else None,
         "rms_deg": m["rms_deg"], "max_abs_deg": m["max_abs_deg"], "outcome": m["outcome"],
+        "longest_stall_s": (t.get("longest_stall") or {}).get("s"),
+        "longest_stall_where": (t.get("longest_stall") or {}).get("where"),
         "rt_priority": m.get("rt_priority"), "peer_rt_priority": m["bench"]["peer_rt_priority"],
         "drain": options.drain, "run_directory": str(result.rundir.path),
         "telemetry": "off" if options.no_rrd else ("alternating" if block else "on"),
@@ -230,6 +234,60 @@ def format_protocols(c: dict) -> str:
         f"codec {cost['codec_per_period_s'] * 1e6:.1f} us ({cost['ratio']:.1f}x less)",
         f"  verdict: {'within the aims' if c['within_budget'] else 'an aim is MISSED'}",
     ])
+
+
+#: Real time's sample aims (issue 21): a fresh encoder sample in this share of a run's periods,
+FRESH_SAMPLE_AIM = 0.99
+#: its tracking RMS at most this many times the lockstep RMS of the same case,
+RMS_RATIO_AIM = 2.0
+#: both in at least this share of a series' runs (4 of 5).
+RUNS_WITHIN_AIM = 0.8
+
+
+def lockstep_rms_deg(options: NodeOptions) -> float:
+    """The tracking RMS [deg] of the run's controller, case and duration in lockstep: the
+    offline loop, which a lockstep pair over a bus reproduces to the last digit."""
+    scenario = node_scenario(options)
+    result = run_offline(scenario, scenario.case(options.case), options.controller,
+                         duration_s=options.duration_s, record=False)
+    return float(result.metrics["rms_deg"])
+
+
+def series(runs: list[dict], lockstep_rms: float) -> dict:
+    """A series of one protocol's runs against the aims: each run's fresh-sample share, its
+    RMS against ``lockstep_rms`` and whether it meets both; the count that does, and the
+    verdict (at least :data:`RUNS_WITHIN_AIM` of the runs)."""
+    rows = []
+    for f in runs:
+        repeated = f["repeated_sample_fraction"]
+        fresh = math.nan if repeated is None else 1.0 - repeated
+        ratio = f["rms_deg"] / lockstep_rms if lockstep_rms > 0 else math.nan
+        rows.append({"fresh": fresh, "rms_ratio": ratio, "outcome": f["outcome"],
+                     "fresh_ok": bool(fresh >= FRESH_SAMPLE_AIM),
+                     "rms_ok": bool(ratio <= RMS_RATIO_AIM and f["outcome"] == "completed"),
+                     "deadline_miss_rate": f["deadline_miss_rate"],
+                     "longest_stall_s": f.get("longest_stall_s"), "longest_stall_where": f.get("longest_stall_where")})
+    both = sum(r["fresh_ok"] and r["rms_ok"] for r in rows)
+    need = math.ceil(RUNS_WITHIN_AIM * len(rows) - 1e-9)
+    return {"runs": rows, "lockstep_rms_deg": lockstep_rms, "fresh_ok": sum(r["fresh_ok"] for r in rows),
+            "rms_ok": sum(r["rms_ok"] for r in rows), "both_ok": both, "needed": need,
+            "met": bool(rows) and both >= need}
+
+
+def format_series(protocol: str, s: dict) -> str:
+    rows = s["runs"]
+    lines = [f"{protocol}: {len(rows)} runs against the lockstep RMS of the same case "
+             f"({s['lockstep_rms_deg']:.3e} deg)"]
+    for i, r in enumerate(rows, 1):
+        stall = (f"{r['longest_stall_s'] * 1e3:.1f} ms {r['longest_stall_where']}"
+                 if r["longest_stall_s"] is not None else "none")
+        lines.append(f"  run {i}: fresh {r['fresh']:.1%}, RMS {r['rms_ratio']:.2f}x lockstep, "
+                     f"deadline misses {r['deadline_miss_rate']:.2%}, longest stall {stall}, {r['outcome']}")
+    lines.append(f"  fresh >= {FRESH_SAMPLE_AIM:.0%}: {s['fresh_ok']} of {len(rows)}; RMS <= "
+                 f"{RMS_RATIO_AIM:g}x lockstep: {s['rms_ok']} of {len(rows)}; both: {s['both_ok']} of "
+                 f"{len(rows)}   aim: both in {s['needed']} of {len(rows)}: "
+                 f"{'MET' if s['met'] else 'NOT MET'}")
+    return "\n".join(lines)
 
 
 def block_ratios(ticks: np.ndarray, values: np.ndarray, block: int, statistic=np.mean,

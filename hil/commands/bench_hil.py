@@ -51,37 +51,60 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="CANopen: run the native protocol, then this rig file's CANopen pair (default "
                         "the emulated rig), telemetry off in both, and compare their compute per "
                         "period; also time the PDO decode/encode against python-canopen's")
+    p.add_argument("--runs", type=int, default=1,
+                   help="runs (with --rig: rounds of both protocols, side by side); each run's fresh "
+                        "samples and RMS against the lockstep RMS of the same case, and the aims "
+                        "over the series (default 1; the issue's series is 5)")
     p.set_defaults(func=run)
 
 
+def _print_series(runs: dict[str, list[dict]], options: NodeOptions) -> dict[str, dict]:
+    """Each protocol's series against the lockstep RMS of the same case, printed."""
+    lockstep = realtime_bench.lockstep_rms_deg(options)
+    out = {protocol: realtime_bench.series(figures, lockstep) for protocol, figures in runs.items()}
+    for protocol, summary in out.items():
+        print(realtime_bench.format_series(protocol, summary), flush=True)
+    return out
+
+
 def run_rig(args: argparse.Namespace) -> int:
-    """``--rig``: the native run, then the CANopen run beside it, and the comparison."""
-    figures = {}
-    for protocol, rig in (("native", None), ("canopen", args.rig)):
-        options = NodeOptions(mode="realtime", duration_s=args.duration_s, rate_hz=args.rate_hz,
-                              sensor_timeout_s=args.sensor_timeout_s, out=args.out,
-                              rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
-                              startup_timeout_s=10.0, no_rrd=True, rig=rig, scenario=args.scenario,
-                              sample_wait=args.sample_wait)
-        options.check()
-        stop = threading.Event()
-        with stop_on_signals(stop):
-            figures[protocol] = realtime_bench.bench(
-                options, peer_rt_priority=args.peer_rt_priority or None,
-                command_timeout_s=args.command_timeout_s, stop_event=stop, emit=lambda text: None)
-        print(realtime_bench.format_figures(figures[protocol]), flush=True)
-        if stop.is_set():
-            return 1
-    rig = load_rig(args.rig)
-    cost = pdo_cost.measure(rig, load_paper_scenario().sensors.channels)
-    comparison = realtime_bench.compare_protocols(figures["native"], figures["canopen"], cost)
-    print(realtime_bench.format_protocols(comparison), flush=True)
+    """``--rig``: the native run, then the CANopen run beside it, and the comparison; ``--runs``
+    rounds of the two, then each protocol's series."""
+    runs: dict[str, list[dict]] = {"native": [], "canopen": []}
+    comparisons = []
+    for _round in range(args.runs):
+        figures = {}
+        for protocol, rig in (("native", None), ("canopen", args.rig)):
+            options = NodeOptions(mode="realtime", duration_s=args.duration_s, rate_hz=args.rate_hz,
+                                  sensor_timeout_s=args.sensor_timeout_s, out=args.out,
+                                  rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
+                                  startup_timeout_s=10.0, no_rrd=True, rig=rig, scenario=args.scenario,
+                                  sample_wait=args.sample_wait)
+            options.check()
+            stop = threading.Event()
+            with stop_on_signals(stop):
+                figures[protocol] = realtime_bench.bench(
+                    options, peer_rt_priority=args.peer_rt_priority or None,
+                    command_timeout_s=args.command_timeout_s, stop_event=stop, emit=lambda text: None)
+            print(realtime_bench.format_figures(figures[protocol]), flush=True)
+            if stop.is_set():
+                return 1
+            runs[protocol].append(figures[protocol])
+        rig = load_rig(args.rig)
+        cost = pdo_cost.measure(rig, load_paper_scenario().sensors.channels)
+        comparisons.append(realtime_bench.compare_protocols(figures["native"], figures["canopen"], cost))
+        print(realtime_bench.format_protocols(comparisons[-1]), flush=True)
+    summaries = _print_series(runs, options)
     if args.json:
-        args.json.write_text(json.dumps({**figures, "comparison": comparison}, indent=2) + "\n")
-    return 0 if comparison["within_budget"] else 1
+        document = ({"native": runs["native"][0], "canopen": runs["canopen"][0], "comparison": comparisons[0]}
+                    if args.runs == 1 else {"runs": runs, "comparisons": comparisons})
+        args.json.write_text(json.dumps({**document, "series": summaries}, indent=2) + "\n")
+    return 0 if all(c["within_budget"] for c in comparisons) and all(s["met"] for s in summaries.values()) else 1
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.runs < 1:
+        raise ConfigError(f"--runs must be at least 1, got {args.runs}")
     if args.rig is not None:
         return run_rig(args)
     if not (math.isfinite(args.block_s) and args.block_s > realtime_bench.SETTLE_S):
@@ -96,22 +119,29 @@ def run(args: argparse.Namespace) -> int:
     if args.telemetry == "both" and args.duration_s < 2 * args.block_s:
         raise ConfigError(f"--duration-s {args.duration_s:g} must cover at least two blocks of "
                           f"--block-s {args.block_s:g}")
-    stop = threading.Event()
-    with stop_on_signals(stop):
-        figures = realtime_bench.bench(options, peer_rt_priority=args.peer_rt_priority or None,
-                        command_timeout_s=args.command_timeout_s, stop_event=stop,
-                        emit=lambda text: None,
-                        alternate_block_s=args.block_s if args.telemetry == "both" else None)
-    print(realtime_bench.format_figures(figures), flush=True)
-    status = 1 if figures["outcome"] == "fault" else 0
-    comparison = figures.get("telemetry_comparison")
-    if comparison is not None and "error" in comparison:
-        print(f"telemetry on/off: not measured ({comparison['error']})", flush=True)
-        status = 1
-    elif comparison is not None:
-        print(realtime_bench.format_comparison(comparison), flush=True)
-        if not comparison["within_budget"]:
+    runs, status = [], 0
+    for _run in range(args.runs):
+        stop = threading.Event()
+        with stop_on_signals(stop):
+            figures = realtime_bench.bench(options, peer_rt_priority=args.peer_rt_priority or None,
+                            command_timeout_s=args.command_timeout_s, stop_event=stop,
+                            emit=lambda text: None,
+                            alternate_block_s=args.block_s if args.telemetry == "both" else None)
+        print(realtime_bench.format_figures(figures), flush=True)
+        runs.append(figures)
+        status = 1 if figures["outcome"] == "fault" else status
+        comparison = figures.get("telemetry_comparison")
+        if comparison is not None and "error" in comparison:
+            print(f"telemetry on/off: not measured ({comparison['error']})", flush=True)
             status = 1
+        elif comparison is not None:
+            print(realtime_bench.format_comparison(comparison), flush=True)
+            if not comparison["within_budget"]:
+                status = 1
+        if stop.is_set():
+            return 1
+    summaries = _print_series({"native": runs}, options)
     if args.json:
-        args.json.write_text(json.dumps(figures, indent=2) + "\n")
+        document = runs[0] if args.runs == 1 else {"runs": runs, "series": summaries}
+        args.json.write_text(json.dumps(document, indent=2) + "\n")
     return status
