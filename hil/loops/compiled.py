@@ -64,7 +64,10 @@ both loops one after the other in each of nine rounds on a shared 2-core host; d
 ARCBF 91-164x compiled against 7.5-10.2x by the Python loop, PID 84-184x against 9.7-14.5x.
 Issue 22's aim, 150x, is met in the quietest rounds only (ARCBF two of nine, PID three). About half of a period's work is the
 plant's 7-state RK4 (8 sub-steps, 32 evaluations of eqs. 5-9: 4.9 of ARCBF's 8.3 us, loaded),
-most of the rest the estimator, the sensors and the law. The first run after an install compiles :func:`rig_loop` in about 10 s.
+most of the rest the estimator, the sensors and the law. Recording on (``hil benchmark``, two runs
+on a loaded host, paper and rig, ARCBF and PID): 73-192x compiled against 5.1-9.9x by the Python
+loop (issue 22's aim: 40x); the recording costs the compiled loop 1-5 % (medians of five). The
+first run after an install compiles :func:`rig_loop` in about 10 s.
 """
 
 from __future__ import annotations
