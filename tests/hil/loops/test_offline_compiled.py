@@ -128,6 +128,17 @@ def test_a_run_the_law_refuses_raises_what_the_python_loop_raises(paper, factor,
     assert controller == "PID" or messages[0] is not None
 
 
+def test_a_long_runs_recording_is_one_array_allocated_once(paper):
+    """20 s at 2 kHz recorded by the compiled loop: the Recording holds the one (periods,
+    columns) float64 array the kernel filled (12.8 MB), no copy of it and no list of rows."""
+    n = int(round(20.0 / paper.timing.control_period_s)) + 1
+    rec = run_offline(paper, paper.case("case1"), "ARCBF", 20.0, loop="compiled").recording
+    data = rec.data
+    assert data.shape == (n, len(COLUMNS)) and data.dtype == np.float64 and data.nbytes == n * len(COLUMNS) * 8
+    assert data.flags.c_contiguous and data.flags.owndata and np.isfinite(rec["t_s"]).all()
+    assert rec["t_s"][-1] == (n - 1) * paper.timing.control_period_s
+
+
 def test_runs_the_compiled_loop_cannot_do_go_to_the_python_loop(paper, rig):
     """An estimator not compiled (Levant's), a guard that hands over, a motion reference, with a
     recording or without: ``auto`` runs the Python loop, ``compiled`` says why not."""
