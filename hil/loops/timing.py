@@ -190,9 +190,9 @@ def name_longest_stall(sample_age_s: float, sender_gap_s: float, loop_late_s: fl
 
     A frame's timestamp is its sender's send time on python-can's ``virtual`` bus (one
     process) and the controller's kernel receive time on SocketCAN (a gap on the bus). Over
-    the python-can-remote hub it is the hub's: the time the frame reached the hub (its
-    server's virtual channel stamps it), so ``"emulator"`` there is the emulator or the
-    hub's side that takes its frames in, and ``"hub"`` the side that hands them on.
+    the python-can-remote hub it is the sender's send time too (:mod:`hil.can.hub_server`
+    keeps the emulators' stamps), so ``"emulator"`` there is the emulator and ``"hub"``
+    the hub, either side of it.
     """
     longest = max(sample_age_s, sender_gap_s, loop_late_s)
     if not longest >= 2.0 * period_s:

@@ -160,8 +160,8 @@ class CanopenLinkBase(QueuedLogLink):
         self.pdos_received = 0
         self.longest_sender_gap_s = 0.0
         """The longest time between two consecutive encoder TPDOs by their timestamps [s],
-        every one received: the device not answering (over the hub: its frames not reaching
-        the hub, whose channel stamps them)."""
+        every one received: the device not answering (over the hub too, which keeps the
+        sender's stamps)."""
         self.emcys: list[dict[str, Any]] = []
         self.length_errors = 0
         self.unexpected_frames = 0

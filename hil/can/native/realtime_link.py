@@ -95,8 +95,8 @@ class RealtimeCanLink(CanLinkBase):
         self.longest_sender_gap_s = 0.0
         """The longest time between two consecutive angle frames by their timestamps [s],
         every frame received (a loop that did not read in between changes nothing): the
-        emulator not sending (over the hub: its frames not reaching the hub, whose channel
-        stamps them; :func:`hil.loops.timing.name_longest_stall`)."""
+        emulator not sending (over the hub too, which keeps the emulator's stamps;
+        :func:`hil.loops.timing.name_longest_stall`)."""
         self._last_angle_frame_s = math.nan
         self._angle_message = self.sensor_set.angle_message
         self._seq: dict[str, int] = {}

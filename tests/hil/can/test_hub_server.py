@@ -36,3 +36,27 @@ def test_the_hub_carries_frames_between_two_clients():
             b.shutdown()
     assert [m.arbitration_id for m in got] == [0x100 + i for i in range(20)]
     assert [bytes(m.data) for m in got] == [bytes([i] * 8) for i in range(20)]
+
+
+def test_the_hub_keeps_a_senders_stamp_and_stamps_a_frame_without_one():
+    """A frame's stamp is its sender's where the sender gave one on this clock (the emulators
+    stamp what they send): the hub's intake delay is not the sample's age. A frame without
+    a stamp (0, or another clock's) is stamped when it reaches the hub."""
+    import time
+
+    with remote_hub() as url:
+        a = can.Bus(interface="remote", channel=url)
+        b = can.Bus(interface="remote", channel=url)
+        try:
+            stamped = time.time() - 0.5                       # sent half a second ago
+            a.send(can.Message(arbitration_id=0x181, data=[1], is_extended_id=False, timestamp=stamped))
+            before = time.time()
+            a.send(can.Message(arbitration_id=0x182, data=[2], is_extended_id=False))   # timestamp 0
+            a.send(can.Message(arbitration_id=0x183, data=[3], is_extended_id=False, timestamp=12345.0))
+            got = {m.arbitration_id: m.timestamp for m in (b.recv(5.0) for _ in range(3))}
+            after = time.time()
+        finally:
+            a.shutdown()
+            b.shutdown()
+    assert got[0x181] == stamped
+    assert before - 0.01 <= got[0x182] <= after and before - 0.01 <= got[0x183] <= after
