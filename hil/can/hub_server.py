@@ -44,8 +44,14 @@ _channel_send = virtual.VirtualBus.send
 
 def send_keeping_stamp(bus: virtual.VirtualBus, msg: can.Message, timeout: float | None = None) -> None:
     """The virtual channel's send, with the sender's stamp kept where it is a plausible time
-    on this machine's clock (:func:`hil.can.timestamps.receive_time`), else the time now."""
-    msg.timestamp = receive_time(msg.timestamp, time.time())
+    on this machine's clock (:func:`hil.can.timestamps.receive_time`), else the time now.
+    ``msg`` itself is left as it was: a periodic task in the hub (a SYNC producer over it)
+    sends one Message again and again, and a stamp written into it would be kept for every
+    later send."""
+    stamp = receive_time(msg.timestamp, time.time())
+    if stamp != msg.timestamp:
+        msg = copy.copy(msg)              # (the channel copies it per receiver anyway)
+        msg.timestamp = stamp
     bus.preserve_timestamps = True
     _channel_send(bus, msg, timeout)
 

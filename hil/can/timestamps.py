@@ -3,9 +3,9 @@
 A sample's time is its encoder frame's receive timestamp (python-can's ``msg.timestamp``,
 the ``time.time()`` domain: SocketCAN's kernel stamp, the virtual bus's send time, over
 the python-can-remote hub the sender's, which :mod:`hil.can.hub_server` keeps), not the
-time the link took it off its queue: a frame that waited there while the loop computed (up to a period, a burst
-after a stall) would carry the wait into the sample's time, and so into every derivative
-the estimator takes. A bus that gives no plausible stamp (none, another clock) falls back
+time the link took it off its queue: a frame that waited there while the loop computed (up
+to a period, a burst after a stall) would carry the wait into the sample's time, and so
+into every derivative the estimator takes. A bus that gives no plausible stamp (none, another clock) falls back
 to the local clock.
 """
 

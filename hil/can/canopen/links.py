@@ -50,8 +50,8 @@ import can
 from controller.types import Measurement, ValveCommand
 from hil.can.busconfig import DEAD_PEER_S
 from hil.can.queued_log import BUS_ERRORS, QueuedLogLink
-from hil.can.canopen.codec import PdoCodec, PdoLengthError
 from hil.can.timestamps import receive_time
+from hil.can.canopen.codec import PdoCodec, PdoLengthError
 from hil.can.canopen.network import LoggedNetwork
 from hil.can.canopen.profiles import (
     CONTROL_WORDS,

@@ -60,3 +60,22 @@ def test_the_hub_keeps_a_senders_stamp_and_stamps_a_frame_without_one():
             b.shutdown()
     assert got[0x181] == stamped
     assert before - 0.01 <= got[0x182] <= after and before - 0.01 <= got[0x183] <= after
+
+
+def test_a_periodic_frame_through_the_hub_is_stamped_at_each_send():
+    """A SYNC producer over the hub is a periodic task in the hub, which sends one Message
+    again and again: each send gets its own stamp (one written into the Message would be
+    kept as the sender's for every later send)."""
+    with remote_hub() as url:
+        a = can.Bus(interface="remote", channel=url)
+        b = can.Bus(interface="remote", channel=url)
+        try:
+            task = a.send_periodic(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False), 0.01)
+            got = [b.recv(5.0) for _ in range(6)]
+            task.stop()
+        finally:
+            a.shutdown()
+            b.shutdown()
+    stamps = [m.timestamp for m in got]
+    gaps = [later - earlier for earlier, later in zip(stamps, stamps[1:])]
+    assert all(0.002 < gap < 0.1 for gap in gaps), gaps
