@@ -103,13 +103,14 @@ def test_an_emulated_devices_sdo_server_answers_any_request(emulated_rig, reques
     """The emulated devices' SDO servers (python-canopen's, behind the devices' checks) answer
     any request with a response or an abort, or ignore it as malformed; the emulator goes on."""
     node, sender = emulated_rig
-    sent, malformed = node.network.frames_sent, node.counts["malformed_frames"]
+    malformed = node.counts["malformed_frames"]
     sender.send(can.Message(arbitration_id=0x600 + node_id, data=request, is_extended_id=False))
     assert node.step_once(0.5)
-    answered = node.network.frames_sent - sent
-    assert answered in (0, 1) and answered + (node.counts["malformed_frames"] - malformed) <= 1 + 0
-    while sender.recv(0.0) is not None:      # the answer, and any heartbeat
-        pass
+    replies = []                             # the answer, and any heartbeat (a request may have
+    while (msg := sender.recv(0.0)) is not None:     # set 0x1017: a heartbeat in the same step)
+        replies.append(msg)
+    answered = sum(msg.arbitration_id == 0x580 + node_id for msg in replies)
+    assert answered in (0, 1) and answered + (node.counts["malformed_frames"] - malformed) <= 1
 
 
 def _mutations(text: str):
