@@ -442,15 +442,16 @@ def solve_input(x1, x2, p1, p2, alpha2_dot, e3, lever, v1, v2, th4, th5, th6, P)
     r2 = signed_sqrt(p1 - pr)
     r3 = signed_sqrt(p2 - pr)
     r4 = signed_sqrt(ps - p2)
-    band = region_model(REGION_BAND, r1, r2, r3, r4, v1, v2, motion, f8, alpha2_dot, e3,
+    # int(): a plain int64 region, not a literal one each (one compile of region_model, not three)
+    band = region_model(int(REGION_BAND), r1, r2, r3, r4, v1, v2, motion, f8, alpha2_dot, e3,
                         th4, th5, th6, P)
     ub = P[A_UBAND]
     if _residual(band, 0.0) <= 0.0:      # target at or above the rate at u = 0: u >= 0
-        side = region_model(REGION_POS, r1, r2, r3, r4, v1, v2, motion, f8, alpha2_dot, e3,
+        side = region_model(int(REGION_POS), r1, r2, r3, r4, v1, v2, motion, f8, alpha2_dot, e3,
                             th4, th5, th6, P)
         sign = 1.0
     else:
-        side = region_model(REGION_NEG, r1, r2, r3, r4, v1, v2, motion, f8, alpha2_dot, e3,
+        side = region_model(int(REGION_NEG), r1, r2, r3, r4, v1, v2, motion, f8, alpha2_dot, e3,
                             th4, th5, th6, P)
         sign = -1.0
     # the pieces (0, sign ub, band) and (sign ub, sign inf, side)
@@ -625,8 +626,8 @@ def arc_law(t, x1, x2, acc, p1, p2, rq, rdq, rddq, rdddq, check, P, S, O, R):
     saturated = u != u_unsat
     if saturated:                        # clipped on the side the target lies on
         model = side
-    _store_model(S, S_MODEL, model)
-    _store_model(S, S_SIDE, side)
+    _store_model(S, int(S_MODEL), model)          # int(), bool(): not literals (one compile each)
+    _store_model(S, int(S_SIDE), side)
     S[S_HAS_MODEL] = 1.0
     f6 = model[M_F6]
     th4min = P[A_TH_MIN + 3]
@@ -941,7 +942,7 @@ def valve_aware_step(advance, t, t_law, q, dq, acc, p1, p2, x_v_m, rq, rdq, rddq
     V[V_P2] = p2
     V[V_XV] = path_x[d]
     code, _u, law_saturated, u39 = arc_law(t_law, q, dq, acc, p1, p2, rq, rdq, rddq, rdddq,
-                                            False, P, S, O, R)
+                                            bool(False), P, S, O, R)
     if code != OK:
         return code, 0.0, False
     # Step 2' (VA1) and the command filter (VA2).

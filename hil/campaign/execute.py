@@ -19,7 +19,7 @@ from controller.errors import ArcHilError
 from controller.params import load_scenario_mapping
 from hil.campaign.spec import CampaignRun
 from hil.loops.metrics import COMMAND_METRIC_KEYS
-from hil.loops.offline import run_offline
+from hil.loops.offline import rig_loop_uncached, run_offline
 
 #: Tracking metrics of a row, as the study's metrics.json names them (degrees)...
 TRACKING_METRIC_KEYS = ("max_abs_deg", "mean_abs_deg", "rms_deg", "max_last10s_deg",
@@ -81,22 +81,53 @@ def execute_run(run: CampaignRun, loop: str = "auto") -> dict[str, Any]:
     return row
 
 
-def warm_up() -> None:
-    """Import and load everything a run needs (the compiled kernels of the laws, the plant and
-    the compiled loop: loaded from numba's cache in about a second, compiled in tens of seconds
-    the first time after an install), so that no run compiles and no run's wall time carries
-    it. The local engine calls it before its pool forks, the Dask engine on every worker."""
-    from controller.params import load_paper_scenario, load_scenario
-    from hil.campaign.spec import shipped_scenario_path
+def _warm_paper() -> None:
+    """The paper scenario's runs: the paper's laws, the plant, the compiled loop."""
+    from controller.params import load_paper_scenario
 
     scenario = load_paper_scenario()
     for name in ("ARCBF", "PID"):
         run_offline(scenario, scenario.cases[0], name, 0.005, record=False, residuals="watch")
-    rig_path = shipped_scenario_path("rig")          # the valve-aware law, the estimator, the sensors
+
+
+def _warm_rig() -> None:
+    """The rig scenario's runs: the valve-aware law, the estimator, the sensors, the rig's
+    compiled loop."""
+    from controller.params import load_scenario
+    from hil.campaign.spec import shipped_scenario_path
+
+    rig_path = shipped_scenario_path("rig")
     if rig_path is not None:
         rig = load_scenario(rig_path)
         for name in ("ARCBF", "PID"):
             run_offline(rig, rig.cases[0], name, 0.003, record=False, residuals="watch")
+
+
+def warm_up() -> None:
+    """Import and load everything a run needs (the compiled kernels of the laws, the plant and
+    the compiled loop: loaded from numba's cache in about 2 s, compiled in tens of seconds
+    the first time after an install), so that no run compiles and no run's wall time carries
+    it. The local engine calls it before its pool forks, the Dask engine on every worker.
+
+    When the cache is cold, a forked process compiles the rig's runs into numba's on-disk
+    cache while this one compiles the paper's; this one then loads the rig's from the cache
+    (or compiles whatever the other could not: its failure costs only time). Measured on a
+    fresh cache: 21-23 s against 37-39 s in one process (docs/measurements.md)."""
+    import multiprocessing
+    import threading
+
+    helper = None
+    if (rig_loop_uncached() and hasattr(os, "fork") and threading.active_count() == 1
+            and not multiprocessing.current_process().daemon):   # a Dask worker: one process
+        helper = multiprocessing.get_context("fork").Process(target=_warm_rig, daemon=True)
+        try:
+            helper.start()
+        except OSError:
+            helper = None
+    _warm_paper()
+    if helper is not None:
+        helper.join()
+    _warm_rig()
 
 
 def lost_row(run: CampaignRun, attempts: int, reason: str) -> dict[str, Any]:

@@ -162,6 +162,17 @@ if COMPILED:
     _drop_stale_cache()
 
 
+def rig_loop_uncached() -> bool:
+    """Whether numba's cache holds no fresh copy of :func:`rig_loop` (the first run after an
+    install or a change of the kernels: it will compile). False where that cannot be told."""
+    if not COMPILED:
+        return False
+    try:                     # numba's own index of the kernel's cache: empty if absent or stale
+        return not rig_loop._cache._cache_file._load_index()
+    except Exception:        # noqa: BLE001 - numba's internals moved: say nothing is known
+        return False
+
+
 @compiled
 def _q1(x_v, p1, ps, M):
     """Q1 of eqs. (14)-(19) at the spool position (ResidualMonitor._q1)."""
@@ -511,8 +522,10 @@ def closed_loop(n_steps, period, substeps, law, PP, X, P, S, O, R, G, I, Q,
         if monitor_on and MS[MS_ALARM] == ALARM_NONE:
             monitor_update(t, q, p1, p2, ps, u_prev, M, PD, MS, H, WB)
         if law == LAW_ARC:
+            # bool(), int(): a plain argument, not a literal one, so that a kernel called with a
+            # constant compiles once for every caller (not once per constant: issue 22)
             code, u, saturated, _u_unsat = ck.arc_law(t, q, dq, acc, p1, p2, 0.0, 0.0, 0.0, 0.0,
-                                                     True, P, S, O, R)
+                                                     bool(True), P, S, O, R)
             q_d = O[ck.O_QD]
         else:
             code, u, saturated = ck.pid_step(t, q, dq, 0.0, 0.0, G, I, Q, R)
@@ -744,9 +757,9 @@ def sensor_measure(t, q, dq, acc, p1, p2, ps, draws, HB, head, n, count, SN, SS)
             s = t - SN[SN_QLAT]
             if SN[SN_QPER] > 0.0:
                 s = math.floor(s / SN[SN_QPER] + INSTANT_SLACK) * SN[SN_QPER]
-            q = _history_at(HB, head, n, s, HB_Q, SS)
+            q = _history_at(HB, head, n, s, int(HB_Q), SS)
         if SN[SN_DQLAT] > 0.0:
-            dq = _history_at(HB, head, n, t - SN[SN_DQLAT], HB_DQ, SS)
+            dq = _history_at(HB, head, n, t - SN[SN_DQLAT], int(HB_DQ), SS)
         if SN[SN_TAU] > 0.0:
             p1, p2 = _lagged(HB, head, n, count, SN, SS)
     if SN[SN_HAS_DQ] != 0.0 and SN[SN_BIAS] != 0.0:
@@ -874,7 +887,7 @@ def plant_advance_extended(t, q, dq, p1, p2, z, u, h, substeps, XP, XS, PQ, HB, 
             t += h
         else:
             xv = xc
-            t, q, dq, p1, p2, z, c1, c2 = pk.rk4_substeps(t, q, dq, p1, p2, z, xv, h, 1, PP)
+            t, q, dq, p1, p2, z, c1, c2 = pk.rk4_substeps(t, q, dq, p1, p2, z, xv, h, int(1), PP)
         n1 += c1
         n2 += c2
         if history:
@@ -995,7 +1008,7 @@ def rig_loop(n_steps, period, substeps, law, estimate, PP, X, XP, XS, PQ, HB, SN
         u = 0.0
         if law == LAW_ARC:
             code, u, saturated, _u_unsat = ck.arc_law(t, lq, ldq, lddq, lp1, lp2, 0.0, 0.0, 0.0, 0.0,
-                                                     True, P, S, O, R)
+                                                     bool(True), P, S, O, R)
             q_d = O[ck.O_QD]
         elif law == LAW_PID:
             code, u, saturated = ck.pid_step(t, lq, ldq, 0.0, 0.0, G, I, Q, R)

@@ -27,6 +27,9 @@ from plant_emulator.sensors import SensorModel
 
 #: The loops :func:`run_offline` can run (its ``loop`` argument).
 LOOPS = ("auto", "python", "compiled")
+#: Whether the rig's compiled loop will compile (numba's cache cold): a campaign's warm-up then
+#: compiles in two processes (:func:`hil.campaign.execute.warm_up`).
+rig_loop_uncached = compiled_loop.rig_loop_uncached
 
 
 @dataclass(frozen=True)
