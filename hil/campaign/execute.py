@@ -99,7 +99,7 @@ def _warm_rig() -> None:
     rig_path = shipped_scenario_path("rig")
     if rig_path is not None:
         rig = load_scenario(rig_path)
-        for name in ("ARCBF", "PID"):
+        for name in ("PID", "ARCBF"):
             run_offline(rig, rig.cases[0], name, 0.003, record=False, residuals="watch")
 
 
