@@ -112,7 +112,7 @@ def warm_up() -> None:
     When the cache is cold, a forked process compiles the rig's runs into numba's on-disk
     cache while this one compiles the paper's; this one then loads the rig's from the cache
     (or compiles whatever the other could not: its failure costs only time). Measured on a
-    fresh cache: 21-23 s against 37-39 s in one process (docs/measurements.md)."""
+    fresh cache: 19-26 s against 36-40 s in one process (docs/measurements.md)."""
     import multiprocessing
     import threading
 
