@@ -75,6 +75,7 @@ from __future__ import annotations
 import math
 import random
 from collections import deque
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -132,17 +133,16 @@ E_INDEX, E_LO, E_HI, E_FAR_LO, E_FAR_HI, E_SINCE, E_COUNT = range(7)
 DONE = 0
 
 
-def _drop_stale_cache() -> None:
+def _drop_stale_cache(cache: Path) -> None:
     """numba's cache checks only the source file of a cached function, not the files of the
     kernels it calls (controller/kernels.py, plant_emulator/kernels.py, whose code and
-    constants it compiles in): this module's cached kernels are dropped when those change."""
+    constants it compiles in): this module's cached kernels in ``cache`` (numba's cache
+    directory of this module) are dropped when those change."""
     import hashlib
-    from pathlib import Path
 
     here = Path(__file__).resolve()
     digest = hashlib.sha256(b"".join(Path(m.__file__).read_bytes()
                                      for m in (ck, pk, sensor_models))).hexdigest()
-    cache = here.parent / "__pycache__"
     stamp = cache / f"{here.stem}.kernels-digest"
     try:
         if stamp.read_text() == digest:
@@ -152,14 +152,19 @@ def _drop_stale_cache() -> None:
     try:
         for f in cache.glob(f"{here.stem}.*.nb[ic]"):
             f.unlink()
-        cache.mkdir(exist_ok=True)
+        cache.mkdir(parents=True, exist_ok=True)
         stamp.write_text(digest)
     except OSError:                                   # a read-only install: numba caches elsewhere
         pass
 
 
-if COMPILED:
-    _drop_stale_cache()
+def _numba_cache_dir(dispatcher: Any) -> Path:
+    """Where numba caches this module's kernels: ``NUMBA_CACHE_DIR``'s tree when it is set, else
+    ``__pycache__`` beside this file (or the user-wide cache of a read-only install)."""
+    try:
+        return Path(dispatcher._cache._cache_path)
+    except AttributeError:                # numba's internals moved: its default place
+        return Path(__file__).resolve().parent / "__pycache__"
 
 
 def rig_loop_uncached() -> bool:
@@ -1629,3 +1634,7 @@ def _run_rig(law, guard, monitor, estimating, link, n_steps: int, scenario, REC)
     t_s, e_true, e_meas, u_v, saturated, x_v = out
     e_rad = e_true if len(e_true) and np.isfinite(e_true).all() else e_meas
     return CompiledRun(t_s, e_rad, u_v, saturated, x_v)
+
+
+if COMPILED:                              # after the kernels: numba's cache of this module is theirs
+    _drop_stale_cache(_numba_cache_dir(rig_loop))
