@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import gc
 import threading
+from collections.abc import Callable
 from typing import Any
 
 
@@ -59,6 +60,22 @@ class ServedNode:
     @property
     def stats(self) -> dict[str, Any]:
         raise NotImplementedError
+
+    def _recv(self, timeout_s: float) -> Any:
+        """One frame from the node's bus (None after ``timeout_s``); TransportError if it failed."""
+        raise NotImplementedError
+
+    def _take_waiting_frames(self, handle: Callable[[Any], None]) -> None:
+        """Hand every frame already waiting to ``handle``, before a valve watchdog judges: after
+        a stall of this process the commands sent meanwhile are queued behind other frames,
+        and a valve's watchdog counts a command the moment it is on the wire (a soak faulted
+        so: the emulator stalled 108 ms, the controller's commands were 66 ms apart at most).
+        At most :data:`MAX_WAITING_FRAMES`: a babbling node cannot keep it here."""
+        for _ in range(MAX_WAITING_FRAMES):
+            msg = self._recv(0.0)
+            if msg is None:
+                return
+            handle(msg)
 
     # the life cycle
     def run(self, stop_event: threading.Event | None = None, *, duration_s: float | None = None,

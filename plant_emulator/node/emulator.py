@@ -115,7 +115,7 @@ from plant_emulator.node.frames import EmulatorFrames
 from plant_emulator.node.timing import TIMING_MODES
 from plant_emulator.node.valve import EmulatedValve
 from plant_emulator.plant import HydraulicArmPlant
-from plant_emulator.serving import MAX_WAITING_FRAMES, ServedNode
+from plant_emulator.serving import ServedNode
 from plant_emulator.sensors import SensorModel
 
 HEARTBEAT_PERIOD_S = 0.1
@@ -371,18 +371,6 @@ class EmulatorNode(ServedNode):
         except TRANSPORT_ERRORS as exc:
             raise TransportError(f"EMULATOR node: receiving from the bus failed: {exc}") from exc
 
-    def _take_waiting_frames(self) -> None:
-        """Handle every frame already waiting, before the watchdog judges: after a stall of
-        this process the commands sent meanwhile are queued behind other frames, and a
-        valve's watchdog counts a command the moment it is on the wire (a soak faulted so:
-        the emulator stalled 108 ms, the controller's commands were 66 ms apart at most).
-        At most :data:`MAX_WAITING_FRAMES`: a babbling node cannot keep it here."""
-        for _ in range(MAX_WAITING_FRAMES):
-            msg = self._recv(0.0)
-            if msg is None:
-                return
-            self._on_frame(msg)
-
     def _on_frame(self, msg: can.Message) -> None:
         self._counters["frames_received"] += 1
         if self._log is not None:
@@ -420,7 +408,7 @@ class EmulatorNode(ServedNode):
             if injector.killed(self.plant.t):
                 return                          # a dead process: no watchdog, no heartbeat
         if now >= self._watchdog_deadline():
-            self._take_waiting_frames()
+            self._take_waiting_frames(self._on_frame)
         if now >= self._watchdog_deadline():
             self._counters["command_timeouts"] += 1
             self._timing.hold_until(now)  # the old input held until the timeout

@@ -50,7 +50,7 @@ from hil.can.canopen.rig import RigFile
 from hil.errors import TransportError
 from plant_emulator.faults import FaultInjector, FaultSchedule
 from plant_emulator.plant import HydraulicArmPlant
-from plant_emulator.serving import MAX_WAITING_FRAMES, ServedNode
+from plant_emulator.serving import ServedNode
 from plant_emulator.rig.devices import EmulatedDevice, EmulatedValve, make_device
 from plant_emulator.sensors import SensorModel
 
@@ -169,12 +169,7 @@ class RigEmulatorNode(ServedNode):
             self._device_faults()
         if self.valve is not None:
             if self.valve.overdue(now, self.rpdo_timeout_s):
-                # after a stall of this process the RPDOs sent meanwhile wait behind other
-                # frames: a valve's watchdog counts them from the wire, so take them first
-                for _ in range(MAX_WAITING_FRAMES):      # a babbling node cannot keep it here
-                    if (waiting := self._recv(0.0)) is None:
-                        break
-                    self._handle(waiting, now)
+                self._take_waiting_frames(lambda waiting: self._handle(waiting, now))
             self.valve.watchdog(now, self.rpdo_timeout_s)
         beat_now = self._sync0_wall + self.plant.t if self.mode == "lockstep" and self._synced else now
         for device in self.devices.values():

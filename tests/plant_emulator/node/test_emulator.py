@@ -351,9 +351,9 @@ def test_a_stall_of_the_emulator_itself_does_not_trip_the_watchdog_on_waiting_co
 
 def test_the_watchdogs_read_of_waiting_frames_is_bounded(paper, buses, monkeypatch):
     """A babbling node cannot keep the watchdog reading: past MAX_WAITING_FRAMES it judges."""
-    from plant_emulator.node import emulator as emulator_module
+    from plant_emulator import serving
 
-    monkeypatch.setattr(emulator_module, "MAX_WAITING_FRAMES", 3)
+    monkeypatch.setattr(serving, "MAX_WAITING_FRAMES", 3)
     node, _now = _wake_after_a_stall(paper, buses, heartbeats=6)   # the command behind the bound
     with node:
         assert node.valve_state == "fault" and node.stats["command_timeouts"] == 1
