@@ -51,6 +51,7 @@ from hil.can.busconfig import open_bus, safe_shutdown
 from hil.can.hub import child_env, remote_hub, set_fifo, stop_process
 from hil.can.canopen.links import rig_can_filters
 from hil.can.native.links import controller_can_filters
+from hil.loops.clock import keep_off_core, other_cores
 from hil.loops.offline import run_offline
 from hil.node.options import NodeOptions, node_scenario
 from hil.node.run import prepare_controller_node, run_controller_node
@@ -106,12 +107,13 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
     hub_log, emu_log = tmp / "hub.log", tmp / "emulator.log"
     result = None
     try:
-        with remote_hub(hub_log, rt_priority=peer_rt_priority) as url:
+        with remote_hub(hub_log, rt_priority=peer_rt_priority, cores=other_cores(options.cpu)) as url:
             with open(emu_log, "wb") as out:
                 emu = subprocess.Popen(emulator_command(url, options, command_timeout_s), stdout=out,
                                        stderr=subprocess.STDOUT, env=child_env())
                 try:
                     peers_fifo = bool(peer_rt_priority) and set_fifo(emu.pid, peer_rt_priority)
+                    peers_cores = keep_off_core(emu.pid, options.cpu)
                     if on_started is not None:
                         on_started(prepared, emu)
                     filters = (controller_can_filters() if prepared.rig is None
@@ -121,7 +123,8 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
                         result = run_controller_node(
                             bus, options, stop_event=stop_event, emit=emit, prepared=prepared,
                             extra_metrics={"bench": {"hub": url, "peer_rt_priority":
-                                                     peer_rt_priority if peers_fifo else None}})
+                                                     peer_rt_priority if peers_fifo else None,
+                                                     "peers_cores": peers_cores}})
                     finally:
                         safe_shutdown(bus)
                 finally:
@@ -161,6 +164,7 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
         "longest_stall_s": (t.get("longest_stall") or {}).get("s"),
         "longest_stall_where": (t.get("longest_stall") or {}).get("where"),
         "rt_priority": m.get("rt_priority"), "peer_rt_priority": m["bench"]["peer_rt_priority"],
+        "cpu": m.get("cpu"), "peers_cores": m["bench"].get("peers_cores"),
         "drain": options.drain, "run_directory": str(result.rundir.path),
         "telemetry": "off" if options.no_rrd else ("alternating" if block else "on"),
         "protocol": "native" if options.rig is None else "canopen",
@@ -176,12 +180,19 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
     return figures
 
 
+def _cores_text(f: dict) -> str:
+    if f.get("cpu") is None:
+        return ""
+    peers = f.get("peers_cores")
+    return f", loop on core {f['cpu']}" + (f", the others on {','.join(map(str, peers))}" if peers else "")
+
+
 def format_figures(f: dict) -> str:
     return "\n".join([
         f"bench-hil: {f['rate_hz']:g} Hz over the two-process hub, {f.get('protocol', 'native')} protocol, "
         f"{f['cycles']} cycles "
         f"(loop SCHED_FIFO {f['rt_priority'] or 'off'}, hub/emulator SCHED_FIFO "
-        f"{f['peer_rt_priority'] or 'off'}, drain {f['drain']}), outcome {f['outcome']}",
+        f"{f['peer_rt_priority'] or 'off'}, drain {f['drain']}{_cores_text(f)}), outcome {f['outcome']}",
         f"  deadline misses   {f['deadline_miss_rate']:8.3%}  ({f['deadline_misses']}: {f['overruns']} overruns, "
         f"{f['skipped_periods']} skipped periods)   aim < 0.5%",
         f"  period jitter     p50 {f['jitter_p50_frac']:7.2%}  p99 {f['jitter_p99_frac']:7.2%}  "

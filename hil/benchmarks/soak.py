@@ -162,7 +162,8 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
          peer_rt_priority: int | None = 40, disk_budget_mb: float = NodeOptions.disk_budget_mb,
          telemetry_full_s: float = NodeOptions.telemetry_full_s, sensor_timeout_s: float = 0.2,
          scenario: Path | None = None, no_rrd: bool = False, command_timeout_s: float = 0.1,
-         compare_telemetry: bool = False, emit=print, progress=lambda line: None) -> dict[str, Any]:
+         compare_telemetry: bool = False, cpu: int | None = None, emit=print,
+         progress=lambda line: None) -> dict[str, Any]:
     """The soak run (see the module docstring); returns its rows and verdicts.
 
     ``sensor_timeout_s`` is 0.2 s rather than ``hil run``'s 0.05 s: on a shared machine a
@@ -171,12 +172,14 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
     ``scenario`` is the scenario file of both processes (default the paper's); ``no_rrd``
     leaves the telemetry's recording out; ``command_timeout_s`` is the emulator's valve
     watchdog (wall time; a host that stalls longer ends the run in FAULT); ``compare_telemetry``
-    turns the telemetry on in every other minute only (see the module docstring). The result counts the residual monitor's alarms
+    turns the telemetry on in every other minute only (see the module docstring); ``cpu`` runs
+    the loop thread on that core alone, the other processes kept off it. The result counts the residual monitor's alarms
     (events and a FAULT of its reasons, :mod:`hil.loops.residuals`): a healthy run has none.
     """
     options = NodeOptions(mode="realtime", duration_s=duration_s, rate_hz=1000.0, out=out,
                           sensor_timeout_s=sensor_timeout_s,
-                          rt_priority=rt_priority, startup_timeout_s=10.0, disk_budget_mb=disk_budget_mb,
+                          rt_priority=rt_priority, cpu=cpu, startup_timeout_s=10.0,
+                          disk_budget_mb=disk_budget_mb,
                           telemetry_full_s=telemetry_full_s, scenario=scenario, no_rrd=no_rrd)
     options.check()
     watcher = Watcher(minute_s, progress)

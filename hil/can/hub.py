@@ -81,10 +81,12 @@ def set_fifo(pid: int, priority: int) -> bool:
 
 @contextlib.contextmanager
 def remote_hub(log_path: Path | None = None, timeout_s: float = 15.0,
-               rt_priority: int | None = None) -> Iterator[str]:
+               rt_priority: int | None = None,
+               cores: frozenset[int] | None = None) -> Iterator[str]:
     """``python -m hil.can.hub_server -i virtual -H 127.0.0.1 -p PORT``; yields ``ws://127.0.0.1:PORT/``.
 
-    The hub is killed on exit, whatever happens.
+    ``rt_priority``: the hub in SCHED_FIFO at it; ``cores``: the hub's affinity (off the core
+    of a pinned loop). The hub is killed on exit, whatever happens.
     """
     port = free_port()
     out = open(log_path, "wb") if log_path is not None else subprocess.DEVNULL
@@ -93,6 +95,11 @@ def remote_hub(log_path: Path | None = None, timeout_s: float = 15.0,
     try:
         if rt_priority:
             set_fifo(proc.pid, rt_priority)
+        if cores:                                   # off a pinned loop's core
+            try:
+                os.sched_setaffinity(proc.pid, cores)
+            except (AttributeError, OSError):
+                pass
         wait_for_port(port, timeout_s, proc)
         yield f"ws://{HUB_HOST}:{port}/"
     finally:

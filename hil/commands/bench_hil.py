@@ -29,6 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="SCHED_FIFO priority of the loop thread, 0 for none (default 50)")
     p.add_argument("--peer-rt-priority", type=int, default=40,
                    help="SCHED_FIFO priority of the hub and emulator processes, 0 for none (default 40)")
+    p.add_argument("--cpu", type=int, default=None, metavar="N",
+                   help="run the loop thread on core N alone; the hub, the emulator and the "
+                        "telemetry worker are kept off it (default: no pinning)")
     p.add_argument("--drain", choices=DRAIN_MODES, default="poll", help="how the loop takes frames")
     p.add_argument("--spin-s", type=float, default=200e-6, help="busy-wait before each deadline")
     p.add_argument("--sensor-timeout-s", type=float, default=0.05, help="sensor frame timeout")
@@ -77,7 +80,7 @@ def run_rig(args: argparse.Namespace) -> int:
         for protocol, rig in (("native", None), ("canopen", args.rig)):
             options = NodeOptions(mode="realtime", duration_s=args.duration_s, rate_hz=args.rate_hz,
                                   sensor_timeout_s=args.sensor_timeout_s, out=args.out,
-                                  rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
+                                  rt_priority=args.rt_priority or None, cpu=args.cpu, drain=args.drain, spin_s=args.spin_s,
                                   startup_timeout_s=10.0, no_rrd=True, rig=rig, scenario=args.scenario,
                                   sample_wait=args.sample_wait)
             options.check()
@@ -112,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
                           f"each block, got {args.block_s}")
     options = NodeOptions(mode="realtime", duration_s=args.duration_s, rate_hz=args.rate_hz,
                           sensor_timeout_s=args.sensor_timeout_s, out=args.out,
-                          rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
+                          rt_priority=args.rt_priority or None, cpu=args.cpu, drain=args.drain, spin_s=args.spin_s,
                           startup_timeout_s=10.0, no_rrd=args.telemetry == "off", scenario=args.scenario,
                           sample_wait=args.sample_wait)
     options.check()

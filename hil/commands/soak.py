@@ -24,6 +24,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--minute-s", type=float, default=60.0, help="length of a reported 'minute' (default 60 s)")
     p.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority of the loop, 0 for none")
     p.add_argument("--peer-rt-priority", type=int, default=40, help="of the hub and emulator, 0 for none")
+    p.add_argument("--cpu", type=int, default=None, metavar="N",
+                   help="run the loop thread on core N alone; the hub, the emulator and the "
+                        "telemetry worker are kept off it (default: no pinning)")
     p.add_argument("--disk-budget-mb", type=float, default=NodeOptions.disk_budget_mb)
     p.add_argument("--telemetry-full-s", type=float, default=NodeOptions.telemetry_full_s)
     p.add_argument("--sensor-timeout-s", type=float, default=0.2,
@@ -45,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
     with stop_on_signals(stop):
         result = soak.soak(args.duration_s, out=args.out, minute_s=args.minute_s,
                            rt_priority=args.rt_priority or None, peer_rt_priority=args.peer_rt_priority or None,
+                           cpu=args.cpu,
                            disk_budget_mb=args.disk_budget_mb, telemetry_full_s=args.telemetry_full_s,
                            sensor_timeout_s=args.sensor_timeout_s, scenario=args.scenario,
                            no_rrd=args.no_rrd, command_timeout_s=args.command_timeout_s,

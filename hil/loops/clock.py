@@ -1,9 +1,11 @@
-"""Time for the real-time loop: absolute deadlines, timer slack, SCHED_FIFO, the GC kept out.
+"""Time for the real-time loop: absolute deadlines, timer slack, SCHED_FIFO, a core, the GC kept out.
 
 :class:`LoopClock` sleeps until ``spin_s`` before a deadline, then spins to it (Linux
 wakes a sleeping thread ~50-100 us late; the spin absorbs that), with the thread's timer
 slack set low. :func:`realtime_priority` runs a block in ``SCHED_FIFO`` where the process
-may (CAP_SYS_NICE), :func:`gc_paused` with the garbage collector collected, frozen and off.
+may (CAP_SYS_NICE), :func:`pinned_to_core` on one core (``--cpu``: an isolated one on a rig
+PC; what else the run starts, the telemetry worker first, is kept off it with
+:func:`keep_off_core`), :func:`gc_paused` with the garbage collector collected, frozen and off.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import threading
 import time
 from collections.abc import Iterator
 from typing import Protocol
+
+from controller.errors import ConfigError
 
 DEFAULT_SPIN_S = 200e-6
 """Spin (busy-wait) this last part of each period instead of sleeping: Linux wakes a
@@ -98,6 +102,73 @@ def realtime_priority(priority: int | None) -> Iterator[int | None]:
             os.sched_setscheduler(0, old_policy, old_param)
         except OSError:
             pass
+
+
+class CoreError(ConfigError):
+    """A core the process may not run on was asked for (``--cpu``)."""
+
+
+def usable_cores() -> frozenset[int]:
+    """The cores this process may run on (its affinity; empty where the platform cannot say)."""
+    try:
+        return frozenset(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return frozenset()
+
+
+def other_cores(cpu: int | None) -> frozenset[int] | None:
+    """The usable cores but ``cpu``: where a helper process of a run pinned to ``cpu`` goes
+    (None: no core asked, or ``cpu`` is the only one, so there is nowhere else)."""
+    if cpu is None:
+        return None
+    rest = usable_cores() - {cpu}
+    return rest or None
+
+
+def keep_off_core(pid: int, cpu: int | None) -> list[int] | None:
+    """Set process ``pid``'s affinity (its main thread, and the threads it starts later) to
+    the usable cores but ``cpu``; the cores it was given (None: no core asked, nowhere else
+    to go, or a process that is gone)."""
+    cores = other_cores(cpu)
+    if not cores:
+        return None
+    try:
+        os.sched_setaffinity(pid, cores)
+    except (AttributeError, OSError):
+        return None
+    return sorted(cores)
+
+
+@contextlib.contextmanager
+def pinned_to_core(cpu: int | None) -> Iterator[int | None]:
+    """Run the block with the calling thread on core ``cpu`` alone (its affinity, as
+    ``taskset -c`` or a ros2_control update thread's ``cpu_affinity`` sets it); the old
+    affinity is restored after. Yields the core in effect (None: none asked, or the
+    platform has no affinity). A core the process may not use is :class:`CoreError`: a
+    bad ``--cpu`` is a configuration error, found before the run
+    (:func:`check_core`), not a run on some other core.
+    """
+    if cpu is None or not hasattr(os, "sched_setaffinity"):
+        yield None
+        return
+    check_core(cpu)
+    old = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {cpu})                  # pid 0: the calling thread
+    try:
+        yield cpu
+    finally:
+        try:
+            os.sched_setaffinity(0, old)
+        except OSError:
+            pass
+
+
+def check_core(cpu: int) -> None:
+    """Raises :class:`CoreError` unless ``cpu`` is one of this process's usable cores."""
+    cores = usable_cores()
+    if cores and cpu not in cores:
+        raise CoreError(f"--cpu {cpu}: not one of the cores this process may use "
+                        f"({', '.join(str(c) for c in sorted(cores))})")
 
 
 #: Depth of nested :func:`gc_paused` blocks (the outermost one unfreezes the heap).

@@ -10,7 +10,7 @@ what to do. What a rig PC needs, and why:
 * **a PREEMPT_RT kernel** (``/sys/kernel/realtime`` = 1, or PREEMPT_RT in the version): a
   stock kernel's worst-case wake-up latency is milliseconds, an RT kernel's tens of us.
 * **isolcpus / nohz_full** on the kernel command line: a core the scheduler leaves to the
-  loop (``taskset`` or ``--cpu`` puts it there).
+  loop (``--cpu N`` puts the loop thread there and keeps the telemetry worker off it).
 * **SCHED_FIFO allowed** (root, CAP_SYS_NICE or an RLIMIT_RTPRIO): the loop asks for
   priority 50 (``--rt-priority``); without it it runs at normal priority.
 * **memory locking** (root, CAP_IPC_LOCK or an unlimited RLIMIT_MEMLOCK): a page fault in
@@ -100,7 +100,7 @@ def check_host(*, proc: Path = Path("/proc"), sys_root: Path = Path("/sys"),
     isolated = [a for a in cmdline if a.startswith(("isolcpus=", "nohz_full="))]
     checks.append(Check("isolated cores", OK if isolated else WARN,
                         " ".join(isolated) or "none on the kernel command line",
-                        "" if isolated else "boot with isolcpus=N nohz_full=N and run the loop there (taskset -c N)"))
+                        "" if isolated else "boot with isolcpus=N nohz_full=N and run the loop there (--cpu N)"))
 
     caps = _capabilities(proc)
     root = os.geteuid() == 0 if hasattr(os, "geteuid") else False

@@ -13,6 +13,7 @@ from controller.params import VALVE_MODES, Scenario, load_paper_scenario, load_s
 from controller.registry import CONTROLLERS
 from hil.can.busconfig import DEAD_PEER_S
 from hil.can.native.realtime_link import DRAIN_MODES
+from hil.loops.clock import check_core
 from hil.loops.guard import POLICIES
 from hil.loops.residuals import RESIDUAL_POLICIES
 from hil.telemetry import add_telemetry_arguments
@@ -49,6 +50,9 @@ class NodeOptions:
     out: Path = Path("runs")
     rt_priority: int | None = 50
     """Real time: SCHED_FIFO priority of the loop thread (None/0: normal scheduling)."""
+    cpu: int | None = None
+    """Real time: the core the loop thread runs on alone (an isolated one on a rig PC); the
+    telemetry worker is kept off it. None: wherever the scheduler puts it."""
     drain: str = "poll"
     spin_s: float = 200e-6
     no_rrd: bool = False
@@ -117,6 +121,10 @@ class NodeOptions:
             raise ConfigError(f"--fallback must be one of {POLICIES}, got {self.fallback!r}")
         if self.residuals not in RESIDUAL_POLICIES:
             raise ConfigError(f"--residuals must be one of {RESIDUAL_POLICIES}, got {self.residuals!r}")
+        if self.cpu is not None:
+            if self.mode != "realtime":
+                raise ConfigError("--cpu pins the real-time loop: give it with --mode realtime")
+            check_core(self.cpu)
         if self.drain not in DRAIN_MODES:
             raise ConfigError(f"--drain must be one of {DRAIN_MODES}, got {self.drain!r}")
         motions = [name for name, given in (("--hold", self.hold), ("--move-to", self.move_to_deg is not None),
@@ -170,6 +178,10 @@ def add_node_arguments(parser: argparse.ArgumentParser, defaults: NodeOptions = 
     parser.add_argument("--rt-priority", type=int, default=d.rt_priority, metavar="N",
                         help=f"real time: SCHED_FIFO priority of the loop thread, 0 for none "
                              f"(default {d.rt_priority}; needs CAP_SYS_NICE, else normal priority)")
+    parser.add_argument("--cpu", type=int, default=d.cpu, metavar="N",
+                        help="real time: run the loop thread on core N alone (an isolated core on "
+                             "a rig PC: isolcpus, hil doctor); the telemetry worker is kept off it "
+                             "(default: no pinning)")
     parser.add_argument("--drain", choices=DRAIN_MODES, default=d.drain,
                         help="real time: take frames with recv(timeout=0) in the loop (poll, default) "
                              "or from a python-can Notifier thread")
@@ -228,8 +240,8 @@ def options_from_args(args: argparse.Namespace) -> NodeOptions:
                        period_s=args.period_s, sensor_timeout_s=args.sensor_timeout_s,
                        sample_wait=args.sample_wait, lockstep_timeout_s=args.lockstep_timeout_s,
                        startup_timeout_s=args.startup_timeout_s, scenario=args.scenario, out=args.out,
-                       rt_priority=args.rt_priority or None, drain=args.drain, spin_s=args.spin_s,
-                       no_rrd=args.no_rrd, viewer=args.viewer, connect=args.connect,
+                       rt_priority=args.rt_priority or None, cpu=args.cpu, drain=args.drain,
+                       spin_s=args.spin_s, no_rrd=args.no_rrd, viewer=args.viewer, connect=args.connect,
                        serve_grpc=args.serve_grpc, telemetry_every=args.telemetry_every,
                        rig=getattr(args, "rig", None),
                        plausibility=not getattr(args, "no_plausibility", False),

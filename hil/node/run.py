@@ -53,7 +53,7 @@ from hil.can.native.links import controller_can_filters
 from hil.can.native.lockstep_link import LockstepCanLink
 from hil.can.native.realtime_link import RealtimeCanLink
 from hil.can.native.sensor_set import sensor_set
-from hil.loops.clock import LoopClock, gc_paused, realtime_priority
+from hil.loops.clock import LoopClock, gc_paused, keep_off_core, pinned_to_core, realtime_priority
 from hil.loops.guard import guarded
 from hil.loops.residuals import monitored
 from hil.loops.lockstep import run_lockstep_supervised
@@ -347,10 +347,15 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
                                     plausibility=prepared.plausibility)
                 if prepared.observer is not None:
                     prepared.observer(loop)
-                with realtime_priority(options.rt_priority) as priority:
+                if options.cpu is not None and telemetry is not None:
+                    info["telemetry_worker_cores"] = keep_off_core(telemetry.worker_pid, options.cpu)
+                with pinned_to_core(options.cpu) as cpu, realtime_priority(options.rt_priority) as priority:
+                    if priority is None and telemetry is not None:   # a loop the worker could preempt
+                        info["telemetry_worker_idle"] = telemetry.idle_worker()
                     rt = loop.run(options.duration_s, stop_event=stop)
             timing_stats = rt.stats
             info["rt_priority"] = priority
+            info["cpu"] = cpu
             throttling = rt_throttling_us()
             info["rt_throttling_us"] = throttling
             if priority is not None and throttling not in (None, -1):
@@ -371,7 +376,7 @@ def _run_prepared(bus: can.BusABC, prepared: PreparedNode, *,
             timing_text = format_timing(timing) + (
                 f"\nsamples {link.samples}, of which repeated (no new encoder frame in the "
                 f"period) {link.repeated_samples}; drain {options.drain}; "
-                f"SCHED_FIFO {priority if priority else 'off'}"
+                f"SCHED_FIFO {priority if priority else 'off'}; core {cpu if cpu is not None else 'any'}"
                 f"\nlongest stall {stall['s'] * 1e3:.1f} ms: {stall['where']} (oldest sample "
                 f"{stall['sample_age_s'] * 1e3:.1f} ms, emulator's longest gap "
                 f"{stall['sender_gap_s'] * 1e3:.1f} ms, loop's latest wake-up {stall['loop_late_s'] * 1e3:.1f} ms)")

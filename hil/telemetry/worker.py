@@ -3,7 +3,9 @@
 It owns the Rerun recording stream and its sinks: every flush interval it takes the rows
 the loop wrote to the ring (:mod:`.ring`), reads what the pipe brought (:mod:`.pipe`) and
 sends both through the entity writer (:mod:`.entities`). "close", or the pipe's EOF when
-the loop's process died, makes it send what is left and close the file.
+the loop's process died, makes it send what is left and close the file. It runs below the
+loop for the CPU (nice +10; SCHED_IDLE under a loop without SCHED_FIFO, set by the loop's
+node); a run pinned to a core (``--cpu``) keeps it off that core.
 """
 
 from __future__ import annotations
@@ -205,14 +207,25 @@ class Worker:
         return {"saturation_onsets": self.writer.saturation_onsets, "errors": self.errors}
 
 
+#: The worker's niceness: below the loop, yet enough of a busy host's CPU to keep up.
+WORKER_NICE = 10
+
+
+def below_the_loop() -> str:
+    """Nice this process +10 (the policy in effect). A loop without SCHED_FIFO then has the
+    worker put in SCHED_IDLE by its node (:meth:`hil.telemetry.client.Telemetry.idle_worker`)."""
+    try:
+        os.nice(WORKER_NICE)
+        return f"nice {WORKER_NICE}"
+    except (OSError, AttributeError):
+        return "normal"
+
+
 def main() -> int:
     """Serve one Telemetry: framed messages on stdin, the ring every flush interval, replies
     on stdout; "close" or EOF (the loop's process is gone) sends what is left and closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)    # Ctrl-C is the run's: close on its word
-    try:
-        os.nice(10)                                 # the control loop first for the CPU
-    except (OSError, AttributeError):
-        pass
+    below_the_loop()
     out = sys.stdout.buffer
     sys.stdout = sys.stderr                         # keep the reply channel clean
     reader = FrameReader(sys.stdin.fileno())

@@ -10,6 +10,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
+import os
 import tomllib
 import uuid
 from pathlib import Path
@@ -172,6 +173,34 @@ def test_run_controller_node_realtime_without_sensors_faults(tmp_path):
         bus.shutdown()
     assert result.exit_status == 1 and result.metrics["supervisor"]["fault_reason"] == "sensor_timeout"
     assert result.metrics["timing"]["safe_commands"] >= 1
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs CPU affinity and two usable cores")
+def test_a_pinned_real_time_run_keeps_its_telemetry_worker_off_the_loop_s_core_and_idle(tmp_path):
+    cores = os.sched_getaffinity(0)
+    cpu = max(cores)
+    bus = can.Bus(interface="virtual", channel=f"test-run-cpu-{uuid.uuid4().hex[:6]}")
+    try:
+        options = NodeOptions(mode="realtime", duration_s=0.1, startup_timeout_s=0.05, out=tmp_path,
+                              rt_priority=None, cpu=cpu)
+        result = run_controller_node(bus, options, emit=lambda text: None)
+    finally:
+        bus.shutdown()
+    assert result.metrics["cpu"] == cpu
+    assert result.metrics["telemetry_worker_cores"] == sorted(cores - {cpu})
+    assert result.metrics["telemetry_worker_idle"] is True       # the loop without SCHED_FIFO
+    assert os.sched_getaffinity(0) == cores                     # the caller's thread back as it was
+    assert f"core {cpu}" in result.summary
+
+
+def test_a_core_that_is_not_there_or_a_pin_outside_real_time_exits_2(tmp_path, capsys):
+    missing = max(os.sched_getaffinity(0)) + 1
+    status = cli.main(["run", "--mode", "realtime", "--cpu", str(missing), "--out", str(tmp_path),
+                       "-i", "virtual", "-c", "x"])
+    assert status == 2 and f"--cpu {missing}: not one of the cores" in capsys.readouterr().err
+    status = cli.main(["run", "--cpu", "0", "--out", str(tmp_path), "-i", "virtual", "-c", "x"])
+    assert status == 2 and "--cpu pins the real-time loop" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------ run directory

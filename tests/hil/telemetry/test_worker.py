@@ -1,9 +1,10 @@
-"""Tests for hil/telemetry/worker.py's sinks: a server on loopback gets the run, a hosted server
-binds loopback only.
+"""Tests for hil/telemetry/worker.py: a server on loopback gets the run, a hosted server binds
+loopback only, the worker runs below the loop (nice; SCHED_IDLE when asked).
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import time
@@ -18,6 +19,7 @@ from hil.telemetry import (
 )
 from hil.telemetry import blueprint as layout
 from hil.telemetry.viewer import viewer_executable
+from hil.telemetry.worker import WORKER_NICE
 from tests.hil.telemetry.support import listen_address, wait_port
 
 
@@ -47,3 +49,13 @@ def test_serve_grpc_binds_loopback_only(paper):
         wait_port(port)
         assert listen_address(port) == "127.0.0.1"
         assert tel.serve_url == f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def test_the_worker_runs_below_the_loop_and_idle_under_a_loop_without_fifo(tmp_path):
+    with Telemetry(TelemetryConfig(rrd_path=tmp_path / "run.rrd"), name="idle") as tel:
+        assert os.sched_getscheduler(tel.worker_pid) == os.SCHED_OTHER
+        assert os.getpriority(os.PRIO_PROCESS, tel.worker_pid) - os.nice(0) == WORKER_NICE
+        assert tel.idle_worker()
+        assert os.sched_getscheduler(tel.worker_pid) == os.SCHED_IDLE
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER               # the loop's process untouched
+    assert not tel.idle_worker()                                    # gone: nothing to set, no error
