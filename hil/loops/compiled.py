@@ -522,6 +522,8 @@ def closed_loop(n_steps, period, substeps, law, PP, X, P, S, O, R, G, I, Q,
     monitor_on = M[M_ON] != 0.0
     recording = REC.shape[0] > 0
     u_prev = 0.0
+    code = DONE
+    steps = n_steps
     for k in range(n_steps):
         acc = pk.derivatives(t, q, dq, p1, p2, z, ki * u_held, PP)[1]
         if monitor_on and MS[MS_ALARM] == ALARM_NONE:
@@ -536,17 +538,9 @@ def closed_loop(n_steps, period, substeps, law, PP, X, P, S, O, R, G, I, Q,
             code, u, saturated = ck.pid_step(t, q, dq, 0.0, 0.0, G, I, Q, R)
             q_d = Q[ck.Q_QD]
         if code != 0:
-            X[0] = t
-            X[1] = q
-            X[2] = dq
-            X[3] = p1
-            X[4] = p2
-            X[5] = z
-            X[6] = u_held
-            X[9] = clamps1
             X[10] = acc
-            X[11] = clamps2
-            return code, k
+            steps = k
+            break
         if guard_on and WS[WS_TRIP] == TRIP_NONE:
             found = watch_update(t, u, saturated, W, WS, E, C, S)
             if found != TRIP_NONE:
@@ -577,7 +571,7 @@ def closed_loop(n_steps, period, substeps, law, PP, X, P, S, O, R, G, I, Q,
     X[6] = u_held
     X[9] = clamps1
     X[11] = clamps2
-    return DONE, n_steps
+    return code, steps
 
 
 # --------------------------------------------------------------------------- the rig's loop
@@ -748,6 +742,21 @@ def _lagged(HB, head, n, count, SN, SS):
 
 
 @compiled
+def _channel(value, draw, noisy, step, SS):
+    """plant_emulator.sensors._channel on one channel: its white noise ``draw`` added where the
+    channel is ``noisy``, then ``round(value / step) * step`` where ``step`` > 0 (:func:`_round_to`).
+    Returns (the value, whether Python's round takes it; where not, the value in SS_ERR)."""
+    if noisy:
+        value += draw
+    if step > 0.0:
+        value, ok = _round_to(value, step)
+        if not ok:
+            SS[SS_ERR] = value
+        return value, ok
+    return value, True
+
+
+@compiled
 def sensor_measure(t, q, dq, acc, p1, p2, ps, draws, HB, head, n, count, SN, SS):
     """SensorModel.measure: the sample (q, dq, ddq, P1, P2, Ps) of the plant at grid time ``t``
     (its state q..P2, its acceleration ``acc``, supply Ps, its sub-step history in ``HB``),
@@ -774,57 +783,30 @@ def sensor_measure(t, q, dq, acc, p1, p2, ps, draws, HB, head, n, count, SN, SS)
         p2 = SN[SN_OFF2] + (1.0 + SN[SN_GAIN2]) * p2
         ps = SN[SN_OFFS] + (1.0 + SN[SN_GAINS]) * ps
     # the channels in the order the noise is drawn (q, dq, ddq, P1, P2, Ps)
-    if SN[SN_DRAW_Q] != 0.0:
-        q += draws[CH_Q]
-    if SN[SN_QSTEP] > 0.0:
-        q, ok = _round_to(q, SN[SN_QSTEP])
-        if not ok:
-            SS[SS_ERR] = q
-            return 1 + CH_Q, q, dq, acc, p1, p2, ps
+    q, ok = _channel(q, draws[CH_Q], SN[SN_DRAW_Q] != 0.0, SN[SN_QSTEP], SS)
+    if not ok:
+        return 1 + CH_Q, q, dq, acc, p1, p2, ps
     m_dq = nan
     if SN[SN_HAS_DQ] != 0.0:
-        m_dq = dq
-        if SN[SN_DRAW_DQ] != 0.0:
-            m_dq += draws[CH_DQ]
-        if SN[SN_RSTEP] > 0.0:
-            m_dq, ok = _round_to(m_dq, SN[SN_RSTEP])
-            if not ok:
-                SS[SS_ERR] = m_dq
-                return 1 + CH_DQ, q, m_dq, acc, p1, p2, ps
+        m_dq, ok = _channel(dq, draws[CH_DQ], SN[SN_DRAW_DQ] != 0.0, SN[SN_RSTEP], SS)
+        if not ok:
+            return 1 + CH_DQ, q, m_dq, acc, p1, p2, ps
     m_ddq = nan
     if SN[SN_HAS_DDQ] != 0.0:
-        m_ddq = acc
-        if SN[SN_DRAW_DDQ] != 0.0:
-            m_ddq += draws[CH_DDQ]
-        if SN[SN_ASTEP] > 0.0:
-            m_ddq, ok = _round_to(m_ddq, SN[SN_ASTEP])
-            if not ok:
-                SS[SS_ERR] = m_ddq
-                return 1 + CH_DDQ, q, m_dq, m_ddq, p1, p2, ps
-    if SN[SN_DRAW_P] != 0.0:
-        p1 += draws[CH_P1]
-    if SN[SN_PSTEP] > 0.0:
-        p1, ok = _round_to(p1, SN[SN_PSTEP])
+        m_ddq, ok = _channel(acc, draws[CH_DDQ], SN[SN_DRAW_DDQ] != 0.0, SN[SN_ASTEP], SS)
         if not ok:
-            SS[SS_ERR] = p1
-            return 1 + CH_P1, q, m_dq, m_ddq, p1, p2, ps
-    if SN[SN_DRAW_P] != 0.0:
-        p2 += draws[CH_P2]
-    if SN[SN_PSTEP] > 0.0:
-        p2, ok = _round_to(p2, SN[SN_PSTEP])
-        if not ok:
-            SS[SS_ERR] = p2
-            return 1 + CH_P2, q, m_dq, m_ddq, p1, p2, ps
+            return 1 + CH_DDQ, q, m_dq, m_ddq, p1, p2, ps
+    p1, ok = _channel(p1, draws[CH_P1], SN[SN_DRAW_P] != 0.0, SN[SN_PSTEP], SS)
+    if not ok:
+        return 1 + CH_P1, q, m_dq, m_ddq, p1, p2, ps
+    p2, ok = _channel(p2, draws[CH_P2], SN[SN_DRAW_P] != 0.0, SN[SN_PSTEP], SS)
+    if not ok:
+        return 1 + CH_P2, q, m_dq, m_ddq, p1, p2, ps
     m_ps = nan
     if SN[SN_HAS_PS] != 0.0:
-        m_ps = ps
-        if SN[SN_DRAW_PS] != 0.0:
-            m_ps += draws[CH_PS]
-        if SN[SN_PSTEP] > 0.0:
-            m_ps, ok = _round_to(m_ps, SN[SN_PSTEP])
-            if not ok:
-                SS[SS_ERR] = m_ps
-                return 1 + CH_PS, q, m_dq, m_ddq, p1, p2, m_ps
+        m_ps, ok = _channel(ps, draws[CH_PS], SN[SN_DRAW_PS] != 0.0, SN[SN_PSTEP], SS)
+        if not ok:
+            return 1 + CH_PS, q, m_dq, m_ddq, p1, p2, m_ps
     return 0, q, m_dq, m_ddq, p1, p2, m_ps
 
 

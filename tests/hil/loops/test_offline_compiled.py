@@ -377,6 +377,40 @@ def test_a_refused_run_leaves_the_states_where_the_python_loop_does(rig):
     assert ea._u_prev == eb._u_prev and py_stack._u_prev == c_stack._u_prev
 
 
+@pytest.mark.parametrize("channel", ["dq", "p1", "p2", "ps"])
+def test_a_sample_python_cannot_round_stops_both_loops_at_its_channel(rig, channel):
+    """A value Python's round refuses in one channel (an infinite gyro bias, an infinite offset
+    of one transducer; every channel noisy and stepped): the same error from either loop, and
+    the sensors' random stream drawn up to that channel's draw, no further (each channel's own
+    refusal), the plant untouched."""
+    scenario = _noisier_sensors(rig)
+    errors, links = [], []
+    for loop in ("python", "compiled"):
+        stack, link = _built(scenario, "case1", "ARCBF")
+        sensors = link.sensors
+        if channel == "dq":
+            sensors.gyro_bias_rad_s = math.inf
+        else:
+            offsets = list(sensors.pressure_offsets_pa)
+            offsets[("p1", "p2", "ps").index(channel)] = math.inf
+            sensors.pressure_offsets_pa = tuple(offsets)
+        with pytest.raises((ValueError, OverflowError)) as err:
+            if loop == "python":
+                run_lockstep(stack, link, 50, TrackingRecorder())
+            else:
+                cl.run(stack, link, 50, scenario)
+        errors.append((type(err.value), str(err.value)))
+        links.append(link)
+    assert errors[0] == errors[1]
+    a, b = links
+    assert a.sensors._rng.getstate() == b.sensors._rng.getstate()
+    reference = random.Random(scenario.sensors.seed)
+    for _ in range(("q", "dq", "ddq", "p1", "p2", "ps").index(channel) + 1):
+        reference.gauss(0.0, 1.0)
+    assert a.sensors._rng.getstate() == reference.getstate()
+    assert a.plant.state == b.plant.state and a.plant.t == b.plant.t == 0.0
+
+
 @pytest.mark.parametrize("pending", [False, True])
 def test_the_noise_is_random_gauss_bit_for_bit(pending):
     """gauss_draws on the stream's own uniforms against rng.gauss itself: 200,001 draws of three
