@@ -19,7 +19,9 @@ The law's arithmetic is compiled (:mod:`controller.kernels`: :func:`~controller.
 is the implementation, eqs. 24-45 line by line); this class packs the design model and the
 gains into the kernel's parameter array once, keeps the state in its state array, evaluates
 the reference (a Python callable) and turns the kernel's codes into MeasurementError. The
-readable law the kernel is held to, bit for bit, is tests/controller/reference_arc.py.
+parameter, state, signal and reference arrays are views into one backing array, which the
+step's kernel (:func:`~controller.kernels.arc_step_packed`) takes. The readable law the kernel
+is held to, bit for bit, is tests/controller/reference_arc.py.
 """
 
 from __future__ import annotations
@@ -98,7 +100,13 @@ class _RegionModel(NamedTuple):
 
 
 _arc_law = kernels.arc_law
+_arc_step_packed = kernels.arc_step_packed
 _make_signals = ArcSignals._make
+#: A named tuple from a tuple of its fields without its ``__new__`` (a Python call): the same
+#: type, fields and equality.
+_tuple_new = tuple.__new__
+#: The valve-aware fields of the paper's law's signals (x_vd, x_c, x_v_hat).
+_NO_VALVE = (math.nan, math.nan, math.nan)
 #: The sample passed where the kernel evaluates the reference itself.
 _NO_SAMPLE = ReferenceSample(0.0, 0.0, 0.0, 0.0)
 _check_measurement = kernels.check_measurement
@@ -142,7 +150,24 @@ class AdaptiveRobustController:
         self._P = self._parameters()
         self._O = kernels.new_array(kernels.O_COUNT)
         self.reset()
+        self._B = self._pack()
         kernels.warm_up(self._P, self._S)        # compiled or loaded now, never inside a loop
+
+    def _pack(self):
+        """The backing array the step's kernel takes (AB_* of :mod:`controller.kernels`); the
+        arrays become views into it."""
+        return kernels.pack_arrays([(self, "_P"), (self, "_S"), (self, "_O"), (self, "_Rv")],
+                                   kernels.AB_COUNT)
+
+    @property
+    def _R(self):
+        """The reference's array (:func:`controller.kernels.reference_parameters`); set, it is
+        written into the backing array."""
+        return self._Rv
+
+    @_R.setter
+    def _R(self, values) -> None:
+        kernels.refill(self, "_Rv", values)
 
     def _parameters(self, **valve_aware):
         """The kernel's parameter array (:func:`controller.kernels.pack_arc_parameters`)."""
@@ -156,7 +181,7 @@ class AdaptiveRobustController:
 
     def reset(self) -> None:
         """Back to the initial estimates theta_hat(0), z_hat(0)."""
-        self._S = kernels.initial_state(self.gains, self.friction_compensation)
+        kernels.refill(self, "_S", kernels.initial_state(self.gains, self.friction_compensation))
         self._reference: Reference | None = None     # set at the first step (bumpless start)
         self._R = kernels.reference_parameters(None)
         self._python_reference = True
@@ -189,9 +214,12 @@ class AdaptiveRobustController:
     @property
     def signals(self) -> ArcSignals | None:
         """The terms of the law at the last step (None before the first step)."""
-        if self._signals is None and self._stepped:
-            self._signals = self._law_signals()
-        return self._signals
+        s = self._signals
+        if type(s) is tuple:                     # the packed step's values, named on a read
+            s = self._signals = _tuple_new(ArcSignals, s + _NO_VALVE)
+        elif s is None and self._stepped:
+            s = self._signals = self._law_signals()
+        return s
 
     def _law_signals(self) -> ArcSignals:
         o = self._O.tolist()
@@ -260,12 +288,35 @@ class AdaptiveRobustController:
         return u, _RegionModel(int(model[0]), *model[1:])
 
     def step(self, t: float, measurement: Measurement) -> ValveCommand:
-        """One control period: the law (39) at time ``t`` (s) for ``measurement``.
+        """One control period: the law (39) at time ``t`` (s) for ``measurement``
+        (:func:`controller.kernels.arc_step_packed`; the first step, which anchors the
+        reference, and a refused one by :meth:`_python_step`).
 
         Raises:
             MeasurementError: the measurement is not finite, the arm is outside its
                 workspace, a pressure is far outside [Pr, Ps], or time went backwards.
         """
+        reference = self._reference
+        if reference is None:
+            return self._python_step(t, measurement)
+        m = measurement
+        if self._python_reference:
+            r = reference(t)
+            rq, rdq, rddq, rdddq = r.q, r.dq, r.ddq, r.dddq
+        else:                                    # the kernel evaluates the reference
+            rq = rdq = rddq = rdddq = 0.0
+        code, command, signals = _arc_step_packed(t, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa,
+                                                  m.p2_pa, rq, rdq, rddq, rdddq, self._B)
+        if code:                                 # nothing changed: the Python step raises
+            return self._python_step(t, m)
+        self._stepped = True
+        self._signals = signals
+        return _tuple_new(ValveCommand, command)
+
+    def _python_step(self, t: float, measurement: Measurement) -> ValveCommand:
+        """:meth:`step` through :func:`controller.kernels.arc_law` with the arrays one by one
+        (the step as it was before the packed kernel: the first step, the refused ones, and
+        every step with numba off)."""
         m = measurement
         if self._reference is None:
             self._check(m)
@@ -279,6 +330,9 @@ class AdaptiveRobustController:
         self._stepped = True
         self._signals = None
         return ValveCommand(u_v=u, saturated=saturated)
+
+    if not kernels.COMPILED:                     # plain Python: numpy scalars, not floats
+        step = _python_step
 
     def _law(self, t: float, m: Measurement) -> tuple[float, bool]:
         """The law of :meth:`step` on a measurement already checked: (u_unsat, saturated)."""

@@ -545,6 +545,8 @@ class BackwardDifference(Estimator):
 
 
 _estimator_update = kernels.estimator_update
+_estimator_update_packed = kernels.estimator_update_packed
+_tuple_new = tuple.__new__
 #: The law's state where the estimator takes no estimates from a law (the PID).
 _NO_LAW = kernels.initial_state(type("_G", (), {"theta_hat0": (0.0,) * 6, "z_hat0_rad": 0.0})(), True)
 _NONE = kernels.new_array(kernels.SP_QUEUE + 1, 0.0)
@@ -562,8 +564,10 @@ class KalmanEstimator(Estimator):
     The update is compiled (:func:`controller.kernels.estimator_update`: the checks, the
     pressure observer on its spool model, the bristle observer, the predict-correct); this
     class packs its parameters once, keeps its state in the kernel's array and words the
-    kernel's codes as MeasurementError. The readable Python the kernel is held to, bit for
-    bit, is tests/controller/reference_estimation.py.
+    kernel's codes as MeasurementError. Its arrays, the pressure observer's and its spool
+    model's are views into one backing array, which the update's kernel
+    (:func:`controller.kernels.estimator_update_packed`) takes. The readable Python the kernel
+    is held to, bit for bit, is tests/controller/reference_estimation.py.
     """
 
     name = "kalman"
@@ -573,7 +577,22 @@ class KalmanEstimator(Estimator):
         self.gains = self._design()
         self._EP = self._parameters()
         self._CP = kernels.pack_chamber_parameters(scenario.arm, scenario.cylinder, scenario.supply)
+        self._pack()
         self._warm()
+
+    def _pack(self) -> None:
+        """The backing array of the update's kernel (EB_* of :mod:`controller.kernels`): this
+        estimator's arrays, the pressure observer's and its spool model's become views into it
+        (zeros where there is none)."""
+        K = kernels
+        po, spool = self.pressure_observer, self._spool_model
+        if po is None:
+            self._OB_none = K.new_array(K.OB_COUNT, 0.0)
+        if spool is None:
+            self._SP_none = K.new_array(K.SP_QUEUE + 1, 0.0)
+        self._EB = K.pack_arrays([(self, "_EP"), (self, "_ES"), (self, "_CP"),
+                                  (po, "_OB") if po is not None else (self, "_OB_none"),
+                                  (spool, "_SP") if spool is not None else (self, "_SP_none")])
 
     def _accel_std(self) -> float:
         if self._model is None or not self.model_input:
@@ -638,6 +657,8 @@ class KalmanEstimator(Estimator):
             flags = EP[K.EP_ADAPTIVE], EP[K.EP_HAS_LAW]
             self._EP = self._parameters()
             self._EP[K.EP_ADAPTIVE], self._EP[K.EP_HAS_LAW] = flags
+            if getattr(self, "_EB", None) is not None:
+                self._pack()                     # the new observer's array into a new backing
 
     def _warm(self) -> None:
         """The kernel compiled (or loaded) now, on copies, never inside a loop."""
@@ -647,6 +668,10 @@ class KalmanEstimator(Estimator):
         for t in (0.0, self.period_s):
             _estimator_update(t, 0.0, math.nan, math.nan, self._ps, self._ps, math.nan, math.nan, 0.0,
                               self._EP, ES, self._CP, OB, SP, _NO_LAW)
+        EB = self._EB.copy()
+        for t in (0.0, self.period_s):
+            _estimator_update_packed(t, 0.0, math.nan, math.nan, self._ps, self._ps, math.nan, math.nan,
+                                     0.0, EB, _NO_LAW)
         kernels._warm_estimator = True
 
     def _on_allowance(self) -> None:
@@ -654,8 +679,9 @@ class KalmanEstimator(Estimator):
 
     def reset(self) -> None:
         super().reset()
-        ES = self._ES = kernels.new_array(kernels.ES_COUNT, 0.0)
+        ES = kernels.new_array(kernels.ES_COUNT, 0.0)
         ES[kernels.ES_XVPREV] = math.nan
+        kernels.refill(self, "_ES", ES)          # in place: the update's kernel holds it packed
 
     def use_estimates_of(self, controller: Any) -> bool:
         adaptive = super().use_estimates_of(controller)
@@ -684,7 +710,28 @@ class KalmanEstimator(Estimator):
         return S
 
     def update(self, t: float, raw: Measurement, u_prev_v: float = 0.0) -> Measurement:
-        """One sample in, the law's Measurement out (see :class:`Estimator`)."""
+        """One sample in, the law's Measurement out (see :class:`Estimator`;
+        :func:`controller.kernels.estimator_update_packed`)."""
+        law = self._law
+        if law is None:
+            LS = _NO_LAW
+        else:
+            LS = getattr(law, "_S", None)
+            if LS is None:
+                LS = self._law_state()
+        q, x_v = raw.q_rad, raw.x_v_m
+        code, dq, ddq, p1, p2, ps = _estimator_update_packed(
+            float(t), q, raw.dq_rad_s, raw.ddq_rad_s2, raw.p1_pa, raw.p2_pa, raw.ps_pa, x_v,
+            float(u_prev_v), self._EB, LS)
+        if code:
+            self._raise(code, t, raw)
+        self._signals = None
+        self._signal_values = t
+        return _tuple_new(Measurement, (q, dq, ddq, p1, p2, ps, x_v))
+
+    def _python_update(self, t: float, raw: Measurement, u_prev_v: float = 0.0) -> Measurement:
+        """:meth:`update` through :func:`controller.kernels.estimator_update` with the arrays
+        one by one (the update as it was before the packed kernel; every update with numba off)."""
         ES = self._ES
         po, spool = self.pressure_observer, self._spool_model
         code = _estimator_update(float(t), raw.q_rad, raw.dq_rad_s, raw.ddq_rad_s2, raw.p1_pa, raw.p2_pa,
@@ -698,6 +745,9 @@ class KalmanEstimator(Estimator):
         dq, ddq, p1, p2, ps = ES[kernels.ES_OUT_DQ:kernels.ES_OUT_PS + 1].tolist()
         return Measurement(q_rad=raw.q_rad, dq_rad_s=dq, ddq_rad_s2=ddq, p1_pa=p1, p2_pa=p2, ps_pa=ps,
                            x_v_m=raw.x_v_m)
+
+    if not kernels.COMPILED:                     # plain Python: numpy scalars, not floats
+        update = _python_update
 
     def _raise(self, code: int, t: float, raw: Measurement) -> None:
         K, ES = kernels, self._ES

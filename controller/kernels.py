@@ -19,6 +19,12 @@ these kernels to bit for bit. Two places need care for that:
 * Python's ``min(a, b)`` keeps ``a`` unless ``b < a`` (and ``max`` unless ``b > a``), NaN
   included; :func:`_pymin` and :func:`_pymax` say so.
 
+The classes keep their arrays as views into one backing array each and step through the
+packed wrappers (:func:`pid_step_packed`, :func:`arc_step_packed`,
+:func:`valve_aware_step_packed`, :func:`estimator_update_packed`), which call the kernels above
+unchanged with fewer arguments: a numba call's cost is mostly its arguments' (section "the
+packed steps").
+
 Pure computation: no clock, no I/O. numpy only for the arrays, allocated once.
 """
 
@@ -1204,6 +1210,180 @@ def estimator_update(t, q, dq_meas, ddq_meas, p1, p2, ps, x_v, u_prev, EP, ES, C
     return EST_OK
 
 
+# --------------------------------------------------------------------------- the packed steps
+#
+# A numba call costs per argument (on the 2-core host, ~0.19 us a call, ~0.07 us each array and
+# ~0.02 us each float more: typing and unboxing), more than the law's arithmetic. Each class
+# therefore keeps its arrays as views into one backing array (:func:`pack_arrays`; the indices
+# below say where each lies) and steps through one of these wrappers, which slice the backing
+# and call the kernels above as they are: the same arithmetic, bit for bit, fewer arguments.
+# Each also hands back the command as a pair and the terms of the law as a tuple in the order
+# of the class's signals (the class names them on a read), so no Python indexes an array.
+
+#: The packed steps' own code: refused with nothing changed (the class takes its Python path,
+#: which raises as it always did). :data:`HOLD`: the valve-aware law's repeated instant.
+REDO = 20
+
+#: The PID's backing array (:class:`controller.pid.PidController`): G_*, I_*, Q_*, R_*.
+PB_G = 0
+PB_I = PB_G + G_COUNT
+PB_Q = PB_I + I_COUNT
+PB_R = PB_Q + Q_COUNT
+PB_COUNT = PB_R + R_COUNT
+#: The ARC's (:class:`controller.arc.AdaptiveRobustController`): A_*, S_*, O_*, R_*; the
+#: valve-aware law's (:class:`controller.valve_aware.ValveAwareArc`) goes on with V_*, the
+#: command filter's CF_*, its constants (VC_*), the spool's path (x then x', d + 1 each) and
+#: the spool observer's array to the end.
+AB_P = 0
+AB_S = AB_P + A_COUNT
+AB_O = AB_S + S_COUNT
+AB_R = AB_O + O_COUNT
+AB_COUNT = AB_R + R_COUNT
+VB_V = AB_COUNT
+VB_CF = VB_V + V_COUNT
+VB_C = VB_CF + CF_COUNT
+(VC_INVERT, VC_FEEDBACK, VC_KI, VC_KQ, VC_SEPS, VC_COUNT) = range(6)
+VB_PATH = VB_C + VC_COUNT
+#: The Kalman filter's (:class:`controller.estimation.KalmanEstimator`): EP_*, ES_*, the
+#: chamber parameters (A_*), the pressure observer's OB_* and its spool model's array to the end.
+EB_EP = 0
+EB_ES = EB_EP + EP_COUNT
+EB_CP = EB_ES + ES_COUNT
+EB_OB = EB_CP + A_COUNT
+EB_SP = EB_OB + OB_COUNT
+
+
+def pack_arrays(views, size: int | None = None) -> np.ndarray:
+    """One backing array holding the arrays at ``views`` ((owner, attribute) pairs) in order,
+    each attribute then bound to its slice of it (a view: what a kernel writes through the
+    backing, the attribute shows, and the other way round). ``size``: the length the layout
+    expects.
+
+    Raises:
+        ValueError: the arrays do not add up to ``size``.
+    """
+    arrays = [getattr(owner, name) for owner, name in views]
+    B = np.concatenate(arrays).astype(np.float64, copy=False)
+    if size is not None and B.size != size:
+        raise ValueError(f"packed arrays hold {B.size} values, the layout {size}")
+    at = 0
+    for (owner, name), a in zip(views, arrays):
+        setattr(owner, name, B[at:at + a.size])
+        at += a.size
+    return B
+
+
+def refill(owner, name: str, values) -> None:
+    """``owner.<name>`` set to ``values``: written into the array bound there (a packed view)
+    where there is one, bound where there is none yet.
+
+    Raises:
+        ValueError: ``values`` is not the size of the array there.
+    """
+    current = getattr(owner, name, None)
+    if current is None:
+        setattr(owner, name, values)
+    else:
+        current[:] = values
+
+
+@compiled
+def pid_step_packed(t, q, dq, rq, rdq, B):
+    """:func:`pid_step` on the backing array ``B`` (PB_*). Returns (code, (u, saturated), the
+    fields of :class:`controller.pid.PidSignals`)."""
+    Q = B[PB_Q:PB_R]
+    code, u, saturated = pid_step(t, q, dq, rq, rdq, B[PB_G:PB_I], B[PB_I:PB_Q], Q, B[PB_R:PB_COUNT])
+    return code, (u, saturated), (Q[Q_T], Q[Q_QD], Q[Q_E], Q[Q_P], Q[Q_I], Q[Q_D], Q[Q_FF],
+                                  Q[Q_UUNSAT], Q[Q_U], Q[Q_SAT] != 0.0)
+
+
+@compiled
+def _arc_signals(O):
+    """The paper's fields of :class:`controller.arc.ArcSignals` from the law's terms ``O``."""
+    return (O[O_T], O[O_QD], O[O_E1], O[O_E2], O[O_E3], O[O_ALPHA2], O[O_ALPHA2_DOT],
+            (O[O_TH], O[O_TH + 1], O[O_TH + 2], O[O_TH + 3], O[O_TH + 4], O[O_TH + 5]),
+            O[O_Z1], O[O_Z2], O[O_UA], O[O_US], O[O_UUNSAT], O[O_U], O[O_SAT] != 0.0,
+            int(O[O_REGION]), O[O_D1N], O[O_D2N])
+
+
+@compiled
+def arc_step_packed(t, x1, x2, acc, p1, p2, rq, rdq, rddq, rdddq, B):
+    """:func:`arc_law` (the measurement checked) on the backing array ``B`` (AB_*). Returns
+    (code, (u, saturated), the first 18 fields of :class:`controller.arc.ArcSignals`)."""
+    O = B[AB_O:AB_R]
+    code, u, saturated, _u_unsat = arc_law(t, x1, x2, acc, p1, p2, rq, rdq, rddq, rdddq, bool(True),
+                                           B[AB_P:AB_S], B[AB_S:AB_O], O, B[AB_R:AB_COUNT])
+    return code, (u, saturated), _arc_signals(O)
+
+
+@compiled
+def _va_signals(O, V):
+    """The fields of :class:`controller.arc.ArcSignals` of the valve-aware law (its
+    ``signals``): the law's terms ``O`` at the prediction, the spool law's ``V``."""
+    return (O[O_T], V[V_QD], O[O_E1], O[O_E2], O[O_E3], O[O_ALPHA2], O[O_ALPHA2_DOT],
+            (O[O_TH], O[O_TH + 1], O[O_TH + 2], O[O_TH + 3], O[O_TH + 4], O[O_TH + 5]),
+            O[O_Z1], O[O_Z2], O[O_UA], O[O_US], V[V_UUNSAT], V[V_U], V[V_SAT] != 0.0,
+            int(O[O_REGION]), O[O_D1N], O[O_D2N], V[V_XVD], V[V_XC], V[V_XVHAT])
+
+
+@compiled
+def valve_aware_step_packed(t, q, dq, acc, p1, p2, x_v_m, has_t, t_sample, has_command, B):
+    """:meth:`controller.valve_aware.ValveAwareArc.step` for a reference of ``R`` on the backing
+    array ``B`` (AB_*, VB_*): the measurement checked (:func:`check_measurement`), the sample's
+    time against the last sample's (``t_sample`` where ``has_t``): earlier, or too far on for
+    Python's round, gives REDO with nothing changed; the same instant with a command in force
+    (``has_command``) HOLD; else the spool advanced by round(dt / T) periods, at least one, and
+    :func:`valve_aware_step` at t_law = t + d T. Returns (code, (u, saturated), the fields of
+    the law's :class:`controller.arc.ArcSignals`)."""
+    P = B[AB_P:AB_S]
+    S = B[AB_S:AB_O]
+    O = B[AB_O:AB_R]
+    R = B[AB_R:AB_COUNT]
+    V = B[VB_V:VB_CF]
+    CF = B[VB_CF:VB_C]
+    d = int(P[A_DELAY])
+    at = VB_PATH
+    path_x = B[at:at + d + 1]
+    path_v = B[at + d + 1:at + 2 * d + 2]
+    SP = B[at + 2 * d + 2:]
+    u = 0.0
+    saturated = False
+    code = REDO if check_measurement(q, dq, acc, p1, p2, P) != OK else OK
+    advance = 0
+    if code == OK and has_t:
+        dt = t - t_sample
+        if dt < 0.0:
+            code = REDO
+        elif dt == 0.0 and has_command:
+            code = HOLD
+        elif dt > 0.0:
+            periods = dt / P[A_PERIOD]
+            if periods < 4.0e18:
+                advance = _round_half_even(periods)
+                if advance < 1:
+                    advance = 1
+            else:                                 # Python's round overflows, or numba's int
+                code = REDO
+    if code == OK:
+        t_law = t + P[A_DELAY] * P[A_PERIOD] if d != 0 else t
+        C = B[VB_C:VB_PATH]
+        code, u, saturated = valve_aware_step(
+            advance, t, t_law, q, dq, acc, p1, p2, x_v_m, 0.0, 0.0, 0.0, 0.0, 0.0,
+            C[VC_INVERT] != 0.0, C[VC_FEEDBACK], C[VC_KI], C[VC_KQ], C[VC_SEPS],
+            P, S, O, SP, CF, path_x, path_v, V, R)
+    return code, (u, saturated), _va_signals(O, V)
+
+
+@compiled
+def estimator_update_packed(t, q, dq_meas, ddq_meas, p1, p2, ps, x_v, u_prev, B, LS):
+    """:func:`estimator_update` on the backing array ``B`` (EB_*) and the law's state ``LS``.
+    Returns (code, dq, ddq, P1, P2, Ps): the law's Measurement besides q and x_v."""
+    ES = B[EB_ES:EB_CP]
+    code = estimator_update(t, q, dq_meas, ddq_meas, p1, p2, ps, x_v, u_prev, B[EB_EP:EB_ES], ES,
+                            B[EB_CP:EB_OB], B[EB_OB:EB_SP], B[EB_SP:], LS)
+    return (code, ES[ES_OUT_DQ], ES[ES_OUT_DDQ], ES[ES_OUT_P1], ES[ES_OUT_P2], ES[ES_OUT_PS])
+
+
 # --------------------------------------------------------------------------- compiled before a loop
 
 _warm = False
@@ -1226,6 +1406,7 @@ def warm_pid() -> None:
     I = new_array(I_COUNT, 0.0)
     R = np.zeros(R_COUNT)
     pid_step(0.0, 0.0, 0.0, 0.0, 0.0, G, I, new_array(Q_COUNT), R)
+    pid_step_packed(0.0, 0.0, 0.0, 0.0, 0.0, np.concatenate([G, I, new_array(Q_COUNT), R]))
     _warm_pid = True
 
 
@@ -1248,6 +1429,7 @@ def warm_up(P: np.ndarray, S: np.ndarray) -> None:
     arc_law(0.0, q, 0.0, 0.0, p, p, q, 0.0, 0.0, 0.0, True, P, S, O, R)
     R[R_KIND], R[R_W], R[R_BLEND] = R_PAPER_BLENDED, 1.0, 1.0
     arc_law(1e-3, q, 0.0, 0.0, p, p, q, 0.0, 0.0, 0.0, False, P, S, O, R)
+    arc_step_packed(2e-3, q, 0.0, 0.0, p, p, q, 0.0, 0.0, 0.0, np.concatenate([P, S, O, R]))
     solve_input(q, 0.0, p, p, 0.0, 0.0, 1.0, 1.0, 1.0, S[S_TH + 3], S[S_TH + 4], S[S_TH + 5], P)
     alpha2_robust(q, 0.0, 0.0, 0.0, 0.0, P)
     project_rate(0.0, 0.0, -1.0, 1.0)
@@ -1284,6 +1466,10 @@ def warm_up_valve_aware(P: np.ndarray, S: np.ndarray) -> None:
         valve_aware_step(advance, 1e-3 * advance, 1e-3 * advance, q, 0.0, 0.0, p, p, math.nan,
                          q, 0.0, 0.0, 0.0, q, advance == 1, 0.0, 1e-4, 1e-3, 0.0, Pv, S, O, SP, CF,
                          path_x, path_v, V, R)
+    C = np.array([1.0, 0.0, 1e-4, 1e-3, 0.0])
+    B = np.concatenate([Pv, S, O, R, V, CF, C, path_x, path_v, SP])
+    for has_t in (False, True):
+        valve_aware_step_packed(2e-3, q, 0.0, 0.0, p, p, math.nan, has_t, 1e-3, has_t, B)
     spool_advance(SP, 1)
     spool_correct(SP, 0.0)
     spool_predicted(SP, path_x, path_v)

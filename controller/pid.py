@@ -6,8 +6,9 @@ is clamped and frozen while the output is saturated in the direction of the erro
 (conditional integration, the usual anti-windup). The tuning is documented in the README.
 
 The step's arithmetic is compiled (:func:`controller.kernels.pid_step`, the paper's reference
-evaluated inside it as for the ARC laws); the readable PID it is held to, bit for bit, is
-tests/controller/reference_arc.py's :class:`ReferencePid`.
+evaluated inside it as for the ARC laws), called through :func:`controller.kernels.pid_step_packed`
+on one backing array that holds the gains, the state, the signals and the reference; the readable
+PID it is held to, bit for bit, is tests/controller/reference_arc.py's :class:`ReferencePid`.
 """
 
 from __future__ import annotations
@@ -39,6 +40,10 @@ class PidSignals(NamedTuple):
 
 _make_signals = PidSignals._make
 _pid_step = kernels.pid_step
+_pid_step_packed = kernels.pid_step_packed
+#: A named tuple from a tuple of its fields without its ``__new__`` (a Python call): the same
+#: type, fields and equality.
+_tuple_new = tuple.__new__
 _NO_SAMPLE = ReferenceSample(0.0, 0.0, 0.0, 0.0)
 
 
@@ -58,11 +63,24 @@ class PidController:
         G[kernels.G_ILIM], G[kernels.G_UMAX] = gains.integrator_limit_v, valve.u_max_v
         self._Q = kernels.new_array(kernels.Q_COUNT)
         self.reset()
+        #: _G, _I, _Q and _R are views into this one array, which the step's kernel takes.
+        self._B = kernels.pack_arrays([(self, "_G"), (self, "_I"), (self, "_Q"), (self, "_Rv")],
+                                      kernels.PB_COUNT)
         kernels.warm_pid()                       # compiled or loaded now, never inside a loop
+
+    @property
+    def _R(self):
+        """The reference's array (:func:`controller.kernels.reference_parameters`); set, it is
+        written into the backing array."""
+        return self._Rv
+
+    @_R.setter
+    def _R(self, values) -> None:
+        kernels.refill(self, "_Rv", values)
 
     def reset(self) -> None:
         """Clear the integrator and the time base."""
-        self._I = kernels.new_array(kernels.I_COUNT, 0.0)
+        kernels.refill(self, "_I", kernels.new_array(kernels.I_COUNT, 0.0))
         self._reference: Reference | None = None     # set at the first step (bumpless start)
         self._R = kernels.reference_parameters(None)
         self._python_reference = True
@@ -77,11 +95,14 @@ class PidController:
     @property
     def signals(self) -> PidSignals | None:
         """The terms of the law at the last step (None before the first step)."""
-        if self._signals is None and self._stepped:
+        s = self._signals
+        if type(s) is tuple:                     # the packed step's values, named on a read
+            s = self._signals = _tuple_new(PidSignals, s)
+        elif s is None and self._stepped:
             o = self._Q.tolist()
-            self._signals = _make_signals((o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8],
-                                           o[9] != 0.0))
-        return self._signals
+            s = self._signals = _make_signals((o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8],
+                                               o[9] != 0.0))
+        return s
 
     @property
     def integral(self) -> float:
@@ -123,11 +144,32 @@ class PidController:
         return ref, ref.q - measurement.q_rad
 
     def step(self, t: float, measurement: Measurement) -> ValveCommand:
-        """One control period at time ``t`` (s) (:func:`controller.kernels.pid_step`).
+        """One control period at time ``t`` (s) (:func:`controller.kernels.pid_step_packed`;
+        the first step, which anchors the reference, and a refused one by :meth:`_python_step`).
 
         Raises:
             MeasurementError: the angle or rate is not finite, or time went backwards.
         """
+        reference = self._reference
+        if reference is None:
+            return self._python_step(t, measurement)
+        m = measurement
+        if self._python_reference:
+            r = reference(t)
+            rq, rdq = r.q, r.dq
+        else:                                    # the kernel evaluates the reference
+            rq = rdq = 0.0
+        code, command, signals = _pid_step_packed(t, m.q_rad, m.dq_rad_s, rq, rdq, self._B)
+        if code:                                 # nothing changed: the Python step raises
+            return self._python_step(t, m)
+        self._stepped = True
+        self._signals = signals
+        return _tuple_new(ValveCommand, command)
+
+    def _python_step(self, t: float, measurement: Measurement) -> ValveCommand:
+        """:meth:`step` through :func:`controller.kernels.pid_step` with the arrays one by one
+        (the step as it was before the packed kernel: the first step, the refused ones, and
+        every step with numba off)."""
         m = measurement
         if self._reference is None:
             if not (math.isfinite(m.q_rad) and math.isfinite(m.dq_rad_s)):
@@ -143,3 +185,6 @@ class PidController:
         self._stepped = True
         self._signals = None
         return ValveCommand(u_v=u, saturated=saturated)
+
+    if not kernels.COMPILED:                     # plain Python: numpy scalars, not floats
+        step = _python_step

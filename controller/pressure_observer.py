@@ -90,8 +90,9 @@ class PressureObserver:
 
     def reset(self) -> None:
         """The next sample starts the observer on the measured pressures."""
-        OB = self._OB = kernels.new_array(kernels.OB_COUNT, 0.0)
+        OB = kernels.new_array(kernels.OB_COUNT, 0.0)
         OB[kernels.OB_P1] = OB[kernels.OB_P2] = math.nan
+        kernels.refill(self, "_OB", OB)            # in place: an estimator may hold it packed
         if not kernels._warm_pressure_observer and kernels.COMPILED:
             m = self.model
             copy = OB.copy()

@@ -103,12 +103,13 @@ class SpoolObserver:
     def reset(self) -> None:
         """The spool at rest in neutral, no command in flight (the valve holds 0 V)."""
         K = kernels
-        SP = self._SP = K.new_array(K.SP_QUEUE + self._capacity, 0.0)
+        SP = K.new_array(K.SP_QUEUE + self._capacity, 0.0)
         (SP[K.SP_P11], SP[K.SP_P12], SP[K.SP_P21], SP[K.SP_P22]), (SP[K.SP_G1], SP[K.SP_G2]) = (
             self.phi, self.gamma)
         SP[K.SP_KI], SP[K.SP_LBIAS], SP[K.SP_DELAY] = self.k_i, self._l_bias, self.delay_periods
         SP[K.SP_OMEGA], SP[K.SP_ZETA], SP[K.SP_CAPACITY] = self.omega_rad_s, self.zeta, self._capacity
         SP[K.SP_QLEN] = self.delay_periods         # d zeros in flight: the valve held 0 V
+        K.refill(self, "_SP", SP)                  # in place: a law's step may hold it packed
         if not K._warm_spool:
             self._warm()
 
@@ -209,10 +210,11 @@ class CommandFilter:
 
     def reset(self) -> None:
         K = kernels
-        CF = self._CF = K.new_array(K.CF_COUNT, 0.0)
+        CF = K.new_array(K.CF_COUNT, 0.0)
         (CF[K.CF_P11], CF[K.CF_P12], CF[K.CF_P21], CF[K.CF_P22]), (CF[K.CF_G1], CF[K.CF_G2]) = (
             self.phi, self.gamma)
         CF[K.CF_PERIOD], CF[K.CF_STROKE], CF[K.CF_RATE] = self.period_s, self.stroke_m, self.rate_m_s
+        K.refill(self, "_CF", CF)                  # in place: a law's step may hold it packed
         if not K._warm_filter:
             copy = CF.copy()
             K.command_filter_update(copy, 0.0)

@@ -47,8 +47,10 @@ its ablations ARCF and ARCB as they are.
 
 The whole step is compiled (:func:`controller.kernels.valve_aware_step`: the spool observer,
 the prediction, the law, the command filter, the spool loop and the compensated errors in one
-call); the spool observer and the command filter keep their state in the arrays of
-:mod:`controller.valve`'s classes, which the step's kernel advances. The readable law the kernels are held to, bit for
+call; :func:`controller.kernels.valve_aware_step_packed` around it checks the measurement and
+takes the sample's time); the spool observer and the command filter keep their state in the
+arrays of :mod:`controller.valve`'s classes, which the step's kernel advances: views, as the
+law's own arrays, into one backing array. The readable law the kernels are held to, bit for
 bit, is tests/controller/reference_arc.py.
 """
 
@@ -60,6 +62,8 @@ from controller import kernels
 from controller.arc import _NO_SAMPLE, AdaptiveRobustController, ArcSignals
 
 _make_signals = ArcSignals._make
+_step_packed = kernels.valve_aware_step_packed
+_tuple_new = tuple.__new__
 from controller.errors import ArcHilError, MeasurementError
 from controller.params import ValveModelParams
 from controller.pressure_observer import ChamberModel
@@ -86,7 +90,7 @@ class ValveAwareArc(AdaptiveRobustController):
         self.period_s = period_s
         self.delay_periods = vm.transport_delay_periods
         super().__init__(**kwargs)
-        self._P = self._parameters(valve_model=vm, period_s=period_s)
+        kernels.refill(self, "_P", self._parameters(valve_model=vm, period_s=period_s))
         self.spool = SpoolObserver(self._ki, vm.natural_frequency_hz, vm.damping_ratio,
                                    vm.transport_delay_periods, period_s, vm.spool_observer_hz)
         #: The command filter at the spool's own dynamics makes its inverse the identity: the
@@ -103,7 +107,22 @@ class ValveAwareArc(AdaptiveRobustController):
         self._path_v = kernels.new_array(self.delay_periods + 1)
         self._V = kernels.new_array(kernels.V_COUNT)
         self._chamber = (float(chamber_model.k_i), chamber_model.kq, chamber_model.signed_eps)
+        C = self._constants = kernels.new_array(kernels.VC_COUNT, 0.0)
+        C[kernels.VC_INVERT] = 1.0 if self._invert else 0.0
+        C[kernels.VC_FEEDBACK] = vm.spool_feedback
+        C[kernels.VC_KI], C[kernels.VC_KQ], C[kernels.VC_SEPS] = self._chamber
+        self._B = self._pack()
         self._warm_step()
+
+    def _pack(self):
+        """The backing array of the step's kernel (AB_*, VB_* of :mod:`controller.kernels`):
+        the law's arrays, the command filter's and the spool observer's become views into it
+        (before the spool exists, the paper's law's)."""
+        if not hasattr(self, "_constants"):
+            return super()._pack()
+        return kernels.pack_arrays([(self, "_P"), (self, "_S"), (self, "_O"), (self, "_Rv"),
+                                    (self, "_V"), (self.command_filter, "_CF"), (self, "_constants"),
+                                    (self, "_path_x"), (self, "_path_v"), (self.spool, "_SP")])
 
     def _warm_step(self) -> None:
         """The step's kernel compiled (or loaded) now, on copies of the state, never in a loop."""
@@ -120,6 +139,8 @@ class ValveAwareArc(AdaptiveRobustController):
                                      self._S.copy(), self._O.copy(), self.spool._SP.copy(),
                                      self.command_filter._CF.copy(), self._path_x.copy(),
                                      self._path_v.copy(), self._V.copy(), R)
+        for has_t in (False, True):
+            _step_packed(1e-3, q, 0.0, 0.0, p, p, math.nan, has_t, 0.0, has_t, self._B.copy())
         kernels._warm_valve_aware = True
 
     def reset(self) -> None:
@@ -153,7 +174,11 @@ class ValveAwareArc(AdaptiveRobustController):
 
     @property
     def signals(self) -> ArcSignals | None:
-        if self._signals is None and self._va_stepped:
+        s = self._signals
+        if type(s) is tuple:                     # the packed step's values, named on a read
+            s = self._signals = _tuple_new(ArcSignals, s)
+            return s
+        if s is None and self._va_stepped:
             o, v = self._O.tolist(), self._V.tolist()
             self._signals = _make_signals((
                 o[0], v[kernels.V_QD], o[2], o[3], o[4], o[5], o[6], tuple(o[7:13]), o[13], o[14],
@@ -165,7 +190,9 @@ class ValveAwareArc(AdaptiveRobustController):
 
     def step(self, t: float, measurement: Measurement) -> ValveCommand:
         """One control period at time ``t`` (s): observe, predict, the law, the spool loop
-        (:func:`controller.kernels.valve_aware_step`).
+        (:func:`controller.kernels.valve_aware_step_packed`; the first step, which anchors the
+        reference, a reference the kernel does not evaluate, and a step refused before anything
+        changed by :meth:`_python_step`).
 
         A repeated instant (the sample the last step had: a real-time loop's period without a
         fresh one) holds the last command and changes nothing: the spool model and the
@@ -176,6 +203,33 @@ class ValveAwareArc(AdaptiveRobustController):
             MeasurementError: as the base class (the measurement is checked before it is
                 predicted), or time went backwards.
         """
+        if self._reference is None or self._python_reference:
+            return self._python_step(t, measurement)
+        m = measurement
+        t_sample = self._t_sample
+        code, command, signals = _step_packed(
+            t, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa, m.x_v_m, t_sample is not None,
+            0.0 if t_sample is None else t_sample, self._command is not None, self._B)
+        if code:
+            if code == kernels.HOLD:
+                return self._command
+            if code == kernels.REDO:             # nothing changed: the Python step raises
+                return self._python_step(t, m)
+            self._t_sample = t
+            if code == kernels.QUEUE_FULL:
+                raise ArcHilError(f"{self.name}: the spool observer's command queue is full")
+            self._raise(code, t + self.delay_periods * self.period_s if self.delay_periods else t, m)
+        self._t_sample = t
+        self._stepped = self._va_stepped = True
+        self._signals = signals
+        self._prediction = None
+        self._measurement = m
+        command = self._command = _tuple_new(ValveCommand, command)
+        return command
+
+    def _python_step(self, t: float, measurement: Measurement) -> ValveCommand:
+        """:meth:`step` through :func:`controller.kernels.valve_aware_step` with the arrays one
+        by one (the step as it was before the packed kernel; every step with numba off)."""
         m = measurement
         self._check(m)
         advance = 0
@@ -211,6 +265,9 @@ class ValveAwareArc(AdaptiveRobustController):
         self._measurement = m
         self._command = ValveCommand(u_v=u, saturated=saturated)
         return self._command
+
+    if not kernels.COMPILED:                     # plain Python: numpy scalars, not floats
+        step = _python_step
 
     @property
     def spool_estimate_m(self) -> float:
