@@ -48,7 +48,7 @@ import numpy as np
 from controller.errors import ConfigError
 from hil.benchmarks.offline import TELEMETRY_BUDGET
 from hil.can.busconfig import open_bus, safe_shutdown
-from hil.can.hub import child_env, remote_hub, set_fifo, stop_process
+from hil.can.hub import child_env, remote_hub, stop_process
 from hil.can.canopen.links import rig_can_filters
 from hil.can.native.links import controller_can_filters
 from hil.loops.clock import keep_off_core, other_cores
@@ -71,11 +71,14 @@ def on_block(block: int):
 SETTLE_S = 0.25
 
 
-def emulator_command(url: str, options: NodeOptions, command_timeout_s: float) -> list[str]:
-    """The plant-emulator command line for a real-time run on the hub ``url``."""
+def emulator_command(url: str, options: NodeOptions, command_timeout_s: float,
+                     rt_priority: int | None = None) -> list[str]:
+    """The plant-emulator command line for a real-time run on the hub ``url`` (in SCHED_FIFO
+    at ``rt_priority``, which it takes once built: see ``plant_emulator.node.cli``)."""
     cmd = [sys.executable, "-m", "plant_emulator", "--mode", "realtime", "-i", "remote", "-c", url,
            "--eps", repr(options.eps_m), "--valve-mode", options.valve_mode,
-           "--sensor-rate-hz", repr(options.rate_hz), "--command-timeout-s", repr(command_timeout_s)]
+           "--sensor-rate-hz", repr(options.rate_hz), "--command-timeout-s", repr(command_timeout_s),
+           "--rt-priority", str(rt_priority or 0)]
     if options.scenario is not None:
         cmd += ["--scenario", str(options.scenario)]
     if options.rig is not None:
@@ -109,10 +112,9 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
     try:
         with remote_hub(hub_log, rt_priority=peer_rt_priority, cores=other_cores(options.cpu)) as url:
             with open(emu_log, "wb") as out:
-                emu = subprocess.Popen(emulator_command(url, options, command_timeout_s), stdout=out,
-                                       stderr=subprocess.STDOUT, env=child_env())
+                emu = subprocess.Popen(emulator_command(url, options, command_timeout_s, peer_rt_priority),
+                                       stdout=out, stderr=subprocess.STDOUT, env=child_env())
                 try:
-                    peers_fifo = bool(peer_rt_priority) and set_fifo(emu.pid, peer_rt_priority)
                     peers_cores = keep_off_core(emu.pid, options.cpu)
                     if on_started is not None:
                         on_started(prepared, emu)
@@ -122,13 +124,14 @@ def bench(options: NodeOptions, *, peer_rt_priority: int | None, command_timeout
                     try:
                         result = run_controller_node(
                             bus, options, stop_event=stop_event, emit=emit, prepared=prepared,
-                            extra_metrics={"bench": {"hub": url, "peer_rt_priority":
-                                                     peer_rt_priority if peers_fifo else None,
+                            extra_metrics={"bench": {"hub": url, "peer_rt_priority": peer_rt_priority,
                                                      "peers_cores": peers_cores}})
                     finally:
                         safe_shutdown(bus)
                 finally:
                     stop_process(emu)
+        if result is not None and peer_rt_priority and b"refused" in emu_log.read_bytes():
+            result.metrics["bench"]["peer_rt_priority"] = None   # the emulator could not have it
     finally:
         if prepared.telemetry is not None:
             prepared.telemetry.close()               # closed by the run; here if it never ran

@@ -11,7 +11,7 @@ It speaks :mod:`hil.can.native` and opens buses with :mod:`hil.can.busconfig`; i
 no controller law, loop or telemetry.
 
 Imports allowed: controller.errors, controller.params, hil.errors, hil.can.busconfig,
-    hil.can.native.protocol, hil.can.native.receiver, hil.can.native.heartbeat,
+    hil.can.hub, hil.can.native.protocol, hil.can.native.receiver, hil.can.native.heartbeat,
     hil.can.native.sensor_set,
     plant_emulator.plant, plant_emulator.serving, plant_emulator.sensors, plant_emulator.faults,
     hil.can.canopen.rig,

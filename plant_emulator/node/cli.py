@@ -18,6 +18,14 @@ With ``--rig FILE`` the emulator is the rig file's CANopen devices instead
 a ``canopen.LocalNode`` from its EDS); lockstep is then one period per SYNC, and
 ``--command-timeout-s`` is the valve's RPDO watchdog. The bus defaults to the rig file's
 ``[bus]``; ``-i``/``-c`` override it.
+
+``--rt-priority N`` (real time) serves in SCHED_FIFO at N, taken once the node is built,
+just before it serves: a start-up at SCHED_FIFO (imports, numba's cache, the scenario, a
+second or more of CPU) used up the kernel's real-time budget (RT throttling: 0.95 s a
+second) and was stopped for the rest of that second, about 50 ms, just after its first
+frames. Measured with the priority set from outside at its start (``hil bench-hil``,
+native, beside two busy processes): 2 of 5 runs FAULTed on a 52-54 ms gap in the
+emulator's frames 50 ms after the controller went active.
 """
 
 from __future__ import annotations
@@ -31,6 +39,7 @@ from pathlib import Path
 
 from controller.errors import ArcHilError, ConfigError
 from controller.params import VALVE_MODES, Scenario, load_scenario, paper_scenario_path
+from hil.can.hub import set_fifo
 from hil.can.busconfig import (
     DEAD_PEER_S,
     add_bus_arguments,
@@ -78,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--faults", type=Path, metavar="FILE",
                         help="inject the faults of this schedule (TOML [[fault]] entries: start_s, "
                              "duration_s, kind, parameters; see plant_emulator/faults.py)")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                        help="real time: serve in SCHED_FIFO at priority N, taken once the node "
+                             "is built (needs CAP_SYS_NICE; default 0: normal scheduling)")
     parser.add_argument("--rig", type=Path, metavar="FILE",
                         help="be the CANopen devices of this rig file (hil/rigs/emulated.toml) "
                              "instead of the native protocol's emulator node")
@@ -132,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{valve.mode} valve eps {valve.eps_m:g} m, scenario {scenario.name}, "
                   f"bus {bus.channel_info}"
                   + (f", sensors {node.sensor_rate_hz:g} Hz" if node.mode == "realtime" else "")
-                  + (f", log {args.log}" if args.log else "")
+                  + (f", log {args.log}" if args.log else "") + _priority_text(args)
                   + "; SIGINT/SIGTERM to stop", flush=True)
             stats = node.run(stop, duration_s=args.duration_s)
         print(f"{PROG}: stopped: {format_stats(stats)}", flush=True)
@@ -161,7 +173,7 @@ def _run_rig(args: argparse.Namespace, scenario: Scenario, config: dict, stop: t
             print(f"{PROG}: CANopen rig {rig.name}, {node.mode}, period {node.period_s * 1e3:g} ms, "
                   f"nodes " + ", ".join(f"{n.name} {n.node_id}" for n in rig.nodes)
                   + f", bus {bus.channel_info}" + (f", log {args.log}" if args.log else "")
-                  + "; SIGINT/SIGTERM to stop", flush=True)
+                  + _priority_text(args) + "; SIGINT/SIGTERM to stop", flush=True)
             stats = node.run(stop, duration_s=args.duration_s)
         print(f"{PROG}: stopped: {stats['syncs']} SYNCs, plant t {stats['plant_time_s']:.4f} s, "
               f"frames sent {stats['frames_sent']}, received {stats['frames_received']}, valve "
@@ -169,6 +181,15 @@ def _run_rig(args: argparse.Namespace, scenario: Scenario, config: dict, stop: t
         return 0
     finally:
         safe_shutdown(bus)
+
+
+def _priority_text(args: argparse.Namespace) -> str:
+    """Take ``--rt-priority`` now (real time; see the module docstring); what the start line says."""
+    if args.mode != "realtime" or not args.rt_priority:
+        return ""
+    if set_fifo(0, args.rt_priority):                # pid 0: this thread, and those it starts
+        return f", SCHED_FIFO {args.rt_priority}"
+    return f", SCHED_FIFO {args.rt_priority} refused (needs CAP_SYS_NICE): normal scheduling"
 
 
 def format_stats(stats: dict) -> str:

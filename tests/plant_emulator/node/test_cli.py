@@ -39,6 +39,49 @@ def test_main_runs_for_a_duration_and_writes_the_log(tmp_path, capsys):
     assert sum(m.arbitration_id == 0x110 for m in frames) >= 1
 
 
+@pytest.mark.parametrize("rig", [False, True], ids=["native", "rig"])
+def test_real_time_takes_its_fifo_priority_once_built_not_during_its_start_up(rig, monkeypatch, capsys):
+    import plant_emulator.node.cli as cli
+    from plant_emulator.rig import node as rig_node
+
+    events = []
+    monkeypatch.setattr(cli, "set_fifo", lambda pid, priority: events.append(("fifo", pid, priority)) or True)
+    node_class = rig_node.RigEmulatorNode if rig else cli.EmulatorNode
+    original_init, original_run = node_class.__init__, node_class.run
+
+    def built(self, *args, **kwargs):
+        original_init(self, *args, **kwargs)
+        events.append("built")
+
+    def run(self, *args, **kwargs):
+        events.append("run")
+        return original_run(self, *args, **kwargs)
+
+    monkeypatch.setattr(node_class, "__init__", built)
+    monkeypatch.setattr(node_class, "run", run)
+    argv = ["--mode", "realtime", "-i", "virtual", "-c", f"emu-cli-{next(channels)}", "--duration-s", "0.02",
+            "--rt-priority", "40"]
+    if rig:
+        argv += ["--rig", "hil/rigs/emulated.toml"]
+    assert main(argv) == 0
+    assert events == ["built", ("fifo", 0, 40), "run"]
+    assert "SCHED_FIFO 40" in capsys.readouterr().out.splitlines()[0]
+
+
+def test_fifo_is_for_real_time_only_and_a_refusal_is_said(monkeypatch):
+    import argparse
+
+    import plant_emulator.node.cli as cli
+
+    asked = []
+    monkeypatch.setattr(cli, "set_fifo", lambda pid, priority: asked.append(priority) or False)
+    assert cli._priority_text(argparse.Namespace(mode="lockstep", rt_priority=40)) == ""
+    assert cli._priority_text(argparse.Namespace(mode="realtime", rt_priority=0)) == ""
+    assert asked == []
+    text = cli._priority_text(argparse.Namespace(mode="realtime", rt_priority=40))
+    assert asked == [40] and "SCHED_FIFO 40 refused (needs CAP_SYS_NICE)" in text
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--scenario", "/nonexistent/scenario.toml"], "cannot read scenario"),
     (["--case", "no-such-case"], "no case"),
