@@ -65,17 +65,27 @@ class ServedNode:
         """One frame from the node's bus (None after ``timeout_s``); TransportError if it failed."""
         raise NotImplementedError
 
-    def _take_waiting_frames(self, handle: Callable[[Any], None]) -> None:
-        """Hand every frame already waiting to ``handle``, before a valve watchdog judges: after
-        a stall of this process the commands sent meanwhile are queued behind other frames,
-        and a valve's watchdog counts a command the moment it is on the wire (a soak faulted
-        so: the emulator stalled 108 ms, the controller's commands were 66 ms apart at most).
-        At most :data:`MAX_WAITING_FRAMES`: a babbling node cannot keep it here."""
+    def _take_waiting_frames(self, handle: Callable[[Any], None], found: Callable[[], bool]) -> None:
+        """Hand the frames already waiting to ``handle`` until ``found()`` (the watchdog is no
+        longer overdue: a command was among them), before a valve watchdog judges: after a
+        stall of this process the commands sent meanwhile are queued behind other frames, and a
+        valve's watchdog counts a command the moment it is on the wire (a soak faulted so: the
+        emulator stalled 108 ms, the controller's commands were 66 ms apart at most).
+
+        It stops at that command, not at an empty queue: on a busy host frames can come (SYNC
+        at 1 kHz) faster than the node takes them, the queue does not empty, and for as long
+        as this read went on the node sent no heartbeat and held its plant (1165-1733 frames,
+        0.9-4.2 s, in the CANopen heartbeat-loss test beside four busy processes: another
+        node's heartbeat went missing for the controller first). The frames behind the
+        command are taken one a pass as usual. At most :data:`MAX_WAITING_FRAMES`: a babbling
+        node cannot keep it here."""
         for _ in range(MAX_WAITING_FRAMES):
             msg = self._recv(0.0)
             if msg is None:
                 return
             handle(msg)
+            if found():
+                return
 
     # the life cycle
     def run(self, stop_event: threading.Event | None = None, *, duration_s: float | None = None,

@@ -36,6 +36,7 @@ from hil.telemetry.rrd import read_rrd
 from plant_emulator.rig import RigEmulatorNode
 
 RIG = shipped_rig_path()
+RIG_SCENARIO = paper_scenario_path().with_name("rig.toml")
 VALVE_RPDO = 0x201
 CW_DISABLED = 0x0001
 
@@ -412,16 +413,27 @@ def test_hil_run_rig_without_devices_fails_at_boot_with_a_clear_line(tmp_path, c
 
 
 @pytest.mark.slow
-def test_realtime_supervision_latches_fault_on_heartbeat_loss(paper, tmp_path):
+def test_realtime_supervision_latches_fault_on_heartbeat_loss(tmp_path):
     """The real-time loop over CANopen (SYNC from python-canopen's producer) maps a node's
-    lost heartbeat to FAULT device_fault, and the safe command goes out."""
-    pair = Pair(paper, mode="realtime", period_s=0.001)
+    lost heartbeat to FAULT device_fault, and the safe command goes out.
+
+    With the rig scenario's valve-aware law, which holds its command over periods without a
+    fresh sample, not the paper's gains, which limit-cycle when a busy host leaves such periods
+    (as in test_run_motion's real-time hold): beside four busy processes (76-93 % of the
+    deadlines missed) ARCBF's guard handed over to the PID in 5 of 8 runs, and in 1 the PID's
+    limit cycle reached the 2 deg tracking limit before the encoder's heartbeat was missed
+    (FAULT tracking_limit; so in 1 of 50 runs of tests/fuzz with this file). The valve-aware
+    law (44-94 % missed) faulted on the encoder's heartbeat in 28 of 28, with one hand-over."""
+    scenario = load_scenario(RIG_SCENARIO)
+    case = scenario.case("case1")
+    pair = Pair(scenario.with_valve(case.eps_m[0], case.valve_mode), mode="realtime", period_s=0.001)
     try:
         def mute_once_in_the_loop(text: str) -> None:      # not during a slow bring-up
             if "controller in the loop" in text:
                 threading.Timer(0.3, lambda: setattr(pair.node.devices["encoder"], "heartbeat_muted", True)).start()
         result = run_controller_node(pair.controller_bus, _options(tmp_path, 3.0, mode="realtime", rate_hz=1000.0,
-                                                                   sensor_timeout_s=0.2),
+                                                                   sensor_timeout_s=0.2, scenario=RIG_SCENARIO,
+                                                                   eps_m=case.eps_m[0], valve_mode=case.valve_mode),
                                      emit=mute_once_in_the_loop)
         time.sleep(0.05)
     finally:

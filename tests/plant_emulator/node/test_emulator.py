@@ -315,10 +315,10 @@ def test_watchdog_is_not_armed_once_the_controller_disabled_the_valve(paper, bus
         assert node.valve_state == "fault" and node.stats["command_timeouts"] == 1
 
 
-def _wake_after_a_stall(paper, buses, heartbeats: int):
+def _wake_after_a_stall(paper, buses, heartbeats: int, behind: int = 0):
     """An active real-time emulator (0.1 s watchdog) that stalls 108 ms while ``heartbeats``
-    controller heartbeats and then a command (1.5 V) arrive; returns the node and its clock
-    after its first pass on waking (the node still open)."""
+    controller heartbeats, a command (1.5 V) and ``behind`` heartbeats more arrive; returns
+    the node and its clock after its first pass on waking (the node still open)."""
     emu_bus, ctl_bus = buses
     ctl = Controller(ctl_bus)
     now = [0.0]
@@ -332,6 +332,8 @@ def _wake_after_a_stall(paper, buses, heartbeats: int):
     for _ in range(heartbeats):
         ctl_bus.send(protocol.encode_heartbeat("CONTROLLER", "active", 1, hb.next()))
     ctl.command(1.5, 1)                           # sent while the emulator was stalled
+    for _ in range(behind):
+        ctl_bus.send(protocol.encode_heartbeat("CONTROLLER", "active", 1, hb.next()))
     now[0] = 0.108                                # the emulator wakes 108 ms later
     node.step_once(0.0)                           # reads one frame; the rest waits
     return node, now
@@ -347,6 +349,21 @@ def test_a_stall_of_the_emulator_itself_does_not_trip_the_watchdog_on_waiting_co
         now[0] = 0.25                             # then nothing for longer than the timeout
         node.step_once(0.0)
         assert node.valve_state == "fault" and node.stats["command_timeouts"] == 1
+
+
+def test_the_watchdogs_read_of_waiting_frames_stops_at_the_waiting_command(paper, buses):
+    """After the stall the watchdog reads up to the command it waits for, not past it: the
+    frames behind it are taken one a pass as usual (read to an empty queue, on a busy host
+    where frames come faster than the node takes them, the read did not end, and the node
+    sent nothing meanwhile)."""
+    node, now = _wake_after_a_stall(paper, buses, heartbeats=2, behind=5)
+    with node:
+        assert node.valve_state == "active" and node.stats["command_timeouts"] == 0
+        assert node.u_v == 1.5
+        assert node.stats["controller_heartbeats"] == 2          # the 5 behind the command wait
+        for _ in range(5):
+            node.step_once(0.0)
+        assert node.stats["controller_heartbeats"] == 7
 
 
 def test_the_watchdogs_read_of_waiting_frames_is_bounded(paper, buses, monkeypatch):
