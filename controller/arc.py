@@ -100,7 +100,6 @@ class _RegionModel(NamedTuple):
 
 
 _arc_law = kernels.arc_law
-_arc_step_packed = kernels.arc_step_packed
 _make_signals = ArcSignals._make
 #: A named tuple from a tuple of its fields without its ``__new__`` (a Python call): the same
 #: type, fields and equality.
@@ -152,6 +151,7 @@ class AdaptiveRobustController:
         self.reset()
         self._B = self._pack()
         kernels.warm_up(self._P, self._S)        # compiled or loaded now, never inside a loop
+        self._packed_step = kernels.direct(kernels.arc_step_packed)
 
     def _pack(self):
         """The backing array the step's kernel takes (AB_* of :mod:`controller.kernels`); the
@@ -305,8 +305,8 @@ class AdaptiveRobustController:
             rq, rdq, rddq, rdddq = r.q, r.dq, r.ddq, r.dddq
         else:                                    # the kernel evaluates the reference
             rq = rdq = rddq = rdddq = 0.0
-        code, command, signals = _arc_step_packed(t, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa,
-                                                  m.p2_pa, rq, rdq, rddq, rdddq, self._B)
+        code, command, signals = self._packed_step(t, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa,
+                                                   m.p2_pa, rq, rdq, rddq, rdddq, self._B)
         if code:                                 # nothing changed: the Python step raises
             return self._python_step(t, m)
         self._stepped = True

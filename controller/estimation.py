@@ -579,6 +579,7 @@ class KalmanEstimator(Estimator):
         self._CP = kernels.pack_chamber_parameters(scenario.arm, scenario.cylinder, scenario.supply)
         self._pack()
         self._warm()
+        self._packed_update = kernels.direct(_estimator_update_packed)
 
     def _pack(self) -> None:
         """The backing array of the update's kernel (EB_* of :mod:`controller.kernels`): this
@@ -720,9 +721,9 @@ class KalmanEstimator(Estimator):
             if LS is None:
                 LS = self._law_state()
         q, x_v = raw.q_rad, raw.x_v_m
-        code, dq, ddq, p1, p2, ps = _estimator_update_packed(
-            float(t), q, raw.dq_rad_s, raw.ddq_rad_s2, raw.p1_pa, raw.p2_pa, raw.ps_pa, x_v,
-            float(u_prev_v), self._EB, LS)
+        code, dq, ddq, p1, p2, ps = self._packed_update(     # converts t and u_prev_v to floats
+            t, q, raw.dq_rad_s, raw.ddq_rad_s2, raw.p1_pa, raw.p2_pa, raw.ps_pa, x_v,
+            u_prev_v, self._EB, LS)
         if code:
             self._raise(code, t, raw)
         self._signals = None

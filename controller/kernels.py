@@ -23,7 +23,8 @@ The classes keep their arrays as views into one backing array each and step thro
 packed wrappers (:func:`pid_step_packed`, :func:`arc_step_packed`,
 :func:`valve_aware_step_packed`, :func:`estimator_update_packed`), which call the kernels above
 unchanged with fewer arguments: a numba call's cost is mostly its arguments' (section "the
-packed steps").
+packed steps"). Those four hold the GIL (:func:`controller.jit.compiled_step`) and the classes
+call their compiled code without numba's dispatch (:func:`controller.jit.direct`).
 
 Pure computation: no clock, no I/O. numpy only for the arrays, allocated once.
 """
@@ -34,7 +35,8 @@ import math
 
 import numpy as np
 
-from controller.jit import COMPILED, compiled  # numba, or plain Python with NUMBA_DISABLE_JIT=1
+# numba, or plain Python with NUMBA_DISABLE_JIT=1
+from controller.jit import COMPILED, compiled, compiled_step, direct  # noqa: F401 (direct: the classes')
 
 # --------------------------------------------------------------------------- the parameter array
 
@@ -1287,7 +1289,7 @@ def refill(owner, name: str, values) -> None:
         current[:] = values
 
 
-@compiled
+@compiled_step
 def pid_step_packed(t, q, dq, rq, rdq, B):
     """:func:`pid_step` on the backing array ``B`` (PB_*). Returns (code, (u, saturated), the
     fields of :class:`controller.pid.PidSignals`)."""
@@ -1306,7 +1308,7 @@ def _arc_signals(O):
             int(O[O_REGION]), O[O_D1N], O[O_D2N])
 
 
-@compiled
+@compiled_step
 def arc_step_packed(t, x1, x2, acc, p1, p2, rq, rdq, rddq, rdddq, B):
     """:func:`arc_law` (the measurement checked) on the backing array ``B`` (AB_*). Returns
     (code, (u, saturated), the first 18 fields of :class:`controller.arc.ArcSignals`)."""
@@ -1326,7 +1328,7 @@ def _va_signals(O, V):
             int(O[O_REGION]), O[O_D1N], O[O_D2N], V[V_XVD], V[V_XC], V[V_XVHAT])
 
 
-@compiled
+@compiled_step
 def valve_aware_step_packed(t, q, dq, acc, p1, p2, x_v_m, has_t, t_sample, has_command, B):
     """:meth:`controller.valve_aware.ValveAwareArc.step` for a reference of ``R`` on the backing
     array ``B`` (AB_*, VB_*): the measurement checked (:func:`check_measurement`), the sample's
@@ -1374,7 +1376,7 @@ def valve_aware_step_packed(t, q, dq, acc, p1, p2, x_v_m, has_t, t_sample, has_c
     return code, (u, saturated), _va_signals(O, V)
 
 
-@compiled
+@compiled_step
 def estimator_update_packed(t, q, dq_meas, ddq_meas, p1, p2, ps, x_v, u_prev, B, LS):
     """:func:`estimator_update` on the backing array ``B`` (EB_*) and the law's state ``LS``.
     Returns (code, dq, ddq, P1, P2, Ps): the law's Measurement besides q and x_v."""

@@ -40,7 +40,6 @@ class PidSignals(NamedTuple):
 
 _make_signals = PidSignals._make
 _pid_step = kernels.pid_step
-_pid_step_packed = kernels.pid_step_packed
 #: A named tuple from a tuple of its fields without its ``__new__`` (a Python call): the same
 #: type, fields and equality.
 _tuple_new = tuple.__new__
@@ -67,6 +66,7 @@ class PidController:
         self._B = kernels.pack_arrays([(self, "_G"), (self, "_I"), (self, "_Q"), (self, "_Rv")],
                                       kernels.PB_COUNT)
         kernels.warm_pid()                       # compiled or loaded now, never inside a loop
+        self._packed_step = kernels.direct(kernels.pid_step_packed)
 
     @property
     def _R(self):
@@ -159,7 +159,7 @@ class PidController:
             rq, rdq = r.q, r.dq
         else:                                    # the kernel evaluates the reference
             rq = rdq = 0.0
-        code, command, signals = _pid_step_packed(t, m.q_rad, m.dq_rad_s, rq, rdq, self._B)
+        code, command, signals = self._packed_step(t, m.q_rad, m.dq_rad_s, rq, rdq, self._B)
         if code:                                 # nothing changed: the Python step raises
             return self._python_step(t, m)
         self._stepped = True

@@ -113,6 +113,7 @@ class ValveAwareArc(AdaptiveRobustController):
         C[kernels.VC_KI], C[kernels.VC_KQ], C[kernels.VC_SEPS] = self._chamber
         self._B = self._pack()
         self._warm_step()
+        self._va_packed_step = kernels.direct(_step_packed)
 
     def _pack(self):
         """The backing array of the step's kernel (AB_*, VB_* of :mod:`controller.kernels`):
@@ -207,7 +208,7 @@ class ValveAwareArc(AdaptiveRobustController):
             return self._python_step(t, measurement)
         m = measurement
         t_sample = self._t_sample
-        code, command, signals = _step_packed(
+        code, command, signals = self._va_packed_step(
             t, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa, m.x_v_m, t_sample is not None,
             0.0 if t_sample is None else t_sample, self._command is not None, self._B)
         if code:

@@ -78,45 +78,63 @@ def _warm_plant(scenario) -> None:
     plant.acceleration()
 
 
-def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
-    """Closed loop on Case 1 at the scenario's eps: per-step controller time and the RTF.
-
-    ``step_*`` is the controller's whole step (the estimator in front where the scenario has
-    one) with its signals read, as every loop reads them each period (the recorder, telemetry;
-    the compiled laws build them on that read); ``law_median_us`` the law's own step and
-    signals behind the estimator (NaN without one)."""
-    _warm_plant(scenario)
-    case = scenario.cases[0]
-    trajectory = PaperTrajectory(case.trajectory)
+def _timed_run(scenario, controller_name: str, n: int, law_only: bool) -> tuple[list[int], float]:
+    """``n`` periods of Case 1 in the closed loop: the ns of each period's whole step with its
+    signals read, or with ``law_only`` of the law's own step and signals behind the estimator
+    (none without one: no run); and the wall time of the whole run (s)."""
+    trajectory = PaperTrajectory(scenario.cases[0].trajectory)
     controller = make_controller(controller_name, scenario, trajectory)
     period = scenario.timing.control_period_s
     link = InProcessLink(HydraulicArmPlant(scenario), SensorModel(scenario.sensors), period,
                          scenario.timing.plant_substeps)
-    n = int(round(seconds / period))
-    step_ns: list[int] = []
-    law_ns: list[int] = []
+    times: list[int] = []
     clock = time.perf_counter_ns
-    inner = getattr(controller, "controller", None)
-    if inner is not None:                     # the law behind the estimator, timed on its own
+    step = controller.step
+    if law_only:
+        inner = getattr(controller, "controller", None)
+        if inner is None:
+            return times, 0.0
         law_step = inner.step
 
         def timed(t, m):
             t0 = clock()
             command = law_step(t, m)
             inner.signals
-            law_ns.append(clock() - t0)
+            times.append(clock() - t0)
             return command
 
         inner.step = timed
-    start = time.perf_counter()
-    for _ in range(n):
-        sample = link.read()
-        t0 = clock()
-        command = controller.step(sample.t_s, sample.measurement)
-        controller.signals
-        step_ns.append(clock() - t0)
-        link.write(command)
-    wall = time.perf_counter() - start
+        start = time.perf_counter()
+        for _ in range(n):
+            sample = link.read()
+            command = step(sample.t_s, sample.measurement)
+            controller.signals
+            link.write(command)
+    else:
+        start = time.perf_counter()
+        for _ in range(n):
+            sample = link.read()
+            t0 = clock()
+            command = step(sample.t_s, sample.measurement)
+            controller.signals
+            times.append(clock() - t0)
+            link.write(command)
+    return times, time.perf_counter() - start
+
+
+def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
+    """Closed loop on Case 1 at the scenario's eps: per-step controller time and the RTF.
+
+    ``step_*`` is the controller's whole step (the estimator in front where the scenario has
+    one) with its signals read, as every loop reads them each period (the recorder, telemetry;
+    the compiled laws build them on that read); ``law_median_us`` the law's own step and
+    signals behind the estimator (NaN without one), timed in a second run of its own so that
+    its clock does not count in the whole step's."""
+    _warm_plant(scenario)
+    period = scenario.timing.control_period_s
+    n = int(round(seconds / period))
+    step_ns, wall = _timed_run(scenario, controller_name, n, law_only=False)
+    law_ns = _timed_run(scenario, controller_name, n, law_only=True)[0]
     step_us = sorted(x / 1000.0 for x in step_ns)
     median = statistics.median(step_us)
     law = statistics.median(law_ns) / 1000.0 if law_ns else math.nan
