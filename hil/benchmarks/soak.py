@@ -5,7 +5,8 @@ second process, the controller's loop here at 1 kHz, telemetry on: every period 
 first ``--telemetry-full-s``, then every 10th), for ``--duration-s``. A watcher thread
 samples, every ``--minute-s`` (60 s): the resident memory (RSS, ``/proc/<pid>/status``) of
 the controller process and of the emulator process, the run directory's disk use, and the
-loop's cycle, overrun and skipped-period counters. After the run the recording
+loop's cycle, overrun and skipped-period counters, and where the host's CPU time went
+(:mod:`.host_cpu`: this program's processes, the others, a VM's steal). After the run the recording
 (``recording.arrows``, streamed in chunks) is read batch by batch for the tracking RMS of
 each minute. Printed: one row per minute, and the aims:
 
@@ -15,6 +16,11 @@ each minute. Printed: one row per minute, and the aims:
 * the run directory within its disk budget (``--disk-budget-mb``);
 * no minute's miss rate over twice the run's median minute (misses that come in bursts
   are a stall somewhere, not the host's steady cost).
+
+Each minute's row says what share of the machine's CPU time this program's processes took
+(the loop, the emulator, the hub, the telemetry worker), what the other processes took, and
+what the hypervisor stole from a virtual machine: a bad minute that comes with a steal or
+another job's burst is the host's, one without them this program's.
 
 ``--compare-telemetry``: telemetry on in every other minute only (the even minutes; the
 odd ones build no timing dict and push nothing, as ``hil bench-hil`` alternates its
@@ -39,6 +45,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from hil.benchmarks.host_cpu import cpu_shares, sample_cpu
 from hil.benchmarks.realtime import DEADLINE_MISS_BUDGET, bench
 from hil.node.options import NodeOptions
 
@@ -110,6 +117,7 @@ class Watcher:
             "cycles": stats.cycles if stats else 0,
             "overruns": stats.overruns if stats else 0,
             "skipped": stats.skipped_periods if stats else 0,
+            "cpu": sample_cpu(),
         })
 
     def _run(self) -> None:
@@ -121,9 +129,11 @@ class Watcher:
             a, b = self.samples[-2], self.samples[-1]
             scheduled = (b["cycles"] - a["cycles"]) + (b["skipped"] - a["skipped"])
             misses = (b["overruns"] - a["overruns"]) + (b["skipped"] - a["skipped"])
+            shares = cpu_shares(a["cpu"], b["cpu"])
             self.emit(f"hil soak: {b['t_s']:7.0f} s  controller RSS {b['controller_rss_mb']:.1f} MB, emulator "
                       f"{b['emulator_rss_mb']:.1f} MB, disk {b['disk_mb']:.1f} MB, misses "
-                      f"{misses / scheduled if scheduled else math.nan:.3%}")
+                      f"{misses / scheduled if scheduled else math.nan:.3%}, CPU ours {shares['ours']:.1%} "
+                      f"others {shares['others']:.1%} steal {shares['steal']:.1%}")
 
     def stop(self) -> None:
         """Stop sampling (a minute cut short by the end of the run is left out)."""
@@ -199,13 +209,16 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
         skipped = b["skipped"] - a["skipped"]
         misses = (b["overruns"] - a["overruns"]) + skipped
         scheduled = cycles + skipped
+        shares = cpu_shares(a.get("cpu"), b.get("cpu"))
         rows.append({"minute": i, "t_s": b["t_s"], "controller_rss_mb": b["controller_rss_mb"],
                      "emulator_rss_mb": b["emulator_rss_mb"], "disk_mb": b["disk_mb"],
                      "deadline_miss_rate": misses / scheduled if scheduled else math.nan,
                      "misses": misses, "scheduled": scheduled,
                      "telemetry": ("on" if (i - 1) % 2 == 1 else "off") if compare_telemetry
                      else ("off" if no_rrd else "on"),
-                     "rms_deg": rms[i - 1] if i - 1 < len(rms) else math.nan})
+                     "rms_deg": rms[i - 1] if i - 1 < len(rms) else math.nan,
+                     "cpu_ours": shares["ours"], "cpu_others": shares["others"],
+                     "cpu_steal": shares["steal"]})
     full = [r for r in rows if r["t_s"] >= minute_s * 0.99]
     verdict: dict[str, Any] = {}
     for proc in ("controller", "emulator"):
@@ -216,6 +229,9 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
         else:
             verdict[f"{proc}_rss_growth"] = math.nan
     verdict["worst_minute_miss_rate"] = max((r["deadline_miss_rate"] for r in full), default=math.nan)
+    worst = max((r for r in full if math.isfinite(r["deadline_miss_rate"])),
+                key=lambda r: r["deadline_miss_rate"], default=None)
+    verdict["worst_minute"] = worst["minute"] if worst else None
     rates = [r["deadline_miss_rate"] for r in full if math.isfinite(r["deadline_miss_rate"])]
     median = float(np.median(rates)) if rates else math.nan
     verdict["median_minute_miss_rate"] = median
@@ -264,15 +280,32 @@ def residual_alarms(metrics_path: Path) -> list[dict[str, Any]]:
     return [e for e in m.get("supervisor", {}).get("events", []) if e.get("reason") in reasons]
 
 
+def _host_line(r: dict[str, Any], minute: int) -> str:
+    """Where the host's CPU went in ``minute`` against the run's median minute."""
+    row = next(x for x in r["rows"] if x["minute"] == minute)
+
+    def median(key: str) -> float:
+        values = [x[key] for x in r["rows"] if math.isfinite(x.get(key, math.nan))]
+        return float(np.median(values)) if values else math.nan
+
+    return (f"  the worst minute ({minute}): CPU ours {row.get('cpu_ours', math.nan):.1%}, others "
+            f"{row.get('cpu_others', math.nan):.1%}, steal {row.get('cpu_steal', math.nan):.1%}; the median "
+            f"minute: ours {median('cpu_ours'):.1%}, others {median('cpu_others'):.1%}, steal "
+            f"{median('cpu_steal'):.1%}")
+
+
 def format_soak(r: dict[str, Any]) -> str:
     lines = [f"hil soak: {r['duration_s']:g} s at 1 kHz over the two-process hub, outcome {r['outcome']}, "
              f"run directory {r['run_directory']}",
+             "(CPU: shares of the machine's CPU time: ours = this program's processes, others = the"
+             " other processes, steal = taken by the hypervisor)",
              f"{'minute':>6} {'ctl RSS MB':>10} {'emu RSS MB':>10} {'disk MB':>8} {'misses':>8} {'RMS deg':>10}"
-             f" {'telemetry':>9}"]
+             f" {'telemetry':>9} {'CPU ours':>8} {'others':>7} {'steal':>6}"]
     for row in r["rows"]:
         lines.append(f"{row['minute']:>6} {row['controller_rss_mb']:>10.1f} {row['emulator_rss_mb']:>10.1f} "
                      f"{row['disk_mb']:>8.1f} {row['deadline_miss_rate']:>8.3%} {row['rms_deg']:>10.3g}"
-                     f" {row.get('telemetry', ''):>9}")
+                     f" {row.get('telemetry', ''):>9} {row.get('cpu_ours', math.nan):>8.1%}"
+                     f" {row.get('cpu_others', math.nan):>7.1%} {row.get('cpu_steal', math.nan):>6.1%}")
     v = r["verdict"]
     lines += [
         f"RSS growth after the first minute: controller {v['controller_rss_growth']:.1%}, emulator "
@@ -281,6 +314,7 @@ def format_soak(r: dict[str, Any]) -> str:
         f"{r['overall_miss_rate']:.3%})   aim < {DEADLINE_MISS_BUDGET:.1%} in every minute",
         f"worst minute {v['worst_minute_over_median']:.2f}x the median minute "
         f"({v['median_minute_miss_rate']:.3%})   aim <= {MINUTE_OVER_MEDIAN_BUDGET:g}x",
+        *([_host_line(r, v["worst_minute"])] if v.get("worst_minute") is not None else []),
         *([f"telemetry on {c['on_miss_rate']:.3%} ({c['on_minutes']} minutes) against off "
            f"{c['off_miss_rate']:.3%} ({c['off_minutes']}): {c['ratio']:.2f}x   aim <= {TELEMETRY_MISS_BUDGET:g}x"]
           if (c := r.get("telemetry_comparison")) else []),

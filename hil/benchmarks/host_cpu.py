@@ -1,0 +1,89 @@
+"""Where a host's CPU time went between two samples: this program, other processes, the hypervisor.
+
+A soak's bad minute is either this program's (the loop, the emulator, the hub, the telemetry
+worker) or the host's: another job, or a virtual machine's host taking the CPUs away (*steal*,
+the time a VM's virtual CPUs were ready to run and did not, Linux's ``/proc/stat``). A
+:class:`CpuSample` holds the machine's counters (``/proc/stat``'s first line) and the CPU time
+of a process and all its descendants (``/proc/<pid>/stat``, utime + stime, the threads
+included); :func:`cpu_shares` says what share of the machine's CPU time between two samples
+each took. Linux only; elsewhere :func:`sample_cpu` gives None.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+PROC = Path("/proc")
+
+
+@dataclass(frozen=True)
+class CpuSample:
+    """The host's CPU counters at one instant, in clock ticks (``SC_CLK_TCK``)."""
+
+    total_ticks: int          #: every CPU's time, idle and steal included
+    busy_ticks: int           #: user, nice, system, irq and softirq: time something ran
+    steal_ticks: int          #: a VM's CPUs ready to run while the hypervisor ran others
+    ours_ticks: int           #: the root process and its descendants, user + system
+
+
+def _stat_fields(pid: int) -> list[str] | None:
+    try:
+        text = (PROC / str(pid) / "stat").read_text()
+    except OSError:
+        return None
+    return text[text.rindex(")") + 2:].split()         # after "pid (comm) "; comm may hold spaces
+
+
+def process_tree_ticks(root_pid: int) -> int:
+    """utime + stime (ticks) of ``root_pid`` and every live descendant."""
+    parent: dict[int, int] = {}
+    ticks: dict[int, int] = {}
+    for entry in PROC.iterdir():
+        if not entry.name.isdigit():
+            continue
+        fields = _stat_fields(int(entry.name))
+        if fields is None or len(fields) < 13:
+            continue                                     # gone while we looked
+        pid = int(entry.name)
+        parent[pid] = int(fields[1])                     # ppid
+        ticks[pid] = int(fields[11]) + int(fields[12])   # utime, stime
+    ours = {root_pid}
+    grew = True
+    while grew:
+        grew = False
+        for pid, ppid in parent.items():
+            if ppid in ours and pid not in ours:
+                ours.add(pid)
+                grew = True
+    return sum(ticks.get(pid, 0) for pid in ours)
+
+
+def sample_cpu(root_pid: int | None = None) -> CpuSample | None:
+    """The host's counters now, with ``root_pid``'s tree (this process by default); None
+    where ``/proc/stat`` cannot be read."""
+    try:
+        first = (PROC / "stat").read_text().split("\n", 1)[0].split()
+    except OSError:
+        return None
+    if not first or first[0] != "cpu" or len(first) < 9:
+        return None
+    user, nice, system, idle, iowait, irq, softirq, steal = (int(v) for v in first[1:9])
+    return CpuSample(total_ticks=user + nice + system + idle + iowait + irq + softirq + steal,
+                     busy_ticks=user + nice + system + irq + softirq, steal_ticks=steal,
+                     ours_ticks=process_tree_ticks(os.getpid() if root_pid is None else root_pid))
+
+
+def cpu_shares(before: CpuSample | None, after: CpuSample | None) -> dict[str, float]:
+    """Shares of the machine's CPU time between the samples (0-1, of all CPUs together):
+    ``ours`` (the process tree), ``others`` (every other process and the kernel's own work),
+    ``steal`` (the hypervisor's); NaN where a sample is missing or no time passed."""
+    nan = float("nan")
+    if before is None or after is None or after.total_ticks <= before.total_ticks:
+        return {"ours": nan, "others": nan, "steal": nan}
+    total = after.total_ticks - before.total_ticks
+    ours = max(0, after.ours_ticks - before.ours_ticks)
+    busy = after.busy_ticks - before.busy_ticks
+    return {"ours": ours / total, "others": max(0, busy - ours) / total,
+            "steal": (after.steal_ticks - before.steal_ticks) / total}

@@ -1,0 +1,53 @@
+"""Where the host's CPU went between two samples: this program's process tree, the others, steal."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from hil.benchmarks.host_cpu import CpuSample, cpu_shares, process_tree_ticks, sample_cpu
+
+linux = pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="Linux /proc only")
+
+
+def test_the_shares_split_the_machines_time():
+    a = CpuSample(total_ticks=1000, busy_ticks=300, steal_ticks=10, ours_ticks=100)
+    b = CpuSample(total_ticks=1200, busy_ticks=400, steal_ticks=30, ours_ticks=160)
+    assert cpu_shares(a, b) == pytest.approx({"ours": 0.3, "others": 0.2, "steal": 0.1})
+
+
+def test_ours_is_never_more_than_the_busy_time_leaves():
+    # a process tree that ran more than the machine counted busy (ticks are sampled apart)
+    a = CpuSample(total_ticks=1000, busy_ticks=300, steal_ticks=0, ours_ticks=100)
+    b = CpuSample(total_ticks=1100, busy_ticks=320, steal_ticks=0, ours_ticks=130)
+    assert cpu_shares(a, b)["others"] == 0.0
+
+
+@pytest.mark.parametrize("before, after", [(None, None), (CpuSample(5, 1, 0, 1), None),
+                                           (CpuSample(5, 1, 0, 1), CpuSample(5, 1, 0, 1))])
+def test_no_sample_or_no_time_is_nan(before, after):
+    assert all(math.isnan(v) for v in cpu_shares(before, after).values())
+
+
+@linux
+def test_a_busy_child_counts_as_ours():
+    before = sample_cpu()
+    child = subprocess.Popen([sys.executable, "-c", "import time\nt = time.time()\nwhile time.time() - t < 0.6: pass\n"
+                              "time.sleep(30)"])
+    try:
+        time.sleep(1.0)
+        tree = process_tree_ticks(os.getpid())
+        after = sample_cpu()
+    finally:
+        child.kill()
+        child.wait()
+    tick = os.sysconf("SC_CLK_TCK")
+    assert after.ours_ticks - before.ours_ticks >= 0.3 * tick      # the child's 0.6 s of CPU
+    assert tree >= after.ours_ticks - tick // 10 and after.total_ticks > before.total_ticks
+    shares = cpu_shares(before, after)
+    assert 0.0 < shares["ours"] <= 1.0 and 0.0 <= shares["steal"] <= 1.0
