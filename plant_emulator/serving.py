@@ -65,9 +65,9 @@ class ServedNode:
         """One frame from the node's bus (None after ``timeout_s``); TransportError if it failed."""
         raise NotImplementedError
 
-    def _take_waiting_frames(self, handle: Callable[[Any], None], found: Callable[[], bool]) -> None:
-        """Hand the frames already waiting to ``handle`` until ``found()`` (the watchdog is no
-        longer overdue: a command was among them), before a valve watchdog judges: after a
+    def _take_waiting_frames(self, handle: Callable[[Any], None], overdue: Callable[[], bool]) -> None:
+        """Hand the frames already waiting to ``handle`` while ``overdue()`` (the valve's
+        watchdog would trip: no command among them yet), before the watchdog judges: after a
         stall of this process the commands sent meanwhile are queued behind other frames, and a
         valve's watchdog counts a command the moment it is on the wire (a soak faulted so: the
         emulator stalled 108 ms, the controller's commands were 66 ms apart at most).
@@ -80,12 +80,12 @@ class ServedNode:
         command are taken one a pass as usual. At most :data:`MAX_WAITING_FRAMES`: a babbling
         node cannot keep it here."""
         for _ in range(MAX_WAITING_FRAMES):
+            if not overdue():
+                return
             msg = self._recv(0.0)
             if msg is None:
                 return
             handle(msg)
-            if found():
-                return
 
     # the life cycle
     def run(self, stop_event: threading.Event | None = None, *, duration_s: float | None = None,

@@ -211,14 +211,14 @@ class Worker:
 WORKER_NICE = 10
 
 
-def below_the_loop() -> str:
-    """Nice this process +10 (the policy in effect). A loop without SCHED_FIFO then has the
-    worker put in SCHED_IDLE by its node (:meth:`hil.telemetry.client.Telemetry.idle_worker`)."""
+def below_the_loop() -> None:
+    """Nice this process +10 (left as it is where the OS refuses). A loop without SCHED_FIFO
+    then has the worker put in SCHED_IDLE by its node
+    (:meth:`hil.telemetry.client.Telemetry.idle_worker`)."""
     try:
         os.nice(WORKER_NICE)
-        return f"nice {WORKER_NICE}"
     except (OSError, AttributeError):
-        return "normal"
+        pass
 
 
 def main() -> int:

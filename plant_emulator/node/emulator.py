@@ -407,8 +407,7 @@ class EmulatorNode(ServedNode):
                 self.send_status()
             if injector.killed(self.plant.t):
                 return                          # a dead process: no watchdog, no heartbeat
-        if now >= self._watchdog_deadline():
-            self._take_waiting_frames(self._on_frame, lambda: now < self._watchdog_deadline())
+        self._take_waiting_frames(self._on_frame, lambda: now >= self._watchdog_deadline())
         if now >= self._watchdog_deadline():
             self._counters["command_timeouts"] += 1
             self._timing.hold_until(now)  # the old input held until the timeout

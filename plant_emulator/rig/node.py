@@ -168,9 +168,8 @@ class RigEmulatorNode(ServedNode):
         if self.injector:
             self._device_faults()
         if self.valve is not None:
-            if self.valve.overdue(now, self.rpdo_timeout_s):
-                self._take_waiting_frames(lambda waiting: self._handle(waiting, now),
-                                          lambda: not self.valve.overdue(now, self.rpdo_timeout_s))
+            self._take_waiting_frames(lambda waiting: self._handle(waiting, now),
+                                      lambda: self.valve.overdue(now, self.rpdo_timeout_s))
             self.valve.watchdog(now, self.rpdo_timeout_s)
         beat_now = self._sync0_wall + self.plant.t if self.mode == "lockstep" and self._synced else now
         for device in self.devices.values():
