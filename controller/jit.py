@@ -3,9 +3,11 @@
 ``compiled(fn)`` is numba's ``njit(cache=True, nogil=True)`` (its cache on disk beside the
 module that defines ``fn``); with ``NUMBA_DISABLE_JIT=1`` (numba's own switch) it returns
 ``fn`` as it is and numba is not even imported: the vcan tier does so, in its emulated VM
-importing numba alone takes about 40 s. ``COMPILED`` says which. ``compiled_step(fn)`` is the same holding the GIL, for the kernels a
-controller calls from Python once a period, and ``direct(kernel)`` such a kernel's compiled code
-without numba's dispatch.
+importing numba alone takes about 40 s. ``COMPILED`` says which.
+
+``compiled_step(fn)`` is the same holding the GIL, for the kernels a controller calls from
+Python once a period, and ``direct(kernel)`` such a kernel's compiled code without numba's
+dispatch.
 """
 
 from __future__ import annotations
