@@ -18,6 +18,13 @@ from pathlib import Path
 PROC = Path("/proc")
 
 
+#: What each of the tree's processes is, by a part of its command line (the root is the
+#: ``controller``, the loop's process; a descendant that matches none is ``other``).
+ROLES = (("hub", "hil.can.hub_server"), ("emulator", "plant_emulator"),
+         ("emulator", "plant-emulator"), ("telemetry", "hil.telemetry.worker"))
+ROLE_NAMES = ("controller", "emulator", "hub", "telemetry", "other")
+
+
 @dataclass(frozen=True)
 class CpuSample:
     """The host's CPU counters at one instant, in clock ticks (``SC_CLK_TCK``)."""
@@ -26,6 +33,8 @@ class CpuSample:
     busy_ticks: int           #: user, nice, system, irq and softirq: time something ran
     steal_ticks: int          #: a VM's CPUs ready to run while the hypervisor ran others
     ours_ticks: int           #: the root process and its descendants, user + system
+    #: ``ours_ticks`` by process role (:data:`ROLE_NAMES`), as (role, ticks) pairs
+    ours_by_role: tuple[tuple[str, int], ...] = ()
 
 
 def _stat_fields(pid: int) -> list[str] | None:
@@ -36,8 +45,22 @@ def _stat_fields(pid: int) -> list[str] | None:
     return text[text.rindex(")") + 2:].split()         # after "pid (comm) "; comm may hold spaces
 
 
+def _role(pid: int) -> str:
+    try:
+        cmdline = (PROC / str(pid) / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return "other"
+    return next((role for role, mark in ROLES if mark in cmdline), "other")
+
+
 def process_tree_ticks(root_pid: int) -> int:
     """utime + stime (ticks) of ``root_pid`` and every live descendant."""
+    return sum(ticks for _role_name, ticks in process_tree_roles(root_pid))
+
+
+def process_tree_roles(root_pid: int) -> tuple[tuple[str, int], ...]:
+    """utime + stime (ticks) of ``root_pid`` (``controller``) and its live descendants, summed
+    by role (:data:`ROLES`), in :data:`ROLE_NAMES` order."""
     parent: dict[int, int] = {}
     ticks: dict[int, int] = {}
     for entry in PROC.iterdir():
@@ -57,7 +80,11 @@ def process_tree_ticks(root_pid: int) -> int:
             if ppid in ours and pid not in ours:
                 ours.add(pid)
                 grew = True
-    return sum(ticks.get(pid, 0) for pid in ours)
+    by_role = dict.fromkeys(ROLE_NAMES, 0)
+    for pid in ours:
+        role = "controller" if pid == root_pid else _role(pid)
+        by_role[role] += ticks.get(pid, 0)
+    return tuple(by_role.items())
 
 
 def sample_cpu(root_pid: int | None = None) -> CpuSample | None:
@@ -70,20 +97,28 @@ def sample_cpu(root_pid: int | None = None) -> CpuSample | None:
     if not first or first[0] != "cpu" or len(first) < 9:
         return None
     user, nice, system, idle, iowait, irq, softirq, steal = (int(v) for v in first[1:9])
+    roles = process_tree_roles(os.getpid() if root_pid is None else root_pid)
     return CpuSample(total_ticks=user + nice + system + idle + iowait + irq + softirq + steal,
                      busy_ticks=user + nice + system + irq + softirq, steal_ticks=steal,
-                     ours_ticks=process_tree_ticks(os.getpid() if root_pid is None else root_pid))
+                     ours_ticks=sum(ticks for _name, ticks in roles), ours_by_role=roles)
 
 
 def cpu_shares(before: CpuSample | None, after: CpuSample | None) -> dict[str, float]:
     """Shares of the machine's CPU time between the samples (0-1, of all CPUs together):
-    ``ours`` (the process tree), ``others`` (every other process and the kernel's own work),
-    ``steal`` (the hypervisor's); NaN where a sample is missing or no time passed."""
+    ``ours`` (the process tree) and each of its roles (``controller``, ``emulator``, ``hub``,
+    ``telemetry``, ``other``: :data:`ROLE_NAMES`), ``others`` (every other process and the
+    kernel's own work), ``steal`` (the hypervisor's); NaN where a sample is missing or no time
+    passed. The same work taking a larger share in one minute than in another, in every one
+    of our processes at once, is the host's CPUs running slower (a busy neighbour of a VM's
+    host, a lower clock), which steal does not count."""
     nan = float("nan")
     if before is None or after is None or after.total_ticks <= before.total_ticks:
-        return {"ours": nan, "others": nan, "steal": nan}
+        return {"ours": nan, "others": nan, "steal": nan, **dict.fromkeys(ROLE_NAMES, nan)}
     total = after.total_ticks - before.total_ticks
     ours = max(0, after.ours_ticks - before.ours_ticks)
     busy = after.busy_ticks - before.busy_ticks
+    earlier = dict(before.ours_by_role)
+    roles = {role: max(0, ticks - earlier.get(role, 0)) / total for role, ticks in after.ours_by_role}
     return {"ours": ours / total, "others": max(0, busy - ours) / total,
-            "steal": (after.steal_ticks - before.steal_ticks) / total}
+            "steal": (after.steal_ticks - before.steal_ticks) / total,
+            **{role: roles.get(role, nan) for role in ROLE_NAMES}}

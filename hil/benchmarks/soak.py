@@ -218,7 +218,8 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
                      else ("off" if no_rrd else "on"),
                      "rms_deg": rms[i - 1] if i - 1 < len(rms) else math.nan,
                      "cpu_ours": shares["ours"], "cpu_others": shares["others"],
-                     "cpu_steal": shares["steal"]})
+                     "cpu_steal": shares["steal"],
+                     **{f"cpu_{role}": shares[role] for role in ("controller", "emulator", "hub", "telemetry")}})
     full = [r for r in rows if r["t_s"] >= minute_s * 0.99]
     verdict: dict[str, Any] = {}
     for proc in ("controller", "emulator"):
@@ -288,24 +289,29 @@ def _host_line(r: dict[str, Any], minute: int) -> str:
         values = [x[key] for x in r["rows"] if math.isfinite(x.get(key, math.nan))]
         return float(np.median(values)) if values else math.nan
 
-    return (f"  the worst minute ({minute}): CPU ours {row.get('cpu_ours', math.nan):.1%}, others "
-            f"{row.get('cpu_others', math.nan):.1%}, steal {row.get('cpu_steal', math.nan):.1%}; the median "
-            f"minute: ours {median('cpu_ours'):.1%}, others {median('cpu_others'):.1%}, steal "
-            f"{median('cpu_steal'):.1%}")
+    keys = ("ours", "controller", "emulator", "hub", "telemetry", "others", "steal")
+    names = ("CPU ours", "loop", "emulator", "hub", "telemetry", "others", "steal")
+    worst = ", ".join(f"{n} {row.get(f'cpu_{k}', math.nan):.1%}" for n, k in zip(names, keys))
+    typical = ", ".join(f"{n} {median(f'cpu_{k}'):.1%}" for n, k in zip(names, keys))
+    return f"  the worst minute ({minute}): {worst}\n  the median minute: {typical}"
 
 
 def format_soak(r: dict[str, Any]) -> str:
     lines = [f"hil soak: {r['duration_s']:g} s at 1 kHz over the two-process hub, outcome {r['outcome']}, "
              f"run directory {r['run_directory']}",
-             "(CPU: shares of the machine's CPU time: ours = this program's processes, others = the"
-             " other processes, steal = taken by the hypervisor)",
+             "(CPU: shares of the machine's CPU time: ours = this program's processes, of which the"
+             " loop's process, the emulator, the hub and the telemetry worker; others = the other"
+             " processes; steal = taken by the hypervisor)",
              f"{'minute':>6} {'ctl RSS MB':>10} {'emu RSS MB':>10} {'disk MB':>8} {'misses':>8} {'RMS deg':>10}"
-             f" {'telemetry':>9} {'CPU ours':>8} {'others':>7} {'steal':>6}"]
+             f" {'telemetry':>9} {'CPU ours':>8} {'loop':>6} {'emu':>6} {'hub':>6} {'tel':>6} {'others':>7}"
+             f" {'steal':>6}"]
     for row in r["rows"]:
         lines.append(f"{row['minute']:>6} {row['controller_rss_mb']:>10.1f} {row['emulator_rss_mb']:>10.1f} "
                      f"{row['disk_mb']:>8.1f} {row['deadline_miss_rate']:>8.3%} {row['rms_deg']:>10.3g}"
                      f" {row.get('telemetry', ''):>9} {row.get('cpu_ours', math.nan):>8.1%}"
-                     f" {row.get('cpu_others', math.nan):>7.1%} {row.get('cpu_steal', math.nan):>6.1%}")
+                     + "".join(f" {row.get(f'cpu_{role}', math.nan):>6.1%}"
+                               for role in ("controller", "emulator", "hub", "telemetry"))
+                     + f" {row.get('cpu_others', math.nan):>7.1%} {row.get('cpu_steal', math.nan):>6.1%}")
     v = r["verdict"]
     lines += [
         f"RSS growth after the first minute: controller {v['controller_rss_growth']:.1%}, emulator "

@@ -21,6 +21,9 @@ def test_a_short_soak_says_where_the_cpu_went_each_minute(tmp_path):
     for row in rows:
         assert 0.0 < row["cpu_ours"] <= 1.0, row                 # the loop ran: ours is not zero
         assert 0.0 <= row["cpu_others"] <= 1.0 and 0.0 <= row["cpu_steal"] <= 1.0
+        # the loop's process, the emulator and the hub each ran; the parts are within the whole
+        assert row["cpu_controller"] > 0 and row["cpu_emulator"] > 0 and row["cpu_hub"] > 0, row
+        assert sum(row[f"cpu_{p}"] for p in ("controller", "emulator", "hub", "telemetry")) <= row["cpu_ours"] + 1e-9
     text = format_soak(r)
     assert "CPU ours" in text and "steal" in text
     if r["verdict"]["worst_minute"] is not None:
