@@ -110,7 +110,9 @@ def cpu_shares(before: CpuSample | None, after: CpuSample | None) -> dict[str, f
     kernel's own work), ``steal`` (the hypervisor's); NaN where a sample is missing or no time
     passed. The same work taking a larger share in one minute than in another, in every one
     of our processes at once, is the host's CPUs running slower (a busy neighbour of a VM's
-    host, a lower clock), which steal does not count."""
+    host, a lower clock), which steal does not count. The counters are clock ticks (10 ms
+    where ``SC_CLK_TCK`` is 100), the machine's and the processes' read a little apart: over a
+    second a share is good to a few percent (it may pass 1), over a minute to a fraction of one."""
     nan = float("nan")
     if before is None or after is None or after.total_ticks <= before.total_ticks:
         return {"ours": nan, "others": nan, "steal": nan, **dict.fromkeys(ROLE_NAMES, nan)}

@@ -19,11 +19,14 @@ def test_a_short_soak_says_where_the_cpu_went_each_minute(tmp_path):
     rows = r["rows"]
     assert len(rows) >= 2
     for row in rows:
-        assert 0.0 < row["cpu_ours"] <= 1.0, row                 # the loop ran: ours is not zero
-        assert 0.0 <= row["cpu_others"] <= 1.0 and 0.0 <= row["cpu_steal"] <= 1.0
-        # the loop's process, the emulator and the hub each ran; the parts are within the whole
-        assert row["cpu_controller"] > 0 and row["cpu_emulator"] > 0 and row["cpu_hub"] > 0, row
+        # the loop ran: ours is not zero; ticks are 10 ms, read a little apart: in a 1 s minute
+        # a share is good to a few percent (over 60 s to a fraction of one)
+        assert 0.0 < row["cpu_ours"] <= 1.2, row
+        assert 0.0 <= row["cpu_others"] <= 1.2 and 0.0 <= row["cpu_steal"] <= 1.2
+        # the parts are within the whole
         assert sum(row[f"cpu_{p}"] for p in ("controller", "emulator", "hub", "telemetry")) <= row["cpu_ours"] + 1e-9
+    # the loop's process, the emulator and the hub each ran (a second's ticks may be none)
+    assert all(sum(row[f"cpu_{p}"] for row in rows) > 0 for p in ("controller", "emulator", "hub"))
     text = format_soak(r)
     assert "CPU ours" in text and "steal" in text
     if r["verdict"]["worst_minute"] is not None:
