@@ -92,6 +92,7 @@ def test_a_short_run_says_what_it_cannot_give(excited, paper, tmp_path):
         assert f"# {key.split('.')[1]}: not" in text
 
 
+@pytest.mark.slow                 # the module's excitation run: 12 s
 def test_too_short_or_still_runs_are_refused(excited, paper, tmp_path):
     run, _truth, _ident = excited
     rec = read_recording(run)
@@ -120,6 +121,7 @@ def test_the_command_line_writes_the_fragment_and_a_whole_scenario(excited, tmp_
     assert "no recording" in capsys.readouterr().err
 
 
+@pytest.mark.slow                 # the module's excitation run: 12 s
 def test_the_excitation_stays_within_the_limits_it_was_made_for(excited, paper):
     from controller.motion import check_motion, excitation_for
 
