@@ -412,18 +412,14 @@ def test_hil_run_rig_without_devices_fails_at_boot_with_a_clear_line(tmp_path, c
     assert "valve (node 1): no boot-up message within 0.2 s of the NMT reset" in err
 
 
-@pytest.mark.slow
-def test_realtime_supervision_latches_fault_on_heartbeat_loss(tmp_path):
-    """The real-time loop over CANopen (SYNC from python-canopen's producer) maps a node's
-    lost heartbeat to FAULT device_fault, and the safe command goes out.
+#: A real-time run that missed more of its deadlines than this was starved by the host: what
+#: faulted it first says nothing of the heartbeat's supervision.
+STARVED_MISS_RATE = 0.5
 
-    With the rig scenario's valve-aware law, which holds its command over periods without a
-    fresh sample, not the paper's gains, which limit-cycle when a busy host leaves such periods
-    (as in test_run_motion's real-time hold): beside four busy processes (76-93 % of the
-    deadlines missed) ARCBF's guard handed over to the PID in 5 of 8 runs, and in 1 the PID's
-    limit cycle reached the 2 deg tracking limit before the encoder's heartbeat was missed
-    (FAULT tracking_limit; so in 1 of 50 runs of tests/fuzz with this file). The valve-aware
-    law (44-94 % missed) faulted on the encoder's heartbeat in 28 of 28, with one hand-over."""
+
+def _heartbeat_loss_run(tmp_path):
+    """One 3 s real-time run over CANopen whose encoder stops its heartbeat 0.3 s after the
+    controller went active; (its metrics, its run directory)."""
     scenario = load_scenario(RIG_SCENARIO)
     case = scenario.case("case1")
     pair = Pair(scenario.with_valve(case.eps_m[0], case.valve_mode), mode="realtime", period_s=0.001)
@@ -438,10 +434,34 @@ def test_realtime_supervision_latches_fault_on_heartbeat_loss(tmp_path):
         time.sleep(0.05)
     finally:
         pair.close()
-    m = result.metrics
-    assert m["outcome"] == "fault" and m["supervisor"]["fault_reason"] == "device_fault"
+    return result.metrics, result.rundir
+
+
+@pytest.mark.slow
+def test_realtime_supervision_latches_fault_on_heartbeat_loss(tmp_path):
+    """The real-time loop over CANopen (SYNC from python-canopen's producer) maps a node's
+    lost heartbeat to FAULT device_fault, and the safe command goes out.
+
+    With the rig scenario's valve-aware law, which holds its command over periods without a
+    fresh sample, not the paper's gains, which limit-cycle when a busy host leaves such periods
+    (as in test_run_motion's real-time hold): beside four busy processes (76-93 % of the
+    deadlines missed) ARCBF's guard handed over to the PID in 5 of 8 runs, and in 1 the PID's
+    limit cycle reached the 2 deg tracking limit before the encoder's heartbeat was missed
+    (FAULT tracking_limit; so in 1 of 50 runs of tests/fuzz with this file). The valve-aware
+    law (44-94 % missed) faulted on the encoder's heartbeat in 28 of 28, with one hand-over.
+    A run the host starves (over half its deadlines missed: the pair shares one interpreter
+    here) may fault on what the starving did first: beside a SCHED_FIFO job, 83.5 % missed,
+    the command swung +-10 V and an estimated pressure passed 1.5 Ps (FAULT measurement_error
+    at 0.49 s, before the heartbeat's 0.35 s consumer time had run out). Such a run is run
+    again, once; a run that was not starved must fault on the heartbeat."""
+    m, rundir = _heartbeat_loss_run(tmp_path / "first")
+    starved = m["timing"]["deadline_miss_rate"] > STARVED_MISS_RATE
+    if m["supervisor"]["fault_reason"] != "device_fault" and starved:
+        m, rundir = _heartbeat_loss_run(tmp_path / "again")
+    assert m["outcome"] == "fault" and m["supervisor"]["fault_reason"] == "device_fault", (
+        m["supervisor"]["events"], m["timing"]["deadline_miss_rate"])
     assert any("encoder (node 2): no heartbeat for" in e["message"] for e in m["supervisor"]["events"])
-    frames = _read_blf(result.rundir.can_log_path)
+    frames = _read_blf(rundir.can_log_path)
     assert any(f.arbitration_id == VALVE_RPDO and int.from_bytes(f.data[:2], "little") == CW_DISABLED
                for f in frames)
     assert m["rig"]["sync_source"] == "producer"
