@@ -58,20 +58,33 @@ def process_tree_ticks(root_pid: int) -> int:
     return sum(ticks for _role_name, ticks in process_tree_roles(root_pid))
 
 
-def process_tree_roles(root_pid: int) -> tuple[tuple[str, int], ...]:
-    """utime + stime (ticks) of ``root_pid`` (``controller``) and its live descendants, summed
-    by role (:data:`ROLES`), in :data:`ROLE_NAMES` order."""
+def _children(pid: int) -> list[int] | None:
+    """``pid``'s child processes, from each of its threads' ``children`` file (Linux 3.5+);
+    None where the kernel has none."""
+    found: list[int] = []
+    try:
+        tasks = list((PROC / str(pid) / "task").iterdir())
+    except OSError:
+        return []                                        # gone
+    for task in tasks:
+        try:
+            found.extend(int(child) for child in (task / "children").read_text().split())
+        except FileNotFoundError:
+            if task.exists():
+                return None                              # no children files in this kernel
+        except OSError:
+            pass                                         # the thread ended while we looked
+    return found
+
+
+def _descendants_by_scan(root_pid: int) -> set[int]:
+    """``root_pid`` and its descendants from every process's parent (all of ``/proc``)."""
     parent: dict[int, int] = {}
-    ticks: dict[int, int] = {}
     for entry in PROC.iterdir():
-        if not entry.name.isdigit():
-            continue
-        fields = _stat_fields(int(entry.name))
-        if fields is None or len(fields) < 13:
-            continue                                     # gone while we looked
-        pid = int(entry.name)
-        parent[pid] = int(fields[1])                     # ppid
-        ticks[pid] = int(fields[11]) + int(fields[12])   # utime, stime
+        if entry.name.isdigit():
+            fields = _stat_fields(int(entry.name))
+            if fields is not None and len(fields) > 1:
+                parent[int(entry.name)] = int(fields[1])
     ours = {root_pid}
     grew = True
     while grew:
@@ -80,16 +93,45 @@ def process_tree_roles(root_pid: int) -> tuple[tuple[str, int], ...]:
             if ppid in ours and pid not in ours:
                 ours.add(pid)
                 grew = True
+    return ours
+
+
+def process_tree_roles(root_pid: int) -> tuple[tuple[str, int], ...]:
+    """utime + stime (ticks) of ``root_pid`` (``controller``) and its live descendants, summed
+    by role (:data:`ROLES`), in :data:`ROLE_NAMES` order.
+
+    The tree is walked through each process's ``children`` files, a few dozen reads: the soak
+    samples from a thread of the loop's process, and each read lets go of the GIL, which the
+    loop's thread then holds for up to the 5 ms switch interval (a scan of all of ``/proc``, 300
+    reads, took about a second so, and the machine's counters read before it no longer matched
+    the processes'). Where the kernel has no ``children`` files, all of ``/proc`` is scanned."""
+    ours: set[int] = set()
+    todo = [root_pid]
+    while todo:
+        pid = todo.pop()
+        if pid in ours:
+            continue
+        ours.add(pid)
+        children = _children(pid)
+        if children is None:
+            ours = _descendants_by_scan(root_pid)
+            break
+        todo.extend(children)
     by_role = dict.fromkeys(ROLE_NAMES, 0)
     for pid in ours:
+        fields = _stat_fields(pid)
+        if fields is None or len(fields) < 13:
+            continue                                     # gone while we looked
         role = "controller" if pid == root_pid else _role(pid)
-        by_role[role] += ticks.get(pid, 0)
+        by_role[role] += int(fields[11]) + int(fields[12])   # utime, stime
     return tuple(by_role.items())
 
 
 def sample_cpu(root_pid: int | None = None) -> CpuSample | None:
     """The host's counters now, with ``root_pid``'s tree (this process by default); None
     where ``/proc/stat`` cannot be read."""
+    # the tree first (the longer part), then the machine's counters, in every sample alike
+    roles = process_tree_roles(os.getpid() if root_pid is None else root_pid)
     try:
         first = (PROC / "stat").read_text().split("\n", 1)[0].split()
     except OSError:
@@ -97,7 +139,6 @@ def sample_cpu(root_pid: int | None = None) -> CpuSample | None:
     if not first or first[0] != "cpu" or len(first) < 9:
         return None
     user, nice, system, idle, iowait, irq, softirq, steal = (int(v) for v in first[1:9])
-    roles = process_tree_roles(os.getpid() if root_pid is None else root_pid)
     return CpuSample(total_ticks=user + nice + system + idle + iowait + irq + softirq + steal,
                      busy_ticks=user + nice + system + irq + softirq, steal_ticks=steal,
                      ours_ticks=sum(ticks for _name, ticks in roles), ours_by_role=roles)

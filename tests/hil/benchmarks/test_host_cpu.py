@@ -63,3 +63,26 @@ def test_a_busy_child_counts_as_ours():
     assert 0.0 < shares["ours"] <= 1.0 and 0.0 <= shares["steal"] <= 1.0
     assert shares["hub"] > 0.0 and shares["ours"] == pytest.approx(
         sum(shares[r] for r in ROLE_NAMES))
+
+
+@linux
+def test_the_tree_by_children_files_is_the_tree_by_parents():
+    """The walk through the ``children`` files finds what a scan of all of /proc finds."""
+    from hil.benchmarks import host_cpu
+
+    children = [subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"]) for _ in range(2)]
+    try:
+        walked = set()
+        todo = [os.getpid()]
+        while todo:
+            pid = todo.pop()
+            walked.add(pid)
+            found = host_cpu._children(pid)
+            assert found is not None, "this kernel has no children files"
+            todo.extend(found)
+        assert {c.pid for c in children} <= walked
+        assert walked == host_cpu._descendants_by_scan(os.getpid())
+    finally:
+        for c in children:
+            c.kill()
+            c.wait()
