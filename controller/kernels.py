@@ -712,14 +712,19 @@ def chamber_rates(lever, v1, v2, dq, p1, p2, x_v, th4, th5, th6, ki, kq, seps, P
 
 #: The pressure observer's state (:class:`controller.pressure_observer.PressureObserver`).
 (OB_P1, OB_P2, OB_D1, OB_D2, OB_STARTED, OB_COUNT) = range(6)
+#: The most control periods the pressure observer's prediction sub-steps over one gap.
+OB_MAX_GAP_PERIODS = 1000
 
 
 @compiled
 def pressure_observer_update(dt, q, dq, x_v0, x_v1, p1_meas, p2_meas, th4, th5, th6, ki, kq, seps,
-                             substeps, l1, l2, P, OB):
+                             substeps, period, l1, l2, P, OB):
     """The pressure observer over ``dt`` (predict by (O1) with the extended states, ``substeps``
-    Euler steps, the spool from ``x_v0`` to ``x_v1``; correct by the measured pressures with
-    the fixed gains l1, l2): (P1_hat, P2_hat) (:meth:`controller.pressure_observer.PressureObserver.update`)."""
+    Euler steps a control ``period``, round(dt / period) periods (at least one, at most
+    :data:`OB_MAX_GAP_PERIODS`), the spool from ``x_v0`` to ``x_v1``; correct by the measured
+    pressures with the fixed gains l1, l2): (P1_hat, P2_hat)
+    (:meth:`controller.pressure_observer.PressureObserver.update`). One Euler step over a gap
+    of 60-80 ms (a starved real-time loop) took P1_hat past 1.5 Ps while the chamber sat at Ps."""
     if OB[OB_STARTED] == 0.0:
         OB[OB_P1] = p1_meas
         OB[OB_P2] = p2_meas
@@ -730,7 +735,9 @@ def pressure_observer_update(dt, q, dq, x_v0, x_v1, p1_meas, p2_meas, th4, th5, 
     d1 = OB[OB_D1]
     d2 = OB[OB_D2]
     if dt > 0.0:
-        n = substeps
+        periods = (_round_half_even(dt / period) if dt < OB_MAX_GAP_PERIODS * period
+                   else OB_MAX_GAP_PERIODS)
+        n = substeps * _pymin(_pymax(periods, 1), OB_MAX_GAP_PERIODS)
         h = dt / n
         lever, _slope, v1, v2 = geometry(q, P)
         for j in range(n):
@@ -1153,7 +1160,7 @@ def estimator_update(t, q, dq_meas, ddq_meas, p1, p2, ps, x_v, u_prev, EP, ES, C
             th6 = EP[EP_TH06]
         p1, p2 = pressure_observer_update(dt, ES[ES_Q], ES[ES_V], x0, x1, p1_raw, p2_raw, th4, th5, th6,
                                           EP[EP_OKI], EP[EP_OKQ], EP[EP_OSEPS], int(EP[EP_OSUB]),
-                                          EP[EP_OL1], EP[EP_OL2], CP, OB)
+                                          EP[EP_PERIOD], EP[EP_OL1], EP[EP_OL2], CP, OB)
     model = EP[EP_MODEL] != 0.0
     model_input = EP[EP_MODEL_INPUT] != 0.0
     if first:                                   # the first sample: start at rest

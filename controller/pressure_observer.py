@@ -74,7 +74,9 @@ class PressureObserver:
     Args:
         scenario: the design model (geometry, supply, valve, k_q) and the control period.
         bandwidth_hz: f_o, where both error poles of each chamber sit.
-        substeps: Euler sub-steps of (O1) per period.
+        substeps: Euler sub-steps of (O1) per period; a gap of several periods between two
+            samples is sub-stepped period by period (at most
+            :data:`controller.kernels.OB_MAX_GAP_PERIODS`).
     """
 
     def __init__(self, scenario: Scenario, bandwidth_hz: float, substeps: int = 1):
@@ -98,7 +100,7 @@ class PressureObserver:
             copy = OB.copy()
             for dt in (0.0, 1e-3):
                 _update(dt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, m.k_i, m.kq, m.signed_eps,
-                        1, self.l1, self.l2, m._P, copy)
+                        1, self.period_s, self.l1, self.l2, m._P, copy)
             kernels._warm_pressure_observer = True
 
     @property
@@ -133,4 +135,5 @@ class PressureObserver:
         m = self.model
         return _update(float(dt), float(q), float(dq), float(x_v0), float(x_v1), float(p1_meas),
                        float(p2_meas), float(theta[3]), float(theta[4]), float(theta[5]), m.k_i,
-                       m.kq, m.signed_eps, self.substeps, self.l1, self.l2, m._P, self._OB)
+                       m.kq, m.signed_eps, self.substeps, self.period_s, self.l1, self.l2, m._P,
+                       self._OB)

@@ -710,7 +710,8 @@ class ReferencePressureObserver:
     Args:
         scenario: the design model (geometry, supply, valve, k_q) and the control period.
         bandwidth_hz: f_o, where both error poles of each chamber sit.
-        substeps: Euler sub-steps of (O1) per period.
+        substeps: Euler sub-steps of (O1) per period; a gap of several periods is sub-stepped
+            period by period (at most 1000).
     """
 
     def __init__(self, scenario: Scenario, bandwidth_hz: float, substeps: int = 1):
@@ -740,7 +741,9 @@ class ReferencePressureObserver:
             return self.p1, self.p2
         p1, p2, d1, d2 = self.p1, self.p2, self.d1, self.d2
         if dt > 0.0:
-            n = self.substeps
+            gap = 1000                                # periods at most (OB_MAX_GAP_PERIODS)
+            periods = round(dt / self.period_s) if dt < gap * self.period_s else gap
+            n = self.substeps * min(max(periods, 1), gap)
             h = dt / n
             rates = self.model.rates
             geometry = self.model.geometry(q)

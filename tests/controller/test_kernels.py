@@ -518,7 +518,7 @@ def test_the_rig_s_estimator_is_the_same_with_the_reference_pressure_observer(ri
         link.write(command)
 
 
-@given(steps=st.lists(st.tuples(st.sampled_from([0.0, 1e-3, 2.5e-3]), st.floats(-0.2, 0.3),
+@given(steps=st.lists(st.tuples(st.sampled_from([0.0, 1e-3, 2.5e-3, 0.06, 2.0]), st.floats(-0.2, 0.3),
                                 st.floats(-0.5, 0.5), st.floats(-1e-3, 1e-3), st.floats(-1e-3, 1e-3),
                                 st.floats(0.0, 2.1e7), st.floats(0.0, 2.1e7)),
                       min_size=1, max_size=12))

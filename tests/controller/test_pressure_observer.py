@@ -68,3 +68,32 @@ def test_a_constant_model_error_goes_to_the_extended_state(paper):
         obs.update(1e-3, 0.0, 0.0, 0.0, 0.0, p1, p2, theta)
     assert obs.p1 == pytest.approx(p1, abs=50.0)
     assert obs.d1 == pytest.approx(leak_rate, rel=0.02)
+
+
+def test_a_gap_of_many_periods_is_predicted_period_by_period(rig):
+    """A starved real-time loop's sample 80 ms after the last, the spool wide open into chamber
+    1 and the chamber at the supply: the observer stays at the supply, where one Euler step over
+    the whole gap (what it took before) lands 20 % past it from rest (in a starved test run,
+    with the extended states of a saturating command, past 1.5 Ps, the law's limit of a
+    physical pressure: FAULT measurement_error)."""
+    from controller import kernels
+
+    ps = rig.supply.supply_pressure_pa
+    x_open = 0.9 * rig.valve.spool_gain_m_per_v * rig.valve.u_max_v      # 90 % of the stroke
+    theta = list(rig.arc.theta_hat0)
+
+    def after_gap(period_s):
+        obs = PressureObserver(rig, rig.estimation.pressure_observer_hz)
+        m = obs.model
+        obs.update(0.0, 0.0, 0.0, x_open, x_open, 0.9 * ps, 0.3 * ps, theta)    # the start
+        OB = obs._OB.copy()
+        return kernels.pressure_observer_update(
+            0.08, 0.0, 0.0, x_open, x_open, ps, 0.3 * ps, theta[3], theta[4], theta[5], m.k_i, m.kq,
+            m.signed_eps, obs.substeps, period_s, obs.l1, obs.l2, m._P, OB)[0]
+
+    one_step = after_gap(1.0)                   # a "period" of 1 s: one step over the 80 ms
+    assert one_step > 1.15 * ps
+    obs = PressureObserver(rig, rig.estimation.pressure_observer_hz)
+    obs.update(0.0, 0.0, 0.0, x_open, x_open, 0.9 * ps, 0.3 * ps, theta)
+    p1, _p2 = obs.update(0.08, 0.0, 0.0, x_open, x_open, ps, 0.3 * ps, theta)
+    assert p1 == after_gap(rig.timing.control_period_s) and 0.95 * ps < p1 <= 1.01 * ps
