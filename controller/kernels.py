@@ -737,7 +737,7 @@ def pressure_observer_update(dt, q, dq, x_v0, x_v1, p1_meas, p2_meas, th4, th5, 
     if dt > 0.0:
         periods = (_round_half_even(dt / period) if dt < OB_MAX_GAP_PERIODS * period
                    else OB_MAX_GAP_PERIODS)
-        n = substeps * _pymin(_pymax(periods, 1), OB_MAX_GAP_PERIODS)
+        n = substeps * _pymax(periods, 1)
         h = dt / n
         lever, _slope, v1, v2 = geometry(q, P)
         for j in range(n):

@@ -743,7 +743,7 @@ class ReferencePressureObserver:
         if dt > 0.0:
             gap = 1000                                # periods at most (OB_MAX_GAP_PERIODS)
             periods = round(dt / self.period_s) if dt < gap * self.period_s else gap
-            n = self.substeps * min(max(periods, 1), gap)
+            n = self.substeps * max(periods, 1)
             h = dt / n
             rates = self.model.rates
             geometry = self.model.geometry(q)
