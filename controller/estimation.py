@@ -900,48 +900,119 @@ class EstimatingController:
     ``step`` hands the estimator's Measurement to the wrapped law and returns the law's
     command unchanged. ``name`` and ``signals`` are the wrapped law's (so recordings and
     telemetry see the law as before); ``estimator_signals`` are the estimator's.
+
+    A Kalman estimator (or ESO) in front of the valve-aware law that takes its estimates (the
+    rig's pair, as :func:`wrap` builds it) steps in one compiled call once the law's reference
+    is anchored (:func:`controller.kernels.estimate_then_valve_aware_step_packed`): the same
+    results, bit for bit, as the estimator's update and the law's step one after the other
+    (tests/controller/test_packed.py), about 0.5 us less a period here, which is a sixth
+    of the pair's step.
     """
 
     def __init__(self, estimator: Estimator, controller: "Controller"):
-        self.estimator, self.controller = estimator, controller
+        self._estimator, self._controller = estimator, controller
         self.name = controller.name
         self._u_prev = 0.0
         self._last: Measurement | None = None
+        self._pair_step = _one_call_step(estimator, controller)
+
+    @property
+    def estimator(self) -> Estimator:
+        """The estimator in front (replacing it, e.g. by a wrapper that times it, makes the two
+        step one after the other)."""
+        return self._estimator
+
+    @estimator.setter
+    def estimator(self, estimator: Estimator) -> None:
+        self._estimator = estimator
+        self._pair_step = _one_call_step(estimator, self._controller)
+
+    @property
+    def controller(self) -> "Controller":
+        """The law behind the estimator."""
+        return self._controller
+
+    @controller.setter
+    def controller(self, controller: "Controller") -> None:
+        self._controller = controller
+        self._pair_step = _one_call_step(self._estimator, controller)
 
     def step(self, t: float, measurement: Measurement) -> ValveCommand:
         """Estimate, then the law. Raises MeasurementError from either."""
-        estimated = self.estimator.update(t, measurement, self._u_prev)
-        command = self.controller.step(t, estimated)
+        law = self._controller
+        pair = self._pair_step
+        if pair is None or law._reference is None or law._python_reference:
+            estimated = self._estimator.update(t, measurement, self._u_prev)
+            command = law.step(t, estimated)
+        else:           # KalmanEstimator.update, then ValveAwareArc.step, in one kernel call
+            estimator = self._estimator
+            q, dq, ddq, p1, p2, ps, x_v = measurement
+            t_sample = law._t_sample
+            code, dq, ddq, p1, p2, ps, law_code, command, signals = pair(
+                t, q, dq, ddq, p1, p2, ps, x_v, self._u_prev, estimator._EB, law._S,
+                t_sample is not None, 0.0 if t_sample is None else t_sample,
+                law._command is not None, law._B)
+            if code:
+                estimator._raise(code, t, measurement)
+            estimator._signals = None
+            estimator._signal_values = t
+            estimated = _tuple_new(Measurement, (q, dq, ddq, p1, p2, ps, x_v))
+            if law_code:
+                command = law._packed_refusal(law_code, t, estimated)
+            else:
+                law._t_sample = t
+                law._stepped = law._va_stepped = True
+                law._signals = signals
+                law._prediction = None
+                law._measurement = estimated
+                command = law._command = _tuple_new(ValveCommand, command)
         self._u_prev = command.u_v
         self._last = estimated
         return command
 
     def reset(self) -> None:
         """Reset the law and the estimator."""
-        self.controller.reset()
-        self.estimator.reset()
+        self._controller.reset()
+        self._estimator.reset()
         self._u_prev = 0.0
         self._last = None
 
     @property
     def signals(self) -> object:
         """The wrapped law's signals (ArcSignals, PidSignals)."""
-        return self.controller.signals
+        return self._controller.signals
 
     @property
     def reference(self) -> object:
         """The wrapped law's reference (anchored at its first step; None before it)."""
-        return self.controller.reference
+        return self._controller.reference
 
     @property
     def estimator_signals(self) -> EstimatorSignals | None:
         """The estimator's signals at the last step."""
-        return self.estimator.signals
+        return self._estimator.signals
 
     @property
     def estimated_measurement(self) -> Measurement | None:
         """The Measurement the law got at the last step."""
         return self._last
+
+
+def _one_call_step(estimator: Estimator, controller: "Controller"):
+    """The compiled step of ``estimator`` then ``controller`` in one call
+    (:func:`controller.kernels.estimate_then_valve_aware_step_packed`, compiled or loaded
+    now), where they are a Kalman estimator (or ESO) taking its estimates from the valve-aware
+    law, neither with its step replaced; None for any other pair, or interpreted."""
+    from controller.valve_aware import ValveAwareArc
+
+    if not (kernels.COMPILED and isinstance(estimator, KalmanEstimator)
+            and type(estimator).update is KalmanEstimator.update
+            and isinstance(controller, ValveAwareArc) and type(controller).step is ValveAwareArc.step
+            and estimator._law is controller and "update" not in vars(estimator)
+            and "step" not in vars(controller)):
+        return None
+    kernels.warm_up_estimate_then_valve_aware(estimator._EB, controller._B, estimator._ps)
+    return kernels.direct(kernels.estimate_then_valve_aware_step_packed)
 
 
 def wrap(controller: "Controller", scenario: Scenario,

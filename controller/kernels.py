@@ -1393,6 +1393,26 @@ def estimator_update_packed(t, q, dq_meas, ddq_meas, p1, p2, ps, x_v, u_prev, B,
     return (code, ES[ES_OUT_DQ], ES[ES_OUT_DDQ], ES[ES_OUT_P1], ES[ES_OUT_P2], ES[ES_OUT_PS])
 
 
+@compiled_step
+def estimate_then_valve_aware_step_packed(t, q, dq_meas, ddq_meas, p1, p2, ps, x_v, u_prev, EB, LS,
+                                          has_t, t_sample, has_command, B):
+    """:func:`estimator_update_packed` on ``EB`` and ``LS``, then, where it took the sample,
+    :func:`valve_aware_step_packed` on ``B`` with the Measurement it made (q and x_v as they
+    came): :class:`controller.estimation.EstimatingController`'s step of a Kalman estimator in
+    front of the valve-aware law, in one call instead of two (the estimates not boxed into
+    Python floats and back between them). Returns (the estimator's code, dq, ddq, P1, P2, Ps,
+    the law's code, (u, saturated), the law's signals); where the estimator refused, the
+    law's code is REDO and nothing of the law changed."""
+    code, dq, ddq, P1, P2, PS = estimator_update_packed(t, q, dq_meas, ddq_meas, p1, p2, ps, x_v,
+                                                         u_prev, EB, LS)
+    if code != OK:
+        return (code, dq, ddq, P1, P2, PS, REDO, (0.0, False),
+                _va_signals(B[AB_O:AB_R], B[VB_V:VB_CF]))
+    law_code, command, signals = valve_aware_step_packed(t, q, dq, ddq, P1, P2, x_v, has_t,
+                                                         t_sample, has_command, B)
+    return code, dq, ddq, P1, P2, PS, law_code, command, signals
+
+
 # --------------------------------------------------------------------------- compiled before a loop
 
 _warm = False
@@ -1486,3 +1506,23 @@ def warm_up_valve_aware(P: np.ndarray, S: np.ndarray) -> None:
     command_filter_update(CF, 0.0)
     spool_command(0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0)
     _warm_spool = _warm_filter = _warm_valve_aware = True
+
+
+_warm_estimate_then_valve_aware = False
+
+
+def warm_up_estimate_then_valve_aware(EB: np.ndarray, B: np.ndarray, ps_pa: float) -> None:
+    """:func:`estimate_then_valve_aware_step_packed` compiled (or loaded) now, on copies of an
+    estimator's backing array ``EB`` and a valve-aware law's ``B`` (its state the law's), at
+    supply pressure ``ps_pa``: never inside a loop. Called by
+    :class:`controller.estimation.EstimatingController`'s constructor for such a pair;
+    idempotent."""
+    global _warm_estimate_then_valve_aware
+    if _warm_estimate_then_valve_aware or not COMPILED:
+        return
+    nan = math.nan
+    for has_t in (False, True):
+        EBc, Bc = EB.copy(), B.copy()
+        estimate_then_valve_aware_step_packed(1e-3, 0.0, nan, nan, ps_pa, ps_pa, ps_pa, nan, 0.0, EBc,
+                                              Bc[AB_S:AB_O], has_t, 0.0, has_t, Bc)
+    _warm_estimate_then_valve_aware = True

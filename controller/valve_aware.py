@@ -212,14 +212,7 @@ class ValveAwareArc(AdaptiveRobustController):
             t, m.q_rad, m.dq_rad_s, m.ddq_rad_s2, m.p1_pa, m.p2_pa, m.x_v_m, t_sample is not None,
             0.0 if t_sample is None else t_sample, self._command is not None, self._B)
         if code:
-            if code == kernels.HOLD:
-                return self._command
-            if code == kernels.REDO:             # nothing changed: the Python step raises
-                return self._python_step(t, m)
-            self._t_sample = t
-            if code == kernels.QUEUE_FULL:
-                raise ArcHilError(f"{self.name}: the spool observer's command queue is full")
-            self._raise(code, t + self.delay_periods * self.period_s if self.delay_periods else t, m)
+            return self._packed_refusal(code, t, m)
         self._t_sample = t
         self._stepped = self._va_stepped = True
         self._signals = signals
@@ -227,6 +220,20 @@ class ValveAwareArc(AdaptiveRobustController):
         self._measurement = m
         command = self._command = _tuple_new(ValveCommand, command)
         return command
+
+    def _packed_refusal(self, code: int, t: float, m: Measurement) -> ValveCommand:
+        """What :meth:`step` does where its kernel (or
+        :func:`controller.kernels.estimate_then_valve_aware_step_packed`) gave ``code`` for
+        ``m`` at ``t``: HOLD returns the command in force, REDO (nothing changed) takes the
+        Python step, which raises; the others raise here."""
+        if code == kernels.HOLD:
+            return self._command
+        if code == kernels.REDO:                 # nothing changed: the Python step raises
+            return self._python_step(t, m)
+        self._t_sample = t
+        if code == kernels.QUEUE_FULL:
+            raise ArcHilError(f"{self.name}: the spool observer's command queue is full")
+        self._raise(code, t + self.delay_periods * self.period_s if self.delay_periods else t, m)
 
     def _python_step(self, t: float, measurement: Measurement) -> ValveCommand:
         """:meth:`step` through :func:`controller.kernels.valve_aware_step` with the arrays one

@@ -88,6 +88,10 @@ def _assert_same_law_step(a, b, t, m):
     if got[0] == "ok":
         assert type(got[1]) is ValveCommand and type(got[1].u_v) is float
         assert type(got[1].saturated) is bool
+    _assert_same_law_state(a, b, t)
+
+
+def _assert_same_law_state(a, b, t):
     assert _same(a.signals, b.signals), (t, a.signals, b.signals)
     assert _same_arrays(a, b), t
     if isinstance(a, ValveAwareArc):
@@ -269,15 +273,169 @@ def test_the_packed_kernels_compile_nothing_in_a_loop(paper, rig):
     tr = PaperTrajectory(paper.cases[0].trajectory)
     laws = [CONTROLLERS[n](s, tr) for s in (paper, rig) for n in ("PID", "ARCBF")]
     est = KalmanEstimator(rig, rig.estimation)
+    from controller.registry import make_controller
+    pair = make_controller("ARCBF", rig, tr)                 # the rig's pair, in one call
     names = ("pid_step_packed", "arc_step_packed", "valve_aware_step_packed",
-             "estimator_update_packed", "pid_step", "arc_law", "valve_aware_step",
-             "estimator_update", "check_measurement")
+             "estimator_update_packed", "estimate_then_valve_aware_step_packed", "pid_step",
+             "arc_law", "valve_aware_step", "estimator_update", "check_measurement")
     before = {n: len(getattr(kernels, n).signatures) for n in names}
     assert all(before.values()), before
+    m = Measurement(0.0, 0.0, 0.0, 9e6, 3e6, 21e6)
     for law in laws:
         est.reset()
         for k in range(5):
-            m = Measurement(0.0, 0.0, 0.0, 9e6, 3e6, 21e6)
             law.step(k * 1e-3, est.update(k * 1e-3, m._replace(dq_rad_s=math.nan), 0.0))
         law.signals
+    for k in range(5):
+        pair.step(k * 1e-3, m._replace(dq_rad_s=math.nan, ps_pa=math.nan))
+    pair.signals
     assert {n: len(getattr(kernels, n).signatures) for n in names} == before
+
+
+# ---------------------------------------------------------------- the estimator and the law in one call
+
+
+def _rig_variation(delay_periods: int, method: str, filter_hz: float):
+    """rig.toml with another transport delay, estimator or command filter: a customer's rig
+    is not quite the file's."""
+    rig = _scenario("rig")
+    valve = dataclasses.replace(rig.arc.valve, transport_delay_periods=delay_periods,
+                                filter_frequency_hz=filter_hz)
+    return dataclasses.replace(rig, arc=dataclasses.replace(rig.arc, valve=valve),
+                               estimation=dataclasses.replace(rig.estimation, method=method))
+
+
+@functools.cache
+def _estimating_pair(name: str, delay_periods: int, method: str, filter_hz: float):
+    """Two of the rig's laws behind their estimators, as :func:`controller.registry.make_controller`
+    builds them: the first steps in one call, the second the estimator's update then the law's step."""
+    from controller.registry import make_controller
+
+    s = _rig_variation(delay_periods, method, filter_hz)
+    tr = PaperTrajectory(s.cases[0].trajectory)
+    a, b = make_controller(name, s, tr), make_controller(name, s, tr)
+    calls = [0]
+    one_call = a._pair_step
+
+    def counted(*args):
+        calls[0] += 1
+        return one_call(*args)
+
+    a._pair_step, b._pair_step = counted, None
+    return s, a, b, calls
+
+
+_PAIRS = [("ARCBF", 1, "kalman", 0.0), ("ARCF", 1, "kalman", 0.0), ("ARCB", 1, "kalman", 0.0),
+          ("ARCBF", 0, "kalman", 0.0), ("ARCBF", 3, "eso", 80.0)]
+
+
+def _assert_same_pair_step(a, b, t, m):
+    got, want = _outcome(a, lambda: a.step(t, m)), _outcome(b, lambda: b.step(t, m))
+    assert got[0] == want[0] and _same(got[1], want[1]) if got[0] == "ok" else got == want, (t, m)
+    assert _same(a.estimated_measurement, b.estimated_measurement), t
+    assert _same(a.estimator_signals, b.estimator_signals), t
+    assert _same(a._u_prev, b._u_prev)
+    assert _same_arrays(a.estimator, b.estimator)
+    assert np.array_equal(a.estimator._EB, b.estimator._EB, equal_nan=True)
+    _assert_same_law_state(a.controller, b.controller, t)
+
+
+@pytest.mark.parametrize("name, delay_periods, method, filter_hz", _PAIRS)
+@given(data=st.data())
+@_SETTINGS
+def test_the_estimator_and_the_law_in_one_call_are_the_two_steps(name, delay_periods, method,
+                                                                 filter_hz, data):
+    """:func:`controller.kernels.estimate_then_valve_aware_step_packed` behind
+    EstimatingController.step against the estimator's update then the law's step: the command,
+    the estimates, both signals, every state array and the errors with their messages, over
+    samples a rig may send (NaN and out-of-range channels, repeated, skipped and backward
+    instants)."""
+    s, a, b, _calls = _estimating_pair(name, delay_periods, method, filter_hz)
+    a.reset()
+    b.reset()
+    t = data.draw(st.sampled_from([0.0, 0.1]))
+    ps = s.supply.supply_pressure_pa
+    _assert_same_pair_step(a, b, t, Measurement(0.0, 0.0, 0.0, 9e6, 3e6, ps))   # anchors
+    for dt, m in data.draw(st.lists(_samples(s), min_size=1, max_size=40)):
+        t += dt
+        m = m._replace(dq_rad_s=math.nan if data.draw(st.booleans()) else m.dq_rad_s,
+                       ddq_rad_s2=math.nan, ps_pa=data.draw(st.sampled_from([math.nan, ps])))
+        _assert_same_pair_step(a, b, t, m)
+
+
+@pytest.mark.parametrize("name, delay_periods, method, filter_hz", _PAIRS[:1] + _PAIRS[-1:])
+def test_the_one_call_pair_closes_the_loop_as_the_two_steps(name, delay_periods, method, filter_hz):
+    """1.5 s of Case 1 in closed loop with the plant and the sensors: the same commands and
+    signals every period, bit for bit, one call or two."""
+    from hil.loops.offline import InProcessLink
+    from plant_emulator.plant import HydraulicArmPlant
+    from plant_emulator.sensors import SensorModel
+
+    s, a, b, calls = _estimating_pair(name, delay_periods, method, filter_hz)
+    before = calls[0]
+    runs = []
+    for controller in (a, b):
+        controller.reset()
+        link = InProcessLink(HydraulicArmPlant(s), SensorModel(s.sensors), s.timing.control_period_s,
+                             s.timing.plant_substeps)
+        rows = []
+        for _ in range(1500):
+            sample = link.read()
+            command = controller.step(sample.t_s, sample.measurement)
+            rows.append((command, controller.signals, controller.estimated_measurement))
+            link.write(command)
+        runs.append(rows)
+    assert all(_same(x, y) for x, y in zip(*runs))
+    assert calls[0] - before == 1499                # every period but the first, which anchors
+    assert max(abs(r[1].e1) for r in runs[0][500:]) < 0.01      # it tracked: a loop, not a freeze
+
+
+def test_only_the_rig_pair_steps_in_one_call(rig):
+    """The PID behind the estimator, a law with no estimator and an estimator replaced by a
+    wrapper step one after the other; putting the estimator back steps in one call again."""
+    from controller.estimation import EstimatingController
+    from controller.registry import make_controller
+
+    tr = PaperTrajectory(rig.cases[0].trajectory)
+    assert make_controller("PID", rig, tr)._pair_step is None
+    pair = make_controller("ARCBF", rig, tr)
+    assert isinstance(pair, EstimatingController) and pair._pair_step is not None
+    estimator = pair.estimator
+
+    class Timed:
+        def __init__(self, inner):
+            self.inner, self.calls = inner, 0
+
+        def update(self, t, m, u):
+            self.calls += 1
+            return self.inner.update(t, m, u)
+
+    pair.estimator = timed = Timed(estimator)
+    assert pair._pair_step is None
+    for k in range(3):
+        pair.step(k * 1e-3, Measurement(0.0, 0.0, 0.0, 9e6, 3e6, 21e6))
+    assert timed.calls == 3
+    pair.estimator = estimator
+    assert pair._pair_step is not None
+    unpaired = EstimatingController(KalmanEstimator(rig, rig.estimation), pair.controller)
+    assert unpaired._pair_step is None          # the estimator takes no estimates from this law
+
+
+@pytest.mark.parametrize("name, delay_periods, method, filter_hz", _PAIRS[:1] + _PAIRS[-1:])
+def test_the_one_call_pair_refuses_as_the_two_steps(name, delay_periods, method, filter_hz):
+    """What the estimator passes and the law refuses (the arm walking out of its workspace),
+    a repeated instant (the command in force) and a backward one: the same outcome, message
+    and all, one call or two."""
+    s, a, b, _calls = _estimating_pair(name, delay_periods, method, filter_hz)
+    q_max = s.arm.q_max_rad
+    ps = s.supply.supply_pressure_pa
+    for controller in (a, b):
+        controller.reset()
+    t = 0.0
+    for k in range(30):
+        t = k * s.timing.control_period_s
+        m = Measurement(q_max - 0.002 + k * 1e-4, 0.1, 0.0, 9e6, 3e6, ps)
+        _assert_same_pair_step(a, b, t, m)
+        _assert_same_pair_step(a, b, t, m)                     # the same instant again
+    assert _outcome(a, lambda: a.step(t, m))[0] is MeasurementError     # it did walk out
+    _assert_same_pair_step(a, b, t - 0.5 * s.timing.control_period_s, m)
