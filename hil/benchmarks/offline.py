@@ -81,7 +81,8 @@ def _warm_plant(scenario) -> None:
 def _timed_run(scenario, controller_name: str, n: int, law_only: bool) -> tuple[list[int], float]:
     """``n`` periods of Case 1 in the closed loop: the ns of each period's whole step with its
     signals read, or with ``law_only`` of the law's own step and signals behind the estimator
-    (none without one: no run); and the wall time of the whole run (s)."""
+    (a scenario with one only; the rig's pair, which steps in one call, then takes two, the
+    estimator's update and the law's step); and the wall time of the whole run (s)."""
     trajectory = PaperTrajectory(scenario.cases[0].trajectory)
     controller = make_controller(controller_name, scenario, trajectory)
     period = scenario.timing.control_period_s
@@ -91,9 +92,7 @@ def _timed_run(scenario, controller_name: str, n: int, law_only: bool) -> tuple[
     clock = time.perf_counter_ns
     step = controller.step
     if law_only:
-        inner = getattr(controller, "controller", None)
-        if inner is None:
-            return times, 0.0
+        inner = controller.controller
         law_step = inner.step
 
         def timed(t, m):
@@ -104,6 +103,7 @@ def _timed_run(scenario, controller_name: str, n: int, law_only: bool) -> tuple[
             return command
 
         inner.step = timed
+        controller.controller = inner       # the pair then steps in two calls, the law's timed
         start = time.perf_counter()
         for _ in range(n):
             sample = link.read()
@@ -134,7 +134,8 @@ def measure(scenario, controller_name: str, seconds: float) -> dict[str, float]:
     period = scenario.timing.control_period_s
     n = int(round(seconds / period))
     step_ns, wall = _timed_run(scenario, controller_name, n, law_only=False)
-    law_ns = _timed_run(scenario, controller_name, n, law_only=True)[0]
+    has_estimator = scenario.estimation.method != "none"      # make_controller wraps the law
+    law_ns = _timed_run(scenario, controller_name, n, law_only=True)[0] if has_estimator else []
     step_us = sorted(x / 1000.0 for x in step_ns)
     median = statistics.median(step_us)
     law = statistics.median(law_ns) / 1000.0 if law_ns else math.nan
@@ -293,8 +294,9 @@ def run_benchmark(scenario, seconds: float, *, telemetry: bool = True, campaign_
              f"{r['law_median_us']:7.1f} {r['closed_loop_real_time_factor']:15.2f}x")
     emit("compiled (controller.kernels" + ("" if kernels.COMPILED else ", NOT compiled: NUMBA_DISABLE_JIT")
          + "): the ARC laws, the valve-aware step, the spool model, the command filter, the PID, "
-           "the pressure observer, the Kalman filter and ESO, the paper's reference; Python: the "
-           "other estimators (difference, savgol, levant), the motion references")
+           "the pressure observer, the Kalman filter and ESO, the paper's reference (the Kalman "
+           "filter or ESO in front of the valve-aware law in one call); Python: the other "
+           "estimators (difference, savgol, levant), the motion references")
     before = [(r, PYTHON_LAW_US.get((scenario.name, r["controller"]))) for r in results]
     before = [(r, b) for r, b in before if b is not None]
     if before:
