@@ -150,16 +150,15 @@ class PidController:
         Raises:
             MeasurementError: the angle or rate is not finite, or time went backwards.
         """
-        reference = self._reference
-        if reference is None:
-            return self._python_step(t, measurement)
         m = measurement
-        if self._python_reference:
+        if self._python_reference:               # before the first step too: no reference yet
+            reference = self._reference
+            if reference is None:
+                return self._python_step(t, m)
             r = reference(t)
-            rq, rdq = r.q, r.dq
+            code, command, signals = self._packed_step(t, m.q_rad, m.dq_rad_s, r.q, r.dq, self._B)
         else:                                    # the kernel evaluates the reference
-            rq = rdq = 0.0
-        code, command, signals = self._packed_step(t, m.q_rad, m.dq_rad_s, rq, rdq, self._B)
+            code, command, signals = self._packed_step(t, m.q_rad, m.dq_rad_s, 0.0, 0.0, self._B)
         if code:                                 # nothing changed: the Python step raises
             return self._python_step(t, m)
         self._stepped = True
