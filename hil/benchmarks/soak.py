@@ -127,9 +127,7 @@ class Watcher:
             if len(self.samples) == n:
                 return
             a, b = self.samples[-2], self.samples[-1]
-            scheduled = (b["cycles"] - a["cycles"]) + (b["skipped"] - a["skipped"])
-            misses = (b["overruns"] - a["overruns"]) + (b["skipped"] - a["skipped"])
-            shares = cpu_shares(a["cpu"], b["cpu"])
+            misses, scheduled, shares = b["minute"] = minute_figures(a, b)
             self.emit(f"hil soak: {b['t_s']:7.0f} s  controller RSS {b['controller_rss_mb']:.1f} MB, emulator "
                       f"{b['emulator_rss_mb']:.1f} MB, disk {b['disk_mb']:.1f} MB, misses "
                       f"{misses / scheduled if scheduled else math.nan:.3%}, CPU ours {shares['ours']:.1%} "
@@ -140,6 +138,15 @@ class Watcher:
         self._done.set()
         if self._thread is not None:
             self._thread.join(5.0)
+
+
+def minute_figures(a: dict[str, Any], b: dict[str, Any]) -> tuple[int, int, dict[str, float]]:
+    """Between the watcher's samples ``a`` and ``b``: the deadlines missed (overruns and
+    skipped periods), the periods scheduled, and the machine's CPU shares
+    (:func:`hil.benchmarks.host_cpu.cpu_shares`)."""
+    skipped = b["skipped"] - a["skipped"]
+    return ((b["overruns"] - a["overruns"]) + skipped, (b["cycles"] - a["cycles"]) + skipped,
+            cpu_shares(a.get("cpu"), b.get("cpu")))
 
 
 def rms_per_minute(recording: Path, minute_s: float) -> list[float]:
@@ -205,11 +212,7 @@ def soak(duration_s: float, *, out: Path, minute_s: float = 60.0, rt_priority: i
     rows = []
     for i in range(1, len(samples)):
         a, b = samples[i - 1], samples[i]
-        cycles = b["cycles"] - a["cycles"]
-        skipped = b["skipped"] - a["skipped"]
-        misses = (b["overruns"] - a["overruns"]) + skipped
-        scheduled = cycles + skipped
-        shares = cpu_shares(a.get("cpu"), b.get("cpu"))
+        misses, scheduled, shares = b.get("minute") or minute_figures(a, b)
         rows.append({"minute": i, "t_s": b["t_s"], "controller_rss_mb": b["controller_rss_mb"],
                      "emulator_rss_mb": b["emulator_rss_mb"], "disk_mb": b["disk_mb"],
                      "deadline_miss_rate": misses / scheduled if scheduled else math.nan,
