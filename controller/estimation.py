@@ -905,8 +905,8 @@ class EstimatingController:
     rig's pair, as :func:`wrap` builds it) steps in one compiled call once the law's reference
     is anchored (:func:`controller.kernels.estimate_then_valve_aware_step_packed`): the same
     results, bit for bit, as the estimator's update and the law's step one after the other
-    (tests/controller/test_packed.py), about 0.5 us less a period here, which is a sixth
-    of the pair's step.
+    (tests/controller/test_packed.py), about 0.5 us less a period here (3.6 -> 3.1 us in one
+    process, the signals read).
     """
 
     def __init__(self, estimator: Estimator, controller: "Controller"):
@@ -959,7 +959,7 @@ class EstimatingController:
             estimated = _tuple_new(Measurement, (q, dq, ddq, p1, p2, ps, x_v))
             if law_code:
                 command = law._packed_refusal(law_code, t, estimated)
-            else:
+            else:       # ValveAwareArc.step's bookkeeping, written out: a method call is 70 ns
                 law._t_sample = t
                 law._stepped = law._va_stepped = True
                 law._signals = signals

@@ -213,7 +213,7 @@ class ValveAwareArc(AdaptiveRobustController):
             0.0 if t_sample is None else t_sample, self._command is not None, self._B)
         if code:
             return self._packed_refusal(code, t, m)
-        self._t_sample = t
+        self._t_sample = t                       # as EstimatingController.step's one-call pair
         self._stepped = self._va_stepped = True
         self._signals = signals
         self._prediction = None
