@@ -167,8 +167,13 @@ class DaskEngine:
                 if fut.status == "finished":
                     done(fut.result())
                 else:
+                    # Waits while it is computed again: a result still held by a worker that
+                    # died after it finished is lost and recomputed elsewhere; as_completed
+                    # then hands the future over pending, and it finishes without an error.
                     exc = fut.exception()
-                    if isinstance(exc, KilledWorker):
+                    if exc is None:
+                        done(fut.result())
+                    elif isinstance(exc, KilledWorker):
                         done(lost_row(run, MAX_ATTEMPTS, f"its workers died: {exc}"))
                     else:
                         row = lost_row(run, 1, f"dask: {type(exc).__name__}: {exc}")

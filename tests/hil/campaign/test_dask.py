@@ -94,3 +94,37 @@ def test_the_command_line_on_a_running_scheduler(cluster_engine, tmp_path, capsy
                  "--scheduler", cluster_engine.address]) == 0
     assert "on the dask engine (2 workers)" in capsys.readouterr().out
     assert cluster_engine.client.status == "running"          # the cluster is not the command's
+
+
+def test_a_result_recomputed_after_its_worker_died_is_a_row_not_a_loss(monkeypatch):
+    """A run that finished on a worker killed before its result was gathered is computed again
+    elsewhere: as_completed hands its future over while it is pending again, and it then
+    finishes without an error. That is the run's row (CI once recorded it as 'lost (dask:
+    NoneType: None)')."""
+    import distributed
+
+    class Recomputed:
+        key, status = "arcbf-run-x", "pending"
+
+        def exception(self):
+            return None                      # Future.exception() waits, then: no error
+
+        def result(self):
+            return {"run_id": "x", "status": "ok"}
+
+        def release(self):
+            pass
+
+        def done(self):
+            return True
+
+    class Client:
+        def submit(self, fn, run, loop, key, pure):
+            return Recomputed()
+
+    engine = DaskEngine.__new__(DaskEngine)
+    engine.client, engine.loop = Client(), "auto"
+    monkeypatch.setattr(distributed, "as_completed", lambda futures: iter(futures))
+    rows = []
+    engine.run([type("Run", (), {"run_id": "x"})()], rows.append)
+    assert rows == [{"run_id": "x", "status": "ok"}]
