@@ -77,6 +77,23 @@ def _children(pid: int) -> list[int] | None:
     return found
 
 
+def _descendants_by_children(root_pid: int) -> set[int] | None:
+    """``root_pid`` and its descendants through the ``children`` files (:func:`_children`);
+    None where the kernel has none."""
+    ours: set[int] = set()
+    todo = [root_pid]
+    while todo:
+        pid = todo.pop()
+        if pid in ours:
+            continue
+        ours.add(pid)
+        children = _children(pid)
+        if children is None:
+            return None
+        todo.extend(children)
+    return ours
+
+
 def _descendants_by_scan(root_pid: int) -> set[int]:
     """``root_pid`` and its descendants from every process's parent (all of ``/proc``)."""
     parent: dict[int, int] = {}
@@ -105,18 +122,9 @@ def process_tree_roles(root_pid: int) -> tuple[tuple[str, int], ...]:
     loop's thread then holds for up to the 5 ms switch interval (a scan of all of ``/proc``, 300
     reads, took about a second so, and the machine's counters read before it no longer matched
     the processes'). Where the kernel has no ``children`` files, all of ``/proc`` is scanned."""
-    ours: set[int] = set()
-    todo = [root_pid]
-    while todo:
-        pid = todo.pop()
-        if pid in ours:
-            continue
-        ours.add(pid)
-        children = _children(pid)
-        if children is None:
-            ours = _descendants_by_scan(root_pid)
-            break
-        todo.extend(children)
+    ours = _descendants_by_children(root_pid)
+    if ours is None:
+        ours = _descendants_by_scan(root_pid)
     by_role = dict.fromkeys(ROLE_NAMES, 0)
     for pid in ours:
         fields = _stat_fields(pid)

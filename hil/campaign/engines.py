@@ -164,20 +164,16 @@ class DaskEngine:
         try:
             for fut in as_completed(futures):
                 run = by_key[fut.key]
-                if fut.status == "finished":
+                # exception() waits while the run is computed again: a result still held by a
+                # worker that died after it finished is lost and recomputed elsewhere, and
+                # as_completed hands such a future over pending; it finishes without an error.
+                exc = fut.exception()
+                if exc is None:
                     done(fut.result())
+                elif isinstance(exc, KilledWorker):
+                    done(lost_row(run, MAX_ATTEMPTS, f"its workers died: {exc}"))
                 else:
-                    # Waits while it is computed again: a result still held by a worker that
-                    # died after it finished is lost and recomputed elsewhere; as_completed
-                    # then hands the future over pending, and it finishes without an error.
-                    exc = fut.exception()
-                    if exc is None:
-                        done(fut.result())
-                    elif isinstance(exc, KilledWorker):
-                        done(lost_row(run, MAX_ATTEMPTS, f"its workers died: {exc}"))
-                    else:
-                        row = lost_row(run, 1, f"dask: {type(exc).__name__}: {exc}")
-                        done(row)
+                    done(lost_row(run, 1, f"dask: {type(exc).__name__}: {exc}"))
                 fut.release()
         finally:
             for fut in futures:

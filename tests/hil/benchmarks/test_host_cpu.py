@@ -72,14 +72,8 @@ def test_the_tree_by_children_files_is_the_tree_by_parents():
 
     children = [subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"]) for _ in range(2)]
     try:
-        walked = set()
-        todo = [os.getpid()]
-        while todo:
-            pid = todo.pop()
-            walked.add(pid)
-            found = host_cpu._children(pid)
-            assert found is not None, "this kernel has no children files"
-            todo.extend(found)
+        walked = host_cpu._descendants_by_children(os.getpid())
+        assert walked is not None, "this kernel has no children files"
         assert {c.pid for c in children} <= walked
         assert walked == host_cpu._descendants_by_scan(os.getpid())
     finally:
